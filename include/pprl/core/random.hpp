@@ -11,6 +11,8 @@ namespace pprl {
 
 /// xoshiro256** generator with uniform, integer and normal draws.
 class Rng {
+  __extension__ typedef unsigned __int128 u128;
+
  public:
   using result_type = std::uint64_t;
   explicit Rng(std::uint64_t seed = 0) { reseed(seed); }
@@ -50,12 +52,12 @@ class Rng {
 
   /// Uniform integer in [0, n), unbiased (Lemire's multiply-and-reject). n must be > 0.
   std::uint64_t below(std::uint64_t n) {
-    unsigned __int128 m = static_cast<unsigned __int128>((*this)()) * n;
+    u128 m = static_cast<u128>((*this)()) * n;
     auto low = static_cast<std::uint64_t>(m);
     if (low < n) {
       const std::uint64_t threshold = (0 - n) % n;
       while (low < threshold) {
-        m = static_cast<unsigned __int128>((*this)()) * n;
+        m = static_cast<u128>((*this)()) * n;
         low = static_cast<std::uint64_t>(m);
       }
     }

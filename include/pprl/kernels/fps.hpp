@@ -1,0 +1,149 @@
+#pragma once
+// Farthest point sampling (the patch centres of PointPatchRL, Gyenes et al., CoRL 2024, sec. 3.1).
+// Squared Euclidean distance, a running minimum distance to the chosen set, and the argmax of that minimum as
+// the next centre, the lowest index winning ties (as torch_cluster's fps). The SIMD loop fuses the min-update
+// and the argmax in one pass over a structure-of-arrays copy of the xyz.
+#include <algorithm>
+#include <cmath>
+#include <limits>
+#include <vector>
+
+#include "pprl/core/parallel.hpp"
+#include "pprl/core/random.hpp"
+#include "pprl/kernels/simd.hpp"
+
+namespace pprl::kernels {
+
+/// Number of centres for a cloud of n points at a sampling ratio: ceil(float32(n) * float32(ratio)), as the
+/// reference (torch_cluster) computes it; 800 points at 1/16 give 50.
+inline Index fps_count_for_ratio(Index n, double ratio) {
+  require(ratio > 0.0 && ratio <= 1.0, "fps: ratio must be in (0, 1], got ", ratio);
+  const float c = std::ceil(static_cast<float>(n) * static_cast<float>(ratio));
+  return std::max<Index>(1, std::min<Index>(n, static_cast<Index>(c)));
+}
+
+/// Farthest point sampling of m centres from n points in SoA layout (padded with +inf to soa.padded).
+/// `start` is the first centre; `out` receives m local indices; `min_dist` is scratch of soa.padded values.
+template <class T, class A>
+void fps_soa(const SoaXyz<T, A>& soa, Index m, Index start, Index* out, T* min_dist) {
+  using B = xsimd::batch<T, A>;
+  constexpr Index L = SoaXyz<T, A>::lanes;
+  const Index n = soa.n;
+  require(n > 0, "fps: the cloud has no points");
+  require(m >= 1 && m <= n, "fps: cannot pick ", m, " centres from ", n, " points");
+  require(start >= 0 && start < n, "fps: start index ", start, " outside [0, ", n, ")");
+  require(n < (Index(1) << std::numeric_limits<T>::digits), "fps: cloud too large for exact lane indices");
+  const T* x = soa.x.data();
+  const T* y = soa.y.data();
+  const T* z = soa.z.data();
+  for (Index i = 0; i < n; ++i) min_dist[i] = std::numeric_limits<T>::infinity();
+  for (Index i = n; i < soa.padded; ++i) min_dist[i] = T(-1);  // padding never wins the argmax
+
+  alignas(64) T lane_iota[L];
+  for (Index l = 0; l < L; ++l) lane_iota[l] = static_cast<T>(l);
+  const B iota = B::load_unaligned(lane_iota);
+  const B step(static_cast<T>(L));
+
+  Index current = start;
+  out[0] = current;
+  for (Index s = 1; s < m; ++s) {
+    const B cx(x[current]), cy(y[current]), cz(z[current]);
+    B best(T(-2));
+    B best_idx(T(0));
+    B idx = iota;
+    for (Index j = 0; j < soa.padded; j += L) {
+      const B d = squared_distance(B::load_aligned(x + j) - cx, B::load_aligned(y + j) - cy,
+                                   B::load_aligned(z + j) - cz);
+      const B md = xsimd::min(B::load_aligned(min_dist + j), d);
+      md.store_aligned(min_dist + j);
+      const auto gt = md > best;
+      best = xsimd::select(gt, md, best);
+      best_idx = xsimd::select(gt, idx, best_idx);
+      idx += step;
+    }
+    alignas(64) T bv[L];
+    alignas(64) T bi[L];
+    best.store_aligned(bv);
+    best_idx.store_aligned(bi);
+    Index arg = static_cast<Index>(bi[0]);
+    T val = bv[0];
+    for (Index l = 1; l < L; ++l) {
+      const auto il = static_cast<Index>(bi[l]);
+      if (bv[l] > val || (bv[l] == val && il < arg)) {
+        val = bv[l];
+        arg = il;
+      }
+    }
+    current = arg;
+    out[s] = current;
+  }
+}
+
+/// Farthest point sampling of one cloud (any width; only xyz is read). Returns m local indices.
+template <class T = float, class A = DefaultArch, int Width, class S>
+std::vector<Index> farthest_point_sample(CloudView<Width, S> cloud, Index m, Index start = 0) {
+  SoaXyz<T, A> soa;
+  soa.assign(cloud);
+  AlignedVector<T> scratch(static_cast<std::size_t>(soa.padded));
+  std::vector<Index> out(static_cast<std::size_t>(m));
+  fps_soa(soa, m, start, out.data(), scratch.data());
+  return out;
+}
+
+/// How many centres each cloud of a batch gets, and where the first one is.
+struct FpsOptions {
+  double ratio = 1.0 / 16.0;  ///< used when count == 0: ceil(N * ratio) centres
+  Index count = 0;            ///< a fixed number of centres per cloud (0: use ratio)
+  bool random_start = false;  ///< draw the first centre uniformly (from the Rng given to fps_batch)
+  Index start_index = 0;      ///< the first centre when random_start is false
+};
+
+/// Indices grouped per cloud: values[offsets[b] .. offsets[b+1]) belong to cloud b.
+struct RaggedIndices {
+  std::vector<Index> offsets{0};
+  std::vector<Index> values;
+  Index size() const { return static_cast<Index>(offsets.size()) - 1; }
+  Index count(Index b) const { return offsets[b + 1] - offsets[b]; }
+};
+
+/// Farthest point sampling over a ragged batch, clouds spread over threads. The returned indices are global
+/// (into the batch's flat point buffer), as torch_cluster returns them. With random_start the starts are drawn
+/// from rng in cloud order before the parallel loop, so results do not depend on the thread count.
+template <class T = float, class A = DefaultArch, int Width, class S>
+RaggedIndices fps_batch(CloudBatchView<Width, S> batch, const FpsOptions& opt, Rng* rng = nullptr,
+                        int num_threads = 0) {
+  validate_structure(batch);
+  require(!opt.random_start || rng != nullptr, "fps_batch: random_start needs an Rng");
+  require(opt.count >= 0, "fps_batch: count must be >= 0, got ", opt.count);
+  const Index B_ = batch.size();
+  RaggedIndices r;
+  r.offsets.resize(static_cast<std::size_t>(B_ + 1));
+  std::vector<Index> starts(static_cast<std::size_t>(B_));
+  r.offsets[0] = 0;
+  for (Index b = 0; b < B_; ++b) {
+    const Index n = batch.cloud_size(b);
+    const Index m = opt.count > 0 ? opt.count : fps_count_for_ratio(n, opt.ratio);
+    require(m <= n, "fps_batch: cloud ", b, " has ", n, " points, fewer than the ", m, " centres asked for");
+    r.offsets[b + 1] = r.offsets[b] + m;
+    if (opt.random_start) {
+      starts[b] = static_cast<Index>(rng->below(static_cast<std::uint64_t>(n)));
+    } else {
+      require(opt.start_index < n, "fps_batch: start index ", opt.start_index, " outside cloud ", b, " of ", n,
+              " points");
+      starts[b] = opt.start_index;
+    }
+  }
+  r.values.resize(static_cast<std::size_t>(r.offsets.back()));
+  parallel_for(B_, num_threads, [&](Index b) {
+    thread_local SoaXyz<T, A> soa;
+    thread_local AlignedVector<T> scratch;
+    soa.assign(batch.cloud(b));
+    if (scratch.size() < static_cast<std::size_t>(soa.padded)) scratch.resize(static_cast<std::size_t>(soa.padded));
+    Index* out = r.values.data() + r.offsets[b];
+    fps_soa(soa, r.count(b), starts[b], out, scratch.data());
+    for (Index s = 0; s < r.count(b); ++s) out[s] += batch.offsets[b];
+  });
+  return r;
+}
+
+}  // namespace pprl::kernels

@@ -1,0 +1,78 @@
+#include <doctest/doctest.h>
+
+#include <algorithm>
+#include <atomic>
+#include <numeric>
+#include <set>
+#include <vector>
+
+#include "pprl/core/error.hpp"
+#include "pprl/core/parallel.hpp"
+#include "pprl/core/random.hpp"
+
+TEST_CASE("Rng is reproducible per seed and differs between seeds") {
+  pprl::Rng a(42), b(42), c(43);
+  for (int i = 0; i < 100; ++i) {
+    const auto x = a();
+    CHECK(x == b());
+    (void)c();
+  }
+  pprl::Rng d(42), e(43);
+  int same = 0;
+  for (int i = 0; i < 100; ++i) same += d() == e();
+  CHECK(same == 0);
+}
+
+TEST_CASE("Rng uniform, below and normal have the right ranges and moments") {
+  pprl::Rng rng(7);
+  double sum = 0, sum2 = 0;
+  const int n = 200000;
+  std::vector<int> counts(10, 0);
+  for (int i = 0; i < n; ++i) {
+    const double u = rng.uniform();
+    REQUIRE(u >= 0.0);
+    REQUIRE(u < 1.0);
+    const auto k = rng.below(10);
+    REQUIRE(k < 10);
+    counts[k]++;
+    const double z = rng.normal();
+    sum += z;
+    sum2 += z * z;
+  }
+  CHECK(sum / n == doctest::Approx(0.0).epsilon(0.01).scale(1.0));
+  CHECK(sum2 / n == doctest::Approx(1.0).epsilon(0.01));
+  for (int c : counts) CHECK(c == doctest::Approx(n / 10).epsilon(0.03));
+}
+
+TEST_CASE("Rng shuffle is a permutation") {
+  pprl::Rng rng(1);
+  std::vector<int> v(100);
+  std::iota(v.begin(), v.end(), 0);
+  rng.shuffle(v.begin(), v.end());
+  CHECK(!std::is_sorted(v.begin(), v.end()));
+  std::sort(v.begin(), v.end());
+  for (int i = 0; i < 100; ++i) CHECK(v[i] == i);
+}
+
+TEST_CASE("require throws the named type with the streamed message") {
+  CHECK_THROWS_WITH_AS(pprl::require(false, "point ", 17, " of cloud ", 3), "point 17 of cloud 3",
+                       pprl::InvalidArgument);
+  CHECK_NOTHROW(pprl::require(true, "never"));
+  try {
+    pprl::require<pprl::ShapeError>(false, "x");
+    FAIL("no throw");
+  } catch (const pprl::Error&) {
+    CHECK(true);
+  }
+}
+
+TEST_CASE("parallel_for visits every index once and rethrows the first error") {
+  std::vector<std::atomic<int>> hits(1000);
+  pprl::parallel_for(1000, 2, [&](std::int64_t i) { hits[i]++; });
+  for (auto& h : hits) CHECK(h.load() == 1);
+  CHECK_THROWS_AS(pprl::parallel_for(100, 2,
+                                     [](std::int64_t i) {
+                                       if (i == 37) throw pprl::InvalidArgument("bad 37");
+                                     }),
+                  pprl::InvalidArgument);
+}
