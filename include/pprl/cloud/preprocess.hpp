@@ -11,6 +11,7 @@
 #include <concepts>
 #include <cstdint>
 #include <limits>
+#include <numeric>
 #include <unordered_map>
 #include <utility>
 #include <vector>
@@ -65,7 +66,7 @@ CloudView<C::width, typename C::scalar_type> as_view(const C& cloud) {
 
 /// Throws unless every component of v is finite; names the function and the argument.
 inline void require_finite3(const Vec3d& v, const char* function, const char* argument) {
-  for (int c = 0; c < 3; ++c)
+  for (std::size_t c = 0; c < 3; ++c)
     require(std::isfinite(v[c]), function, ": ", argument, "[", c, "] = ", v[c], " is not finite");
 }
 
@@ -167,7 +168,7 @@ CloudOf<Cloud> voxel_downsample(const Cloud& cloud, double voxel_size) {
 
   std::unordered_map<detail::VoxelKey, std::size_t, detail::VoxelKeyHash> slot_of;
   slot_of.reserve(static_cast<std::size_t>(v.n));
-  std::vector<std::array<double, width>> sums;
+  std::vector<std::array<double, static_cast<std::size_t>(width)>> sums;
   std::vector<Index> counts;
   for (Index i = 0; i < v.n; ++i) {
     const Scalar* p = v.point(i);
@@ -193,7 +194,7 @@ CloudOf<Cloud> voxel_downsample(const Cloud& cloud, double voxel_size) {
   CloudOf<Cloud> out;
   out.reserve(static_cast<Index>(sums.size()));
   for (std::size_t k = 0; k < sums.size(); ++k) {
-    Scalar point[width];
+    Scalar point[static_cast<std::size_t>(width)];
     for (int c = 0; c < width; ++c)
       point[c] = static_cast<Scalar>(sums[k][static_cast<std::size_t>(c)] / static_cast<double>(counts[k]));
     out.push_back(point);
@@ -210,17 +211,16 @@ CloudOf<Cloud> random_subsample(const Cloud& cloud, Index max_points, Rng& rng) 
   require(max_points > 0, "random_subsample: max_points must be > 0, got ", max_points);
   if (v.n <= max_points) return CloudOf<Cloud>(v);
   std::vector<Index> idx(static_cast<std::size_t>(v.n));
-  for (Index i = 0; i < v.n; ++i) idx[static_cast<std::size_t>(i)] = i;
-  const auto n = static_cast<std::uint64_t>(v.n);
-  const auto k = static_cast<std::size_t>(max_points);
-  for (std::size_t i = 0; i < k; ++i) {
-    const auto j = i + static_cast<std::size_t>(rng.below(n - i));
-    std::swap(idx[i], idx[j]);
+  std::iota(idx.begin(), idx.end(), Index{0});
+  Index* ids = idx.data();
+  for (Index i = 0; i < max_points; ++i) {
+    const auto j = i + static_cast<Index>(rng.below(static_cast<std::uint64_t>(v.n - i)));
+    std::swap(ids[i], ids[j]);
   }
-  std::sort(idx.begin(), idx.begin() + static_cast<std::ptrdiff_t>(k));
+  std::sort(ids, ids + max_points);
   CloudOf<Cloud> out;
   out.reserve(max_points);
-  for (std::size_t i = 0; i < k; ++i) out.push_back(v.point(idx[i]));
+  for (Index i = 0; i < max_points; ++i) out.push_back(v.point(ids[i]));
   return out;
 }
 
@@ -308,7 +308,7 @@ CloudOf<Cloud> append_target_points(const Cloud& cloud, const Vec3d& position, d
   CloudOf<Cloud> out(v);
   out.reserve(v.n + count);
   for (Index i = 0; i < count; ++i) {
-    Scalar point[width];
+    Scalar point[static_cast<std::size_t>(width)];
     for (std::size_t c = 0; c < 3; ++c) point[c] = static_cast<Scalar>(position[c] + side * (rng.uniform() - 0.5));
     for (int c = 3; c < width; ++c) point[c] = static_cast<Scalar>(colour[static_cast<std::size_t>(c - 3)]);
     out.push_back(point);

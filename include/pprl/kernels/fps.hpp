@@ -41,30 +41,42 @@ void fps_soa(const SoaXyz<T, A>& soa, Index m, Index start, Index* out, T* min_d
 
   alignas(64) T lane_iota[L];
   for (Index l = 0; l < L; ++l) lane_iota[l] = static_cast<T>(l);
-  const B iota = B::load_unaligned(lane_iota);
-  const B step(static_cast<T>(L));
+  const B iota = B::load_aligned(lane_iota);
 
   Index current = start;
   out[0] = current;
   for (Index s = 1; s < m; ++s) {
     const B cx(x[current]), cy(y[current]), cz(z[current]);
-    B best(T(-2));
-    B best_idx(T(0));
-    B idx = iota;
-    for (Index j = 0; j < soa.padded; j += L) {
-      const B d = squared_distance(B::load_aligned(x + j) - cx, B::load_aligned(y + j) - cy,
-                                   B::load_aligned(z + j) - cz);
-      const B md = xsimd::min(B::load_aligned(min_dist + j), d);
-      md.store_aligned(min_dist + j);
-      const auto gt = md > best;
-      best = xsimd::select(gt, md, best);
-      best_idx = xsimd::select(gt, idx, best_idx);
-      idx += step;
+    // Four independent accumulators hide the compare+select latency: accumulator a sees batches j + a*L of each
+    // block j and keeps, per lane, the best value and the block start j where it was seen (strict >: the
+    // earliest on ties). A lane's point index is then j + a*L + lane.
+    B best[4] = {B(T(-2)), B(T(-2)), B(T(-2)), B(T(-2))};
+    B best_block[4] = {B(T(0)), B(T(0)), B(T(0)), B(T(0))};
+    for (Index j = 0; j < soa.padded; j += 4 * L) {
+      const B block(static_cast<T>(j));
+      for (int a = 0; a < 4; ++a) {
+        const Index o = j + a * L;
+        const B d = squared_distance(B::load_aligned(x + o) - cx, B::load_aligned(y + o) - cy,
+                                     B::load_aligned(z + o) - cz);
+        const B md = xsimd::min(B::load_aligned(min_dist + o), d);
+        md.store_aligned(min_dist + o);
+        const auto gt = md > best[a];
+        best[a] = xsimd::select(gt, md, best[a]);
+        best_block[a] = xsimd::select(gt, block, best_block[a]);
+      }
+    }
+    // Merge the accumulators lane-wise (larger value, then lower index), then the lanes.
+    B fi[4];
+    for (int a = 0; a < 4; ++a) fi[a] = best_block[a] + (iota + B(static_cast<T>(a * L)));
+    for (int a = 1; a < 4; ++a) {
+      const auto take = (best[a] > best[0]) || ((best[a] == best[0]) && (fi[a] < fi[0]));
+      best[0] = xsimd::select(take, best[a], best[0]);
+      fi[0] = xsimd::select(take, fi[a], fi[0]);
     }
     alignas(64) T bv[L];
     alignas(64) T bi[L];
-    best.store_aligned(bv);
-    best_idx.store_aligned(bi);
+    best[0].store_aligned(bv);
+    fi[0].store_aligned(bi);
     Index arg = static_cast<Index>(bi[0]);
     T val = bv[0];
     for (Index l = 1; l < L; ++l) {

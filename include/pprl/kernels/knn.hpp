@@ -12,6 +12,7 @@
 #include <bit>
 #include <cstdint>
 #include <cstring>
+#include <type_traits>
 #include <vector>
 
 #include "pprl/core/parallel.hpp"
@@ -53,14 +54,34 @@ struct KnnKey<double> {
 };
 }  // namespace detail
 
-/// Reusable per-thread buffer of the selection.
+/// Reusable per-thread state of the selection: the candidate keys, the distances of the current query, and a
+/// threshold hint carried from one query to the next (queries of one cloud have similar k-th distances). The
+/// hint only decides how much work the filter does, never the result.
 template <class T>
 struct KnnScratch {
   std::vector<typename detail::KnnKey<T>::type> keys;
+  AlignedVector<T> dist;
+  T hint = std::numeric_limits<T>::infinity();
 };
+
+namespace detail {
+// Appends the keys of lanes set in `bits` (lane distances in d, first index j).
+template <class Key, class T>
+inline void append_lanes(std::uint64_t bits, const T* d, Index j, typename Key::type* keys, Index& count) {
+  while (bits) {
+    const int l = std::countr_zero(bits);
+    bits &= bits - 1;
+    keys[count++] = Key::make(d[l], j + l);
+  }
+}
+}  // namespace detail
 
 /// The K nearest points of soa to the query (qx, qy, qz): writes K local indices (and, if dist is not null,
 /// K squared distances) in ascending (distance, index) order. With fewer than K points, follows `short_cloud`.
+///
+/// One fused pass computes and stores the distances and keeps the points closer than the threshold hint; if
+/// fewer than K pass, the stored distances are filtered again with a four times larger threshold, up to
+/// infinity. Whenever the candidate buffer fills, it is cut back to the best K and the threshold tightened.
 template <int K, class T, class A>
 void knn_query(const SoaXyz<T, A>& soa, T qx, T qy, T qz, Index* out, T* dist, KnnScratch<T>& scratch,
                ShortCloud short_cloud = ShortCloud::error) {
@@ -68,46 +89,72 @@ void knn_query(const SoaXyz<T, A>& soa, T qx, T qy, T qz, Index* out, T* dist, K
   using B = xsimd::batch<T, A>;
   using Key = detail::KnnKey<T>;
   constexpr Index L = SoaXyz<T, A>::lanes;
-  // Room for K survivors plus a few batches of candidates before each cut.
-  constexpr Index capacity = 4 * K + 4 * L;
+  constexpr Index capacity = 4 * K + 4 * L;  // K survivors plus a few batches of candidates before each cut
+  constexpr T inf = std::numeric_limits<T>::infinity();
   const Index n = soa.n;
   require(n > 0, "knn: the cloud has no points");
   require(n >= K || short_cloud == ShortCloud::repeat_nearest, "knn: the cloud has ", n, " points, fewer than k = ",
           K);
   auto& keys = scratch.keys;
   if (keys.size() < static_cast<std::size_t>(capacity)) keys.resize(static_cast<std::size_t>(capacity));
+  if (scratch.dist.size() < static_cast<std::size_t>(soa.padded)) scratch.dist.resize(static_cast<std::size_t>(soa.padded));
+  T* dbuf = scratch.dist.data();
   const T* x = soa.x.data();
   const T* y = soa.y.data();
   const T* z = soa.z.data();
-  const B cx(qx), cy(qy), cz(qz);
-  T tau = std::numeric_limits<T>::infinity();
-  B tau_b(tau);
+
   Index count = 0;
-  bool cut = false;  // before the first cut every real point is a candidate, even at infinite distance
-  alignas(64) T lane_d[L];
-  for (Index j = 0; j < soa.padded; j += L) {
+  T tau = n > K ? scratch.hint : inf;
+  // A finite threshold keeps d < tau: enough when at least K pass (then the K-th best is below tau). With an
+  // infinite one every real point is a candidate, even at infinite distance.
+  bool strict = tau < inf;
+  auto cut = [&]() {
+    std::nth_element(keys.begin(), keys.begin() + (K - 1), keys.begin() + count);
+    count = K;
+    tau = Key::dist(keys[K - 1]);  // later points tying it have larger indices: strict from now on
+    strict = true;
+  };
+  auto last_mask = [&](Index j) -> std::uint64_t {
+    return j + L > n ? (std::uint64_t(1) << (n - j)) - 1 : ~std::uint64_t(0);
+  };
+
+  const B cx(qx), cy(qy), cz(qz);
+  B tau_b(tau);
+  for (Index j = 0; j < n; j += L) {
     const B d = squared_distance(B::load_aligned(x + j) - cx, B::load_aligned(y + j) - cy, B::load_aligned(z + j) - cz);
-    std::uint64_t bits = cut ? bitmask(d < tau_b) : bitmask(d <= tau_b);
-    if (j + L > n) bits &= (std::uint64_t(1) << (n - j)) - 1;  // drop the padding lanes
+    d.store_aligned(dbuf + j);
+    std::uint64_t bits = strict ? bitmask(d < tau_b) : bitmask(d <= tau_b);
     if (bits == 0) continue;
-    d.store_aligned(lane_d);
-    while (bits) {
-      const int l = std::countr_zero(bits);
-      bits &= bits - 1;
-      keys[count++] = Key::make(lane_d[l], j + l);
-    }
-    if (count > capacity - L) {  // cut back to the best K and tighten the threshold
-      std::nth_element(keys.begin(), keys.begin() + (K - 1), keys.begin() + count);
-      count = K;
-      cut = true;
-      tau = Key::dist(keys[K - 1]);
+    bits &= last_mask(j);
+    detail::append_lanes<Key>(bits, dbuf + j, j, keys.data(), count);
+    if (count > capacity - L) {
+      cut();
       tau_b = B(tau);
     }
   }
+  while (count < std::min<Index>(K, n)) {  // the hint was too tight: widen it over the stored distances
+    count = 0;
+    tau = tau > T(0) && tau < inf / T(4) ? tau * T(4) : inf;
+    strict = tau < inf;
+    tau_b = B(tau);
+    for (Index j = 0; j < n; j += L) {
+      const B d = B::load_aligned(dbuf + j);
+      std::uint64_t bits = strict ? bitmask(d < tau_b) : bitmask(d <= tau_b);
+      if (bits == 0) continue;
+      bits &= last_mask(j);
+      detail::append_lanes<Key>(bits, dbuf + j, j, keys.data(), count);
+      if (count > capacity - L) {
+        cut();
+        tau_b = B(tau);
+      }
+    }
+  }
   const Index kept = std::min<Index>(count, K);
-  std::partial_sort(keys.begin(), keys.begin() + kept, keys.begin() + count);
+  if (count > kept) std::nth_element(keys.begin(), keys.begin() + (kept - 1), keys.begin() + count);
+  std::sort(keys.begin(), keys.begin() + kept);
+  if (kept == K) scratch.hint = T(2) * Key::dist(keys[K - 1]);
   for (Index s = 0; s < K; ++s) {
-    const auto& key = keys[s < kept ? s : (s - kept) % kept];
+    const auto& key = keys[s % kept];  // repeat_nearest: cycle from the nearest
     out[s] = Key::index(key);
     if (dist) dist[s] = Key::dist(key);
   }
@@ -118,8 +165,8 @@ void knn_query(const SoaXyz<T, A>& soa, T qx, T qy, T qz, Index* out, T* dist, K
 /// `dist` (optional) receives the matching squared distances.
 template <int K, class T = float, class A = DefaultArch, int Width, class S>
 std::vector<Index> knn_batch(CloudBatchView<Width, S> batch, const RaggedIndices& centres,
-                             ShortCloud short_cloud = ShortCloud::error, std::vector<T>* dist = nullptr,
-                             int num_threads = 0) {
+                             ShortCloud short_cloud = ShortCloud::error,
+                             std::type_identity_t<std::vector<T>>* dist = nullptr, int num_threads = 0) {
   validate_structure(batch);
   require(centres.size() == batch.size(), "knn_batch: ", centres.size(), " centre lists for ", batch.size(),
           " clouds");

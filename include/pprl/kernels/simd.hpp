@@ -96,20 +96,21 @@ inline std::uint64_t bitmask(const xsimd::batch_bool<T, A>& m) {
   }
 }
 
-/// Structure-of-arrays copy of a cloud's xyz, padded to a whole number of SIMD batches with +inf
-/// (padding lanes are never nearest, never farthest). Colours are not copied.
+/// Structure-of-arrays copy of a cloud's xyz, padded with +inf to a whole number of blocks of four SIMD
+/// batches (the kernels unroll by four; padding lanes are never nearest, never farthest). Colours are not copied.
 template <class T, class A = DefaultArch>
 struct SoaXyz {
   static constexpr Index lanes = static_cast<Index>(xsimd::batch<T, A>::size);
+  static constexpr Index block = 4 * lanes;
   AlignedVector<T> x, y, z;
   Index n = 0;         // real points
-  Index padded = 0;    // n rounded up to a multiple of lanes
+  Index padded = 0;    // n rounded up to a multiple of block
 
   /// Fills the arrays from a row-major cloud of any width (xyz are the first three values of a point).
   template <int Width, class S>
   void assign(CloudView<Width, S> cloud) {
     n = cloud.n;
-    padded = (n + lanes - 1) / lanes * lanes;
+    padded = (n + block - 1) / block * block;
     const auto inf = std::numeric_limits<T>::infinity();
     x.assign(static_cast<std::size_t>(padded), inf);
     y.assign(static_cast<std::size_t>(padded), inf);

@@ -1,0 +1,9 @@
+find_package(benchmark REQUIRED)
+find_package(nanoflann QUIET)
+
+add_executable(bench_kernels bench_kernels.cpp)
+target_link_libraries(bench_kernels PRIVATE pprl::pprl pprl_build_flags benchmark::benchmark)
+if(nanoflann_FOUND)
+  target_link_libraries(bench_kernels PRIVATE nanoflann::nanoflann)
+  target_compile_definitions(bench_kernels PRIVATE PPRL_BENCH_NANOFLANN=1)
+endif()
