@@ -1,0 +1,98 @@
+#pragma once
+// Storage for the neural layers: row-major Eigen matrices (rows = tokens x samples, columns = the compile-time
+// feature width), named parameters with gradients, grow-only workspaces (no allocation once a layer has seen
+// its largest batch), and the train/eval mode.
+#include <Eigen/Core>
+
+#include <cstdint>
+#include <string>
+#include <vector>
+
+#include "pprl/core/error.hpp"
+
+namespace pprl::nn {
+
+/// Row-major dynamic matrix: the activation and parameter type.
+template <class T>
+using Mat = Eigen::Matrix<T, Eigen::Dynamic, Eigen::Dynamic, Eigen::RowMajor>;
+/// A writable view of a contiguous row-major matrix.
+template <class T>
+using MatMap = Eigen::Map<Mat<T>>;
+/// A read-only view of a contiguous row-major matrix.
+template <class T>
+using CMatMap = Eigen::Map<const Mat<T>>;
+/// Input argument: binds to a Mat, a Map or a block of rows without copying.
+template <class T>
+using In = Eigen::Ref<const Mat<T>>;
+/// Output argument.
+template <class T>
+using Out = Eigen::Ref<Mat<T>>;
+
+/// Training (batch statistics, dropout) or evaluation (running statistics, no dropout).
+enum class Mode { train, eval };
+
+/// A trainable tensor: its value, its accumulated gradient and its PyTorch shape (a 1-D parameter of n values
+/// is stored as a 1 x n matrix and has shape {n}).
+template <class T>
+struct Param {
+  Mat<T> value;
+  Mat<T> grad;
+  std::vector<std::int64_t> shape;
+
+  Param() = default;
+  Param(Eigen::Index rows, Eigen::Index cols, std::vector<std::int64_t> torch_shape)
+      : value(Mat<T>::Zero(rows, cols)), grad(Mat<T>::Zero(rows, cols)), shape(std::move(torch_shape)) {}
+  /// A 2-D [rows, cols] parameter.
+  static Param matrix(Eigen::Index rows, Eigen::Index cols) { return Param(rows, cols, {rows, cols}); }
+  /// A 1-D parameter of n values.
+  static Param vector(Eigen::Index n) { return Param(1, n, {n}); }
+  void zero_grad() { grad.setZero(); }
+  Eigen::Index size() const { return value.size(); }
+};
+
+/// A non-trainable tensor saved with the module (BatchNorm running statistics).
+template <class T>
+struct Buffer {
+  Mat<T> value;
+  std::vector<std::int64_t> shape;
+  static Buffer vector(Eigen::Index n, T fill) { return {Mat<T>::Constant(1, n, fill), {n}}; }
+};
+
+/// A grow-only scratch area that hands out row-major views; it reallocates only when a larger view is asked
+/// for than ever before, so steady-state forward/backward passes do not allocate.
+template <class T>
+class Workspace {
+ public:
+  /// A rows x cols view (contents unspecified).
+  MatMap<T> view(Eigen::Index rows, Eigen::Index cols) {
+    const auto n = static_cast<std::size_t>(rows * cols);
+    if (storage_.size() < n) storage_.resize(n);
+    return MatMap<T>(storage_.data(), rows, cols);
+  }
+  /// A pointer to at least n values (contents unspecified).
+  T* data(std::size_t n) {
+    if (storage_.size() < n) storage_.resize(n);
+    return storage_.data();
+  }
+  const T* data() const { return storage_.data(); }
+  std::size_t capacity() const { return storage_.size(); }
+
+ private:
+  std::vector<T> storage_;
+};
+
+/// Checks a runtime shape against the expected one (ShapeError naming the layer and both shapes).
+template <class M>
+inline void check_shape(const M& m, Eigen::Index rows, Eigen::Index cols, const char* where) {
+  if (m.rows() != rows || m.cols() != cols)
+    throw ShapeError(pprl::detail::cat(where, ": expected a [", rows, " x ", cols, "] matrix, got [", m.rows(), " x ",
+                                       m.cols(), "]"));
+}
+/// Checks the number of columns only.
+template <class M>
+inline void check_cols(const M& m, Eigen::Index cols, const char* where) {
+  if (m.cols() != cols)
+    throw ShapeError(pprl::detail::cat(where, ": expected ", cols, " features per row, got ", m.cols()));
+}
+
+}  // namespace pprl::nn
