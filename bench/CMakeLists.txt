@@ -7,3 +7,6 @@ if(nanoflann_FOUND)
   target_link_libraries(bench_kernels PRIVATE nanoflann::nanoflann)
   target_compile_definitions(bench_kernels PRIVATE PPRL_BENCH_NANOFLANN=1)
 endif()
+
+add_executable(bench_nn bench_nn.cpp)
+target_link_libraries(bench_nn PRIVATE pprl::pprl pprl_build_flags benchmark::benchmark)

@@ -1,0 +1,98 @@
+#!/usr/bin/env python3
+"""PyTorch peer of bench/bench_nn.cpp: the same transformer block (reference style, d 384, 6 heads, MLP ratio 3,
+exact GELU) forward and forward+backward on B x 50 tokens, and Linear(512 -> 512) on 256 x 1600 rows, in GFLOP/s
+with the same FLOP counts as the C++ benchmark. Medians over repetitions.
+
+Run with Debian's torch and its fastest OpenBLAS kernels on this CPU, for this command alone:
+    OPENBLAS_CORETYPE=Cooperlake /usr/bin/python3 bench/torch_nn.py --threads 1
+"""
+import argparse
+import statistics
+import time
+
+import torch
+import torch.nn as nn
+
+D, H, R, L = 384, 6, 3, 50
+
+
+class Block(nn.Module):
+    def __init__(self):
+        super().__init__()
+        self.norm1 = nn.LayerNorm(D)
+        self.attn = nn.MultiheadAttention(D, H, bias=True, batch_first=True)
+        self.norm2 = nn.LayerNorm(D)
+        self.fc1 = nn.Linear(D, R * D)
+        self.fc2 = nn.Linear(R * D, D)
+        self.act = nn.GELU()
+
+    def forward(self, x):
+        h = self.norm1(x)
+        h = h + self.attn(h, h, h, need_weights=False)[0]
+        h2 = self.norm2(h)
+        return h2 + self.fc2(self.act(self.fc1(h2)))
+
+
+def block_flops(tokens):
+    linear = 2.0 * tokens * (4 * D * D + 2 * D * R * D)
+    attention = 4.0 * tokens * L * D
+    return linear + attention
+
+
+def timeit(fn, reps, warmup=2):
+    for _ in range(warmup):
+        fn()
+    times = []
+    for _ in range(reps):
+        t0 = time.perf_counter()
+        fn()
+        times.append(time.perf_counter() - t0)
+    return statistics.median(times)
+
+
+def main():
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--threads", type=int, default=1)
+    ap.add_argument("--reps", type=int, default=5)
+    args = ap.parse_args()
+    torch.set_num_threads(args.threads)
+    torch.manual_seed(0)
+    block = Block()
+    print(f"torch {torch.__version__}, threads {torch.get_num_threads()}")
+    for B in (128, 512):
+        x = torch.randn(B, L, D)
+        dy = torch.randn(B, L, D)
+        block.eval()
+        with torch.no_grad():
+            t = timeit(lambda: block(x), args.reps)
+        print(f"block_forward B={B}: {t * 1e3:.2f} ms, {block_flops(B * L) / t * 1e-9:.1f} GFLOP/s")
+        block.train()
+        xg = x.clone().requires_grad_(True)
+
+        def fb():
+            block.zero_grad(set_to_none=False)
+            xg.grad = None
+            block(xg).backward(dy)
+
+        t = timeit(fb, args.reps)
+        print(f"block_forward_backward B={B}: {t * 1e3:.2f} ms, {3 * block_flops(B * L) / t * 1e-9:.1f} GFLOP/s")
+    rows = 256 * 1600
+    lin = nn.Linear(512, 512)
+    x = torch.randn(rows, 512)
+    with torch.no_grad():
+        t = timeit(lambda: lin(x), args.reps)
+    print(f"linear_forward: {t * 1e3:.1f} ms, {2 * rows * 512 * 512 / t * 1e-9:.1f} GFLOP/s")
+    xg = x.clone().requires_grad_(True)
+    dy = torch.randn(rows, 512)
+
+    def lfb():
+        lin.zero_grad(set_to_none=False)
+        xg.grad = None
+        lin(xg).backward(dy)
+
+    t = timeit(lfb, args.reps)
+    print(f"linear_forward_backward: {t * 1e3:.1f} ms, {6 * rows * 512 * 512 / t * 1e-9:.1f} GFLOP/s")
+
+
+if __name__ == "__main__":
+    main()
