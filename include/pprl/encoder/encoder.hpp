@@ -1,0 +1,267 @@
+#pragma once
+// The PointPatchRL encoder (Gyenes et al., CoRL 2024, sec. 3.1-3.2): sampler -> grouper -> tokenizer ->
+// transformer (sinusoidal embedding of the centres added before every block) -> sequence pooling, and the
+// low-dimensional state projected by one Linear to D and concatenated. Composed by policies; the widths are
+// compile-time, the numbers of points, patches and samples runtime.
+#include <array>
+#include <string>
+#include <vector>
+
+#include "pprl/cloud/batch.hpp"
+#include "pprl/encoder/policies.hpp"
+#include "pprl/encoder/tokenizer.hpp"
+#include "pprl/nn/pooling.hpp"
+#include "pprl/nn/positional.hpp"
+#include "pprl/nn/optim.hpp"
+#include "pprl/nn/transformer.hpp"
+
+namespace pprl::encoder {
+
+/// A stack of Depth transformer blocks with the positional embedding added before every block
+/// (x = block(x + pos)), as the reference's TransformerEncoder; no final norm.
+template <int D, int Depth, int Heads, int MlpRatio, class Style = nn::NormalisedResidual, class Act = nn::GELU,
+          class T = float>
+struct Transformer {
+  static constexpr int width = D;
+  static constexpr int depth = Depth;
+  using Block = nn::TransformerBlock<D, Heads, MlpRatio, Style, Act, T>;
+  std::array<Block, Depth> blocks;
+
+  /// Block inputs (x + pos) and block caches.
+  struct Cache {
+    std::array<Workspace<T>, Depth> inputs;
+    std::array<typename Block::Cache, Depth> blocks;
+    Workspace<T> out;
+    Eigen::Index rows = 0, batch = 0, length = 0;
+  };
+
+  void reset(Rng& rng) {
+    for (auto& b : blocks) b.reset(rng);
+  }
+  void set_dropout(double attn_p, double mlp_p, std::uint64_t seed) {
+    for (int i = 0; i < Depth; ++i) blocks[i].set_dropout(attn_p, mlp_p, seed + 2 * static_cast<std::uint64_t>(i));
+  }
+
+  /// y = blocks(x) with pos added before each block; x, pos, y: [batch*length, D].
+  void forward(In<T> x, In<T> pos, Out<T> y, Eigen::Index batch, Eigen::Index length, const nn::AttentionMask& mask,
+               Mode mode, Cache* cache_in = nullptr) {
+    const Eigen::Index N = batch * length;
+    nn::check_shape(x, N, D, "Transformer::forward input");
+    nn::check_shape(pos, N, D, "Transformer::forward positions");
+    Cache& c = cache_in ? *cache_in : scratch_;
+    c.rows = N;
+    c.batch = batch;
+    c.length = length;
+    MatMap<T> cur = c.out.view(N, D);
+    cur = x;
+    for (int i = 0; i < Depth; ++i) {
+      MatMap<T> in = c.inputs[i].view(N, D);
+      in = cur + pos;
+      blocks[i].forward(in, cur, batch, length, mask, mode, &c.blocks[i]);
+    }
+    y = cur;
+  }
+
+  /// Accumulates the block gradients; writes dx (the gradient w.r.t. x, and so w.r.t. x + pos) when given.
+  void backward(In<T> dy, Cache& c, Out<T>* dx = nullptr) {
+    const Eigen::Index N = c.rows;
+    MatMap<T> g = w_g_.view(N, D), g2 = w_g2_.view(N, D);
+    g = dy;
+    for (int i = Depth - 1; i >= 0; --i) {
+      const MatMap<T> in = c.inputs[i].view(N, D);
+      if (i == 0 && !dx) {
+        blocks[i].backward(in, g, c.blocks[i], nullptr);
+        return;
+      }
+      Out<T> g2o(g2);
+      blocks[i].backward(in, g, c.blocks[i], &g2o);
+      g.swap(g2);
+    }
+    *dx = g;
+  }
+
+  template <class F>
+  void for_each_param(F&& f, const std::string& prefix = "") {
+    for (int i = 0; i < Depth; ++i) blocks[i].for_each_param(f, prefix + "blocks." + std::to_string(i) + ".");
+  }
+  template <class F>
+  void for_each_buffer(F&&, const std::string& = "") {}
+
+ private:
+  Cache scratch_;
+  Workspace<T> w_g_, w_g2_;
+};
+
+/// The encoder: patches a ragged batch of clouds, tokenises, encodes and pools them, and appends the projected
+/// state. Output: [B, D] (no state) or [B, 2D] ([cloud embedding ; Linear(state)]), 768 values at the paper's
+/// setting.
+template <Sampler SamplerT, Grouper GrouperT, class TokenizerT, class TransformerT, class PoolingT, int StateDim = 0,
+          Padding PaddingT = MaskedPadding>
+class PointPatchEncoder {
+ public:
+  using Tokenizer = TokenizerT;
+  using T = typename Tokenizer::scalar_type;
+  static constexpr int D = TransformerT::width;
+  static constexpr int K = GrouperT::group_size;
+  static constexpr int P = Tokenizer::point_features;
+  static constexpr int state_dim = StateDim;
+  static constexpr int output_width = StateDim > 0 ? 2 * D : D;
+  static_assert(Tokenizer::token_width == TransformerT::width,
+                "PointPatchEncoder: the tokenizer's token width differs from the transformer's width");
+  static_assert(PoolingT::width == TransformerT::width,
+                "PointPatchEncoder: the pooling width differs from the transformer's width");
+  static_assert(StateDim >= 0, "PointPatchEncoder: StateDim must be >= 0");
+
+  SamplerT sampler;
+  GrouperT grouper;
+  Tokenizer tokenizer;
+  TransformerT transformer;
+  PoolingT pooling;
+  nn::Linear<(StateDim > 0 ? StateDim : 1), D, T> state_embedder;
+  nn::SinusoidalEmbedding<D, T> pos_embedder;
+  Rng rng{0};  ///< draws random FPS starts
+
+  /// Everything backward needs.
+  struct Cache {
+    typename Tokenizer::Cache tokenizer;
+    typename TransformerT::Cache transformer;
+    typename PoolingT::Cache pooling;
+    Workspace<T> points, tokens, padded, pos, encoded, state;
+    std::vector<char> key_padding;
+    std::vector<Index> token_row;  // padded row of each real token
+    kernels::RaggedIndices centres;
+    std::vector<Index> groups;
+    Eigen::Index batch = 0, length = 0, patches = 0;
+  };
+
+  PointPatchEncoder() = default;
+  /// Initialises as the reference: PyG Linear default for the tokenizer and the block MLPs, PyTorch's MHA
+  /// init, trunc_normal(0.02) for the MHA out-projection and the pooling Linear, torch default for the state
+  /// projection; LayerNorms (1, 0).
+  explicit PointPatchEncoder(Rng& init, std::uint64_t sampling_seed = 0) : rng(sampling_seed) { reset(init); }
+  void reset(Rng& init) {
+    tokenizer.reset(init);
+    transformer.reset(init);
+    for (auto& b : transformer.blocks) b.attn.out_proj.reset(init, nn::Init::trunc_normal);
+    pooling.attention.reset(init, nn::Init::trunc_normal);
+    state_embedder.reset(init, nn::Init::torch_default);
+  }
+
+  /// Embeds a batch of clouds (of width W; colours are used when P is 6) and their states ([B, StateDim]; ignored
+  /// when StateDim is 0) into out [B, output_width]. Keeps what backward needs when cache is given.
+  template <int W, class S>
+  void forward(CloudBatchView<W, S> batch, In<T> state, Out<T> out, Mode mode, Cache* cache_in = nullptr) {
+    static_assert(P == 3 || W == 6, "PointPatchEncoder: a tokenizer with colour (P = 6) needs xyz+rgb clouds");
+    Cache& c = cache_in ? *cache_in : scratch_;
+    validate(batch);
+    const Eigen::Index B = batch.size();
+    require<ShapeError>(out.rows() == B && out.cols() == output_width, "PointPatchEncoder: output must be [", B,
+                        " x ", output_width, "], got [", out.rows(), " x ", out.cols(), "]");
+    if constexpr (StateDim > 0) {
+      if (state.rows() != B || state.cols() != StateDim)
+        throw ShapeError(pprl::detail::cat("PointPatchEncoder: state must be [", B, " x ", StateDim,
+                                           "] (one state vector of length ", StateDim, " per cloud), got [",
+                                           state.rows(), " x ", state.cols(), "]"));
+    }
+    c.centres = sampler.sample(batch, rng);
+    c.groups = grouper.group(batch, c.centres);
+    const Eigen::Index G = static_cast<Eigen::Index>(c.centres.values.size());
+    Eigen::Index L = 0;
+    for (Index b = 0; b < B; ++b) L = std::max<Eigen::Index>(L, c.centres.count(b));
+    c.batch = B;
+    c.length = L;
+    c.patches = G;
+    // patch points: xyz relative to the centre (+ the point's rgb)
+    MatMap<T> pts = c.points.view(G * K, P);
+    for (Eigen::Index g = 0; g < G; ++g) {
+      const S* ctr = batch.data + c.centres.values[g] * W;
+      for (int s = 0; s < K; ++s) {
+        const S* p = batch.data + c.groups[g * K + s] * W;
+        for (int k = 0; k < 3; ++k) pts(g * K + s, k) = static_cast<T>(p[k] - ctr[k]);
+        for (int k = 3; k < P; ++k) pts(g * K + s, k) = static_cast<T>(p[k]);
+      }
+    }
+    MatMap<T> tok = c.tokens.view(G, D);
+    tokenizer.forward(pts, tok, K, mode, &c.tokenizer);
+    // pad to [B, L]: tokens and centres hold the padding value; mask the padding when the policy says so
+    const T pad = static_cast<T>(PaddingT::value);
+    MatMap<T> x = c.padded.view(B * L, D), pos = c.pos.view(B * L, D);
+    x.setConstant(pad);
+    MatMap<T> ctr_xyz = w_ctr_.view(B * L, 3);
+    ctr_xyz.setConstant(pad);
+    c.key_padding.assign(static_cast<std::size_t>(B * L), 1);
+    c.token_row.resize(static_cast<std::size_t>(G));
+    for (Index b = 0; b < B; ++b)
+      for (Index t = 0; t < c.centres.count(b); ++t) {
+        const Index g = c.centres.offsets[b] + t, r = b * L + t;
+        x.row(r) = tok.row(g);
+        for (int k = 0; k < 3; ++k) ctr_xyz(r, k) = static_cast<T>(batch.data[c.centres.values[g] * W + k]);
+        c.key_padding[static_cast<std::size_t>(r)] = 0;
+        c.token_row[static_cast<std::size_t>(g)] = r;
+      }
+    pos_embedder.forward(ctr_xyz, pos);
+    const bool* kp = PaddingT::masked ? reinterpret_cast<const bool*>(c.key_padding.data()) : nullptr;
+    MatMap<T> enc = c.encoded.view(B * L, D);
+    transformer.forward(x, pos, enc, B, L, nn::AttentionMask{kp, nullptr}, mode, &c.transformer);
+    pooling.forward(enc, out.leftCols(D), B, L, kp, &c.pooling);
+    if constexpr (StateDim > 0) {
+      MatMap<T> st = c.state.view(B, StateDim);
+      st = state;
+      Out<T> right = out.rightCols(D);
+      state_embedder.forward(st, right);
+    }
+  }
+
+  /// Embeds clouds without a state (StateDim 0).
+  template <int W, class S>
+  void forward(CloudBatchView<W, S> batch, Out<T> out, Mode mode, Cache* cache = nullptr) {
+    static_assert(StateDim == 0, "PointPatchEncoder: this encoder needs a state; pass one");
+    Mat<T> none(batch.size(), 0);
+    forward(batch, none, out, mode, cache);
+  }
+
+  /// Accumulates every parameter gradient from the gradient of the output [B, output_width].
+  void backward(In<T> dout, Cache& c) {
+    const Eigen::Index B = c.batch, L = c.length, G = c.patches;
+    nn::check_shape(dout, B, output_width, "PointPatchEncoder::backward output gradient");
+    if constexpr (StateDim > 0) state_embedder.backward(c.state.view(B, StateDim), dout.rightCols(D), nullptr);
+    MatMap<T> denc = w_denc_.view(B * L, D), dx = w_dx_.view(B * L, D);
+    Out<T> denc_out(denc);
+    pooling.backward(c.encoded.view(B * L, D), dout.leftCols(D), c.pooling, &denc_out);
+    Out<T> dx_out(dx);
+    transformer.backward(denc, c.transformer, &dx_out);
+    MatMap<T> dtok = w_dtok_.view(G, D);
+    for (Eigen::Index g = 0; g < G; ++g) dtok.row(g) = dx.row(c.token_row[static_cast<std::size_t>(g)]);
+    tokenizer.backward(c.points.view(G * K, P), dtok, c.tokenizer);
+  }
+
+  /// PyTorch-style names: tokenizer.*, transformer_encoder.blocks.i.*, pooling.*, state_embedder.*.
+  template <class F>
+  void for_each_param(F&& f, const std::string& prefix = "") {
+    tokenizer.for_each_param(f, prefix + "tokenizer.");
+    transformer.for_each_param(f, prefix + "transformer_encoder.");
+    pooling.for_each_param(f, prefix + "pooling.");
+    if constexpr (StateDim > 0) state_embedder.for_each_param(f, prefix + "state_embedder.");
+  }
+  template <class F>
+  void for_each_buffer(F&& f, const std::string& prefix = "") {
+    tokenizer.for_each_buffer(f, prefix + "tokenizer.");
+  }
+
+ private:
+  template <int W, class S>
+  void validate(CloudBatchView<W, S> batch) const {
+    validate_structure(batch);
+    for (Index b = 0; b < batch.size(); ++b) {
+      const Index n = batch.cloud_size(b);
+      if (n < K && GrouperT::short_cloud == kernels::ShortCloud::error)
+        throw InvalidArgument(pprl::detail::cat("PointPatchEncoder: cloud ", b, " has ", n,
+                                                " points, fewer than the patch size ", K));
+      validate_values(batch.cloud(b), b);
+    }
+  }
+  Cache scratch_;
+  Workspace<T> w_ctr_, w_denc_, w_dx_, w_dtok_;
+};
+
+}  // namespace pprl::encoder

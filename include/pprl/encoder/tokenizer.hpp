@@ -1,0 +1,148 @@
+#pragma once
+// The mini-PointNet patch tokenizer of PointPatchRL (Gyenes et al., CoRL 2024, sec. 3.1), as the reference
+// builds it from PyG MLPs: mlp_1 = Linear(P->128), BatchNorm, ReLU, Linear(128->256); a max over the patch's
+// points; [patch max ; point feature] (512); mlp_2 = Linear(512->512), BatchNorm, ReLU, Linear(512->Dout); a
+// max over the patch. The first Linear of mlp_2 is split exactly: W [max ; f] = W_max max + W_pt f, and the
+// first term is computed once per patch instead of once per point (a quarter of the tokenizer's work).
+#include <string>
+
+#include "pprl/nn/activation.hpp"
+#include "pprl/nn/linear.hpp"
+#include "pprl/nn/norm.hpp"
+#include "pprl/nn/pooling.hpp"
+
+namespace pprl::encoder {
+
+using nn::In;
+using nn::Mat;
+using nn::MatMap;
+using nn::Mode;
+using nn::Out;
+using nn::Workspace;
+
+/// Mini-PointNet from P point features (3: xyz relative to the centre; 6: plus the point's rgb) to Dout.
+template <int P, int Dout, class T = float>
+struct MiniPointNet {
+  static_assert(P == 3 || P == 6, "MiniPointNet: a patch point has 3 (xyz) or 6 (xyz+rgb) features");
+  static constexpr int point_features = P;
+  static constexpr int token_width = Dout;
+  static constexpr int h1 = 128, h2 = 256, h3 = 512;
+  using scalar_type = T;
+
+  nn::Linear<P, h1, T> lin1;
+  nn::BatchNorm<h1, T> bn1;
+  nn::Linear<h1, h2, T> lin2;
+  nn::Linear<2 * h2, h3, T> lin3;  // columns [0, 256) act on the patch max, [256, 512) on the point feature
+  nn::BatchNorm<h3, T> bn3;
+  nn::Linear<h3, Dout, T> lin4;
+
+  /// Activations for backward.
+  struct Cache {
+    typename nn::BatchNorm<h1, T>::Cache bn1;
+    typename nn::BatchNorm<h3, T>::Cache bn3;
+    typename nn::MaxPoolGroups<T>::Cache pool1, pool2;
+    Workspace<T> z1, a1, f, m, z3, a3, z4;
+    Eigen::Index rows = 0, groups = 0, group_size = 0;
+  };
+
+  MiniPointNet() = default;
+  /// PyG Linear's default (kaiming-uniform) initialisation, as the reference keeps it.
+  explicit MiniPointNet(Rng& rng) { reset(rng); }
+  void reset(Rng& rng) {
+    lin1.reset(rng);
+    lin2.reset(rng);
+    lin3.reset(rng);
+    lin4.reset(rng);
+  }
+
+  /// points: [groups*group_size, P] (patch-major) -> tokens: [groups, Dout].
+  void forward(In<T> points, Out<T> tokens, Eigen::Index group_size, Mode mode, Cache* cache_in = nullptr) {
+    nn::check_cols(points, P, "MiniPointNet::forward input");
+    require(group_size > 0 && points.rows() % group_size == 0, "MiniPointNet: ", points.rows(),
+            " points are not a whole number of patches of ", group_size);
+    const Eigen::Index R = points.rows(), G = R / group_size, K = group_size;
+    nn::check_shape(tokens, G, Dout, "MiniPointNet::forward output");
+    Cache& c = cache_in ? *cache_in : scratch_;
+    c.rows = R;
+    c.groups = G;
+    c.group_size = K;
+    MatMap<T> z1 = c.z1.view(R, h1), a1 = c.a1.view(R, h1), f = c.f.view(R, h2), m = c.m.view(G, h2);
+    MatMap<T> z3 = c.z3.view(R, h3), a3 = c.a3.view(R, h3), z4 = c.z4.view(R, Dout);
+    lin1.forward(points, z1);
+    bn1.forward(z1, a1, mode, &c.bn1);
+    nn::activation_forward<nn::ReLU>(a1.data(), a1.data(), static_cast<std::size_t>(a1.size()));
+    lin2.forward(a1, f);
+    nn::MaxPoolGroups<T>::forward(f, m, K, &c.pool1);
+    // z3 = [m ; f] W3^T + b3 with the patch term computed once per patch
+    MatMap<T> pm = w_patch_.view(G, h3);
+    pm.noalias() = m * lin3.weight.value.leftCols(h2).transpose();
+    pm.rowwise() += lin3.bias.value.row(0);
+    z3.noalias() = f * lin3.weight.value.rightCols(h2).transpose();
+    for (Eigen::Index g = 0; g < G; ++g) z3.middleRows(g * K, K).rowwise() += pm.row(g);
+    bn3.forward(z3, a3, mode, &c.bn3);
+    nn::activation_forward<nn::ReLU>(a3.data(), a3.data(), static_cast<std::size_t>(a3.size()));
+    lin4.forward(a3, z4);
+    nn::MaxPoolGroups<T>::forward(z4, tokens, K, &c.pool2);
+  }
+
+  /// Accumulates every parameter gradient from the token gradient (the points need none). `points` is the
+  /// forward input.
+  void backward(In<T> points, In<T> dtokens, Cache& c) {
+    const Eigen::Index R = c.rows, G = c.groups, K = c.group_size;
+    nn::check_shape(dtokens, G, Dout, "MiniPointNet::backward token gradient");
+    const MatMap<T> z1 = c.z1.view(R, h1), a1 = c.a1.view(R, h1), f = c.f.view(R, h2), m = c.m.view(G, h2);
+    const MatMap<T> z3 = c.z3.view(R, h3), a3 = c.a3.view(R, h3);
+    MatMap<T> dz4 = w_dz4_.view(R, Dout), da3 = w_da3_.view(R, h3), dz3 = w_dz3_.view(R, h3);
+    MatMap<T> dpatch = w_patch_.view(G, h3), dm = w_dm_.view(G, h2), df = w_df_.view(R, h2);
+    MatMap<T> da1 = w_da1_.view(R, h1), dz1 = w_dz1_.view(R, h1);
+    nn::MaxPoolGroups<T>::backward(dtokens, c.pool2, dz4);
+    Out<T> da3_out(da3);
+    lin4.backward(a3, dz4, &da3_out);
+    nn::activation_backward<nn::ReLU>(a3.data(), a3.data(), da3.data(), da3.data(), static_cast<std::size_t>(da3.size()));
+    Out<T> dz3_out(dz3);
+    bn3.backward(z3, da3, c.bn3, &dz3_out);
+    // lin3 split: the patch term's gradient is the sum over the patch's points
+    for (Eigen::Index g = 0; g < G; ++g) dpatch.row(g) = dz3.middleRows(g * K, K).colwise().sum();
+    lin3.weight.grad.leftCols(h2).noalias() += dpatch.transpose() * m;
+    lin3.weight.grad.rightCols(h2).noalias() += dz3.transpose() * f;
+    lin3.bias.grad.row(0) += dpatch.colwise().sum();
+    dm.noalias() = dpatch * lin3.weight.value.leftCols(h2);
+    df.noalias() = dz3 * lin3.weight.value.rightCols(h2);
+    const std::int32_t* am = c.pool1.argmax.data();
+    for (Eigen::Index g = 0; g < G; ++g)
+      for (Eigen::Index col = 0; col < h2; ++col) df(g * K + am[g * h2 + col], col) += dm(g, col);
+    Out<T> da1_out(da1);
+    lin2.backward(a1, df, &da1_out);
+    nn::activation_backward<nn::ReLU>(a1.data(), a1.data(), da1.data(), da1.data(), static_cast<std::size_t>(da1.size()));
+    Out<T> dz1_out(dz1);
+    bn1.backward(z1, da1, c.bn1, &dz1_out);
+    lin1.backward(points, dz1, nullptr);
+  }
+
+  /// The reference's names: mlp_1.lins.0, mlp_1.norms.0, mlp_1.lins.1, mlp_2.lins.0, mlp_2.norms.0, mlp_2.lins.1.
+  template <class F>
+  void for_each_param(F&& f, const std::string& prefix = "") {
+    lin1.for_each_param(f, prefix + "mlp_1.lins.0.");
+    bn1.for_each_param(f, prefix + "mlp_1.norms.0.");
+    lin2.for_each_param(f, prefix + "mlp_1.lins.1.");
+    lin3.for_each_param(f, prefix + "mlp_2.lins.0.");
+    bn3.for_each_param(f, prefix + "mlp_2.norms.0.");
+    lin4.for_each_param(f, prefix + "mlp_2.lins.1.");
+  }
+  template <class F>
+  void for_each_buffer(F&& f, const std::string& prefix = "") {
+    bn1.for_each_buffer(f, prefix + "mlp_1.norms.0.");
+    bn3.for_each_buffer(f, prefix + "mlp_2.norms.0.");
+  }
+
+  /// Multiply-accumulates per point (with the patch term of lin3 counted once per patch of K points).
+  static constexpr double macs_per_point(int K) {
+    return double(P) * h1 + double(h1) * h2 + double(h2) * h3 + double(h2) * h3 / K + double(h3) * Dout;
+  }
+
+ private:
+  Cache scratch_;
+  Workspace<T> w_patch_, w_dz4_, w_da3_, w_dz3_, w_dm_, w_df_, w_da1_, w_dz1_;
+};
+
+}  // namespace pprl::encoder
