@@ -75,9 +75,11 @@ struct MiniPointNet {
     nn::MaxPoolGroups<T>::forward(f, m, K, &c.pool1);
     // z3 = [m ; f] W3^T + b3 with the patch term computed once per patch
     MatMap<T> pm = w_patch_.view(G, h3);
-    pm.noalias() = m * lin3.weight.value.leftCols(h2).transpose();
+    const auto w_max = lin3.weight.value.leftCols(h2);
+    const auto w_pt = lin3.weight.value.rightCols(h2);
+    nn::matmul_nt<T>(m, w_max, pm);
     pm.rowwise() += lin3.bias.value.row(0);
-    z3.noalias() = f * lin3.weight.value.rightCols(h2).transpose();
+    nn::matmul_nt<T>(f, w_pt, z3);
     for (Eigen::Index g = 0; g < G; ++g) z3.middleRows(g * K, K).rowwise() += pm.row(g);
     bn3.forward(z3, a3, mode, &c.bn3);
     nn::activation_forward<nn::ReLU>(a3.data(), a3.data(), static_cast<std::size_t>(a3.size()));
@@ -103,11 +105,13 @@ struct MiniPointNet {
     bn3.backward(z3, da3, c.bn3, &dz3_out);
     // lin3 split: the patch term's gradient is the sum over the patch's points
     for (Eigen::Index g = 0; g < G; ++g) dpatch.row(g) = dz3.middleRows(g * K, K).colwise().sum();
-    lin3.weight.grad.leftCols(h2).noalias() += dpatch.transpose() * m;
-    lin3.weight.grad.rightCols(h2).noalias() += dz3.transpose() * f;
+    auto g_max = lin3.weight.grad.leftCols(h2);
+    auto g_pt = lin3.weight.grad.rightCols(h2);
+    nn::matmul_tn<T>(dpatch, m, g_max, true);
+    nn::matmul_tn<T>(dz3, f, g_pt, true);
     lin3.bias.grad.row(0) += dpatch.colwise().sum();
-    dm.noalias() = dpatch * lin3.weight.value.leftCols(h2);
-    df.noalias() = dz3 * lin3.weight.value.rightCols(h2);
+    nn::matmul_nn<T>(dpatch, lin3.weight.value.leftCols(h2), dm);
+    nn::matmul_nn<T>(dz3, lin3.weight.value.rightCols(h2), df);
     const std::int32_t* am = c.pool1.argmax.data();
     for (Eigen::Index g = 0; g < G; ++g)
       for (Eigen::Index col = 0; col < h2; ++col) df(g * K + am[g * h2 + col], col) += dm(g, col);

@@ -71,7 +71,7 @@ struct MultiheadAttention {
     c.mask = mask;
     c.dropout_active = mode == Mode::train && dropout > 0.0;
     MatMap<T> qkv = c.qkv.view(N, 3 * D);
-    qkv.noalias() = x * in_proj_weight.value.transpose();
+    matmul_nt<T>(x, in_proj_weight.value, qkv);
     qkv.rowwise() += in_proj_bias.value.row(0);
     MatMap<T> heads = c.heads.view(N, D);
     T* probs = c.probs.data(static_cast<std::size_t>(batch * Heads * L * L));
@@ -115,8 +115,8 @@ struct MultiheadAttention {
     check_shape(dy, N, D, "MultiheadAttention::backward output gradient");
     const MatMap<T> heads(c.heads.view(N, D));
     MatMap<T> dheads = work_dheads_.view(N, D);
-    out_proj.backward(heads, dy, nullptr);
-    dheads.noalias() = dy * out_proj.weight.value;
+    Out<T> dheads_out(dheads);
+    out_proj.backward(heads, dy, &dheads_out);
     const MatMap<T> qkv(c.qkv.view(N, 3 * D));
     MatMap<T> dqkv = work_dqkv_.view(N, 3 * D);
     const T* probs = c.probs.data();
@@ -146,11 +146,11 @@ struct MultiheadAttention {
       dqkv.block(b * L, h * head_dim, L, head_dim).noalias() = dp * k;
       dqkv.block(b * L, D + h * head_dim, L, head_dim).noalias() = dp.transpose() * q;
     });
-    in_proj_weight.grad.noalias() += dqkv.transpose() * x;
+    matmul_tn<T>(dqkv, x, in_proj_weight.grad, /*accumulate=*/true);
     in_proj_bias.grad.row(0) += dqkv.colwise().sum();
     if (dx) {
       check_shape(*dx, N, D, "MultiheadAttention::backward input gradient");
-      dx->noalias() = dqkv * in_proj_weight.value;
+      matmul_nn<T>(dqkv, in_proj_weight.value, *dx);
     }
   }
 

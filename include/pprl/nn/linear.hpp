@@ -3,6 +3,7 @@
 #include <cmath>
 #include <string>
 
+#include "pprl/nn/gemm.hpp"
 #include "pprl/nn/init.hpp"
 #include "pprl/nn/tensor.hpp"
 
@@ -54,18 +55,18 @@ struct Linear {
   void forward(In<T> x, Out<T> y) const {
     check_cols(x, In_, "Linear::forward input");
     check_shape(y, x.rows(), Out_, "Linear::forward output");
-    y.noalias() = x * weight.value.transpose();
+    matmul_nt<T>(x, weight.value, y);
     if constexpr (Bias) y.rowwise() += bias.value.row(0);
   }
 
   /// Accumulates dW += dy^T x and db += sum_rows(dy); writes dx = dy W when dx is given.
   void backward(In<T> x, In<T> dy, Out<T>* dx = nullptr) {
     check_shape(dy, x.rows(), Out_, "Linear::backward output gradient");
-    weight.grad.noalias() += dy.transpose() * x;
+    matmul_tn<T>(dy, x, weight.grad, /*accumulate=*/true);
     if constexpr (Bias) bias.grad.row(0) += dy.colwise().sum();
     if (dx) {
       check_shape(*dx, x.rows(), In_, "Linear::backward input gradient");
-      dx->noalias() = dy * weight.value;
+      matmul_nn<T>(dy, weight.value, *dx);
     }
   }
 
