@@ -118,11 +118,14 @@ struct BatchNorm {
     auto& rstd = rstd_;
     if (mode == Mode::train) {
       require(n > 1, "BatchNorm::forward: training needs more than one row per channel, got ", n);
-      mean = x.colwise().mean().array();
+      // Column sums over many rows are accumulated in double (BatchNorm sees every point of a batch).
+      acc_.setZero();
+      for (Eigen::Index r = 0; r < n; ++r) acc_ += x.row(r).array().template cast<double>();
+      mean = (acc_ / static_cast<double>(n)).template cast<T>();
+      acc_.setZero();
+      for (Eigen::Index r = 0; r < n; ++r) acc_ += (x.row(r).array() - mean).template cast<double>().square();
       auto& var = var_;
-      var.setZero();
-      for (Eigen::Index r = 0; r < n; ++r) var += (x.row(r).array() - mean).square();
-      var /= static_cast<T>(n);
+      var = (acc_ / static_cast<double>(n)).template cast<T>();
       rstd = (var + eps).rsqrt();
       const T unbias = static_cast<T>(n) / static_cast<T>(n - 1);
       running_mean.value.row(0).array() = (T(1) - momentum) * running_mean.value.row(0).array() + momentum * mean;
@@ -154,13 +157,15 @@ struct BatchNorm {
     const auto rstd = cache.rstd.row(0).array();
     auto& sum_dy = mean_;
     auto& sum_dy_xhat = rstd_;
-    sum_dy.setZero();
-    sum_dy_xhat.setZero();
+    acc_.setZero();
+    acc2_.setZero();
     for (Eigen::Index r = 0; r < n; ++r) {
       const auto dyr = dy.row(r).array();
-      sum_dy += dyr;
-      sum_dy_xhat += dyr * (x.row(r).array() - mean) * rstd;
+      acc_ += dyr.template cast<double>();
+      acc2_ += (dyr * (x.row(r).array() - mean) * rstd).template cast<double>();
     }
+    sum_dy = acc_.template cast<T>();
+    sum_dy_xhat = acc2_.template cast<T>();
     weight.grad.row(0).array() += sum_dy_xhat;
     bias.grad.row(0).array() += sum_dy;
     if (!dx) return;
@@ -196,6 +201,8 @@ struct BatchNorm {
   using RowArray = Eigen::Array<T, 1, Eigen::Dynamic>;
   RowArray mean_ = RowArray::Zero(C), rstd_ = RowArray::Zero(C), var_ = RowArray::Zero(C), scale_ = RowArray::Zero(C),
            shift_ = RowArray::Zero(C);
+  Eigen::Array<double, 1, Eigen::Dynamic> acc_ = Eigen::Array<double, 1, Eigen::Dynamic>::Zero(C),
+                                          acc2_ = Eigen::Array<double, 1, Eigen::Dynamic>::Zero(C);
 };
 
 }  // namespace pprl::nn

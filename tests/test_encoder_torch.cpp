@@ -1,0 +1,144 @@
+// The encoder against a PyTorch model of the reference (tools/gen_encoder_fixtures.py: torch.nn modules as
+// reference.md describes them, FPS started at index 0, reference padding 0 without masks). Both sides fill the
+// parameters with the same closed-form values (deterministic_value below, as in the script), so the fixtures
+// need not store 5 M weights. Checked: the patch indices, the tokens, the train-mode embedding, the BatchNorm
+// running statistics, the eval-mode embedding, and the gradient of every parameter (in full for small ones; a
+// strided sample of 512 entries plus the Frobenius norm for large ones).
+//
+// Tolerances (relative to each tensor's largest value): 1e-4 for embeddings, tokens, statistics and the
+// transformer, pooling and state gradients; 5e-3 for tokenizer gradients, which float32 cannot pin down
+// tighter: they are sums over all ~4k points of terms that a train-mode BatchNorm makes cancel (the weight
+// columns of mlp_2.lins.0 that see the patch max sum dz3 over each patch, and sum_g dz3 is 0 in exact
+// arithmetic), so both float32 sides carry rounding noise of a few 1e-3 of the largest entry; the script
+// measured up to 6e-4 between float32 and float64 PyTorch, and we see 3e-3 against float32 PyTorch. Gradients that are zero in exact arithmetic (biases before BatchNorm or softmax) are checked to be
+// below 2e-4 in absolute value on both sides.
+#include <doctest/doctest.h>
+
+#include <cmath>
+#include <numbers>
+
+#include "nn_testing.hpp"
+#include "pprl/encoder/encoder.hpp"
+
+using namespace pprl;
+using namespace pprl::encoder;
+using nn::Mat;
+using nn::Mode;
+
+namespace {
+
+std::uint32_t crc32(const std::string& s) {
+  std::uint32_t c = 0xFFFFFFFFu;
+  for (unsigned char ch : s) {
+    c ^= ch;
+    for (int k = 0; k < 8; ++k) c = (c >> 1) ^ (0xEDB88320u & (0u - (c & 1u)));
+  }
+  return c ^ 0xFFFFFFFFu;
+}
+
+// The script's deterministic_value: an exact integer phase, libm sin, a scale per kind of parameter.
+template <class Module>
+void fill_deterministic(Module& m) {
+  m.for_each_param([](const std::string& name, nn::Param<float>& p) {
+    const std::uint32_t crc = crc32(name);
+    const bool norm_weight = p.shape.size() == 1 && name.size() > 7 && name.ends_with(".weight");
+    const bool bias = name.ends_with("bias");
+    const double scale = p.shape.size() == 2 ? 1.0 / std::sqrt(static_cast<double>(p.shape[1])) : 0.1;
+    for (Eigen::Index i = 0; i < p.size(); ++i) {
+      const auto k = static_cast<std::uint32_t>(i + 1);
+      const std::uint32_t u = crc + 2654435769u * (k * k);
+      const double s = std::sin(static_cast<double>(u) * (2.0 * std::numbers::pi / 4294967296.0));
+      const double v = norm_weight ? 1.0 + 0.1 * s : bias ? 0.1 * s : scale * s;
+      p.value.data()[i] = static_cast<float>(v);
+    }
+  });
+}
+
+io::SafeTensors load(const std::string& name) {
+  return io::SafeTensors::load(std::string(PPRL_TEST_DATA_DIR) + "/encoder/" + name + ".safetensors");
+}
+
+template <class Enc>
+void check_case(const std::string& name) {
+  INFO("case ", name);
+  const auto st = load(name);
+  constexpr int W = Enc::P;
+  const auto pts = st.get<float>("points");
+  const auto off = st.get<std::int64_t>("offsets");
+  CloudBatch<W> batch(std::vector<float>(pts.begin(), pts.end()), std::vector<Index>(off.begin(), off.end()));
+  const Index B = batch.size();
+  Rng rng(0);
+  Enc enc(rng);
+  fill_deterministic(enc);
+  Mat<float> state(B, std::max(Enc::state_dim, 0));
+  if constexpr (Enc::state_dim > 0) state = pprl::test::tensor(st, "state", B, Enc::state_dim);
+  Mat<float> out(B, Enc::output_width);
+  typename Enc::Cache cache;
+  enc.forward(batch.view(), state, out, Mode::train, &cache);
+
+  // the same patches
+  const auto centres = st.get<std::int64_t>("centres");
+  const auto groups = st.get<std::int64_t>("groups");
+  CHECK(std::vector<Index>(centres.begin(), centres.end()) == cache.centres.values);
+  CHECK(std::vector<Index>(groups.begin(), groups.end()) == cache.groups);
+
+  const Eigen::Index G = cache.patches;
+  PPRL_CHECK_CLOSE(cache.tokens.view(G, 384), pprl::test::tensor(st, "tokens", G, 384), 1e-4);
+  PPRL_CHECK_CLOSE(out, pprl::test::tensor(st, "output", B, Enc::output_width), 1e-4);
+  enc.for_each_buffer([&](const std::string& n, nn::Buffer<float>& b) {
+    INFO("buffer ", n);
+    PPRL_CHECK_CLOSE(b.value, pprl::test::row_tensor(st, n + "_after"), 1e-4);
+  });
+
+  nn::zero_grad(enc);
+  enc.backward(pprl::test::tensor(st, "grad_output", B, Enc::output_width), cache);
+  int checked = 0;
+  enc.for_each_param([&](const std::string& n, nn::Param<float>& p) {
+    INFO("parameter ", n);
+    const double tol = n.starts_with("tokenizer.") ? 5e-3 : 1e-4;
+    if (st.contains("grad." + n)) {
+      const auto ref = pprl::test::tensor(st, "grad." + n, p.value.rows(), p.value.cols());
+      if (ref.cwiseAbs().maxCoeff() < 2e-4f) {  // zero in exact arithmetic
+        CHECK(p.grad.cwiseAbs().maxCoeff() < 2e-4f);
+      } else {
+        PPRL_CHECK_CLOSE(p.grad, ref, tol);
+      }
+    } else {
+      const auto idx = st.get<std::int64_t>("grad_index." + n);
+      const auto ref = st.get<float>("grad_sample." + n);
+      Mat<float> ours(1, static_cast<Eigen::Index>(idx.size())), theirs(1, static_cast<Eigen::Index>(idx.size()));
+      for (std::size_t i = 0; i < idx.size(); ++i) {
+        ours(0, static_cast<Eigen::Index>(i)) = p.grad.data()[idx[i]];
+        theirs(0, static_cast<Eigen::Index>(i)) = ref[i];
+      }
+      PPRL_CHECK_CLOSE(ours, theirs, tol);
+      if (std::getenv("PPRL_DEBUG")) {
+        Eigen::Index w, w0;
+        (ours - theirs).cwiseAbs().maxCoeff(&w0, &w);
+        std::printf("%s worst sample %ld (flat %ld): %g vs %g, max |ref| %g\n", n.c_str(), (long)w, (long)idx[w], ours(0, w), theirs(0, w), theirs.cwiseAbs().maxCoeff());
+      }
+      const double norm = st.get<double>("grad_norm." + n)[0];
+      CHECK(p.grad.template cast<double>().norm() == doctest::Approx(norm).epsilon(tol));
+    }
+    ++checked;
+  });
+  CHECK(checked > 40);
+
+  Mat<float> out_eval(B, Enc::output_width);
+  enc.forward(batch.view(), state, out_eval, Mode::eval);
+  PPRL_CHECK_CLOSE(out_eval, pprl::test::tensor(st, "output_eval", B, Enc::output_width), 1e-4);
+}
+
+}  // namespace
+
+TEST_CASE("PPRL encoder with colour and state matches the PyTorch reference model") {
+  using Enc = PointPatchEncoder<FarthestPointSampler<Ratio<1, 16>>, KnnGrouper<32>, MiniPointNet<6, 384>,
+                                Transformer<384, 3, 6, 3>, nn::SequencePooling<384>, 47, ReferencePadding<0>>;
+  check_case<Enc>("colour");
+}
+
+TEST_CASE("PPRL encoder without colour and without state matches the PyTorch reference model") {
+  using Enc = PointPatchEncoder<FarthestPointSampler<Ratio<1, 16>>, KnnGrouper<32>, MiniPointNet<3, 384>,
+                                Transformer<384, 3, 6, 3>, nn::SequencePooling<384>, 0, ReferencePadding<0>>;
+  check_case<Enc>("nocolour");
+}
