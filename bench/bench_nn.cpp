@@ -84,6 +84,7 @@ void BM_linear_forward(benchmark::State& state) {
   Linear<512, 512, float> lin(rng);
   const Mat<float> x = random_mat(rows, 512, 2);
   Mat<float> y(rows, 512);
+  lin.forward(x, y);  // warm-up: first touch of the output pages
   for (auto _ : state) {
     lin.forward(x, y);
     benchmark::DoNotOptimize(y.data());
@@ -99,6 +100,11 @@ void BM_linear_forward_backward(benchmark::State& state) {
   Linear<512, 512, float> lin(rng);
   const Mat<float> x = random_mat(rows, 512, 2), dy = random_mat(rows, 512, 3);
   Mat<float> y(rows, 512), dx(rows, 512);
+  {
+    lin.forward(x, y);  // warm-up: first touch of the output pages
+    Out<float> dxo(dx);
+    lin.backward(x, dy, &dxo);
+  }
   for (auto _ : state) {
     lin.forward(x, y);
     Out<float> dxo(dx);

@@ -1,13 +1,15 @@
 #!/usr/bin/env bash
-# Installs every Debian 12 package pprl needs (build, tests, benchmarks, fixtures, examples). Idempotent.
-# Usage: scripts/setup.sh [--no-examples] [--no-torch]
+# Installs the Debian 12 packages pprl needs (build, tests, benchmarks; optional extras below). Idempotent.
+# Usage: scripts/setup.sh [--with-torch] [--with-dart]
+#   --with-torch  also Debian's python3-torch, to regenerate test fixtures and time the PyTorch peer
+#   --with-dart   also DART 6.12, for the simulated-robot examples
 set -euo pipefail
-want_examples=1
-want_torch=1
+want_examples=0
+want_torch=0
 for arg in "$@"; do
   case "$arg" in
-    --no-examples) want_examples=0 ;;
-    --no-torch) want_torch=0 ;;
+    --with-dart) want_examples=1 ;;
+    --with-torch) want_torch=1 ;;
     *) echo "setup.sh: unknown option '$arg'" >&2; exit 2 ;;
   esac
 done
@@ -17,7 +19,7 @@ if [ "$want_examples" = 1 ]; then
   pkgs+=(libdart-dev libdart-collision-bullet-dev libdart-utils-urdf-dev libdart-utils-dev libdart-external-ikfast-dev)
 fi
 if [ "$want_torch" = 1 ]; then
-  pkgs+=(python3-torch python3-numpy)
+  pkgs+=(python3-torch python3-numpy libopenblas0-pthread)  # OpenBLAS, else torch falls back to reference BLAS
 fi
 missing=()
 for p in "${pkgs[@]}"; do

@@ -1,0 +1,2 @@
+add_executable(patch_demo patch_demo.cpp)
+target_link_libraries(patch_demo PRIVATE pprl::pprl pprl_build_flags)

@@ -1,0 +1,26 @@
+#!/usr/bin/env bash
+# Builds and runs the whole test suite: the Release build (tests, benchmarks and examples compile, CTest runs
+# the tests), the same tests under AddressSanitizer + UndefinedBehaviorSanitizer, and a downstream project
+# built against the installed package. Run scripts/setup.sh first.
+set -euo pipefail
+cd "$(dirname "$0")/.."
+jobs=${PPRL_JOBS:-2}
+
+echo "== Release build and tests"
+cmake -S . -B build/release -DCMAKE_BUILD_TYPE=Release
+cmake --build build/release -j"$jobs"
+ctest --test-dir build/release --output-on-failure -j"$jobs"
+
+echo "== AddressSanitizer + UndefinedBehaviorSanitizer"
+cmake -S . -B build/asan -DCMAKE_BUILD_TYPE=RelWithDebInfo -DPPRL_SANITIZE="address;undefined" \
+  -DPPRL_BUILD_BENCHMARKS=OFF -DPPRL_BUILD_EXAMPLES=OFF -DPPRL_OPENMP=OFF
+cmake --build build/asan -j"$jobs"
+ASAN_OPTIONS=detect_leaks=1 UBSAN_OPTIONS=print_stacktrace=1 ctest --test-dir build/asan --output-on-failure -j"$jobs"
+
+echo "== install + downstream find_package(pprl)"
+rm -rf build/prefix build/consumer
+cmake --install build/release --prefix build/prefix
+cmake -S tests/consumer -B build/consumer -DCMAKE_PREFIX_PATH="$PWD/build/prefix" -DCMAKE_BUILD_TYPE=Release
+cmake --build build/consumer -j"$jobs"
+./build/consumer/pprl_consumer
+echo "== all test stages passed"
