@@ -41,8 +41,10 @@ set_target_properties(pprl PROPERTIES EXPORT_NAME pprl)
 # Flags for our own binaries (tests, benches, examples); the library itself imposes none.
 add_library(pprl_build_flags INTERFACE)
 target_compile_options(pprl_build_flags INTERFACE -Wall -Wextra -Wpedantic)
-# GCC 12 reports its own AVX-512 intrinsics (_mm512_undefined_*) as maybe-uninitialized (GCC bug 105593).
-target_compile_options(pprl_build_flags INTERFACE $<$<CXX_COMPILER_ID:GNU>:-Wno-maybe-uninitialized>)
+# GCC 12 reports its own AVX-512 intrinsics (the self-initialised _mm512_undefined_* temporaries) as
+# (maybe-)uninitialized (GCC bug 105593), in Eigen's and xsimd's kernels as in ours.
+target_compile_options(pprl_build_flags INTERFACE
+  $<$<CXX_COMPILER_ID:GNU>:-Wno-maybe-uninitialized -Wno-uninitialized>)
 if(PPRL_NATIVE)
   target_compile_options(pprl_build_flags INTERFACE -march=native)
 endif()

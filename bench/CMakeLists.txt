@@ -10,3 +10,6 @@ endif()
 
 add_executable(bench_nn bench_nn.cpp)
 target_link_libraries(bench_nn PRIVATE pprl::pprl pprl_build_flags benchmark::benchmark)
+
+add_executable(bench_encoder bench_encoder.cpp)
+target_link_libraries(bench_encoder PRIVATE pprl::pprl pprl_build_flags benchmark::benchmark)

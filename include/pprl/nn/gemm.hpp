@@ -151,7 +151,7 @@ inline void gemm_avx512(Eigen::Index M, Eigen::Index N, Eigen::Index K, Operand<
   std::vector<float>& bpack = pack_buffer(1);
   bpack.resize(static_cast<std::size_t>(kKC * ((std::min(kNC, N) + kNR - 1) / kNR * kNR)));
   const Eigen::Index mblocks = (M + kMC - 1) / kMC;
-  int threads = 1;
+  [[maybe_unused]] int threads = 1;
 #if defined(PPRL_HAVE_OPENMP) && defined(_OPENMP)
   if (!omp_in_parallel()) threads = static_cast<int>(std::min<Eigen::Index>(omp_get_max_threads(), mblocks));
 #endif

@@ -1,0 +1,93 @@
+// The PointPatchRL encoder at the paper's setting (800 points with colour, 50 patches of 32, d 384, 3 blocks,
+// state 47): batch-1 forward latency in evaluation mode (FPS and kNN included), and forward+backward of the RL
+// embedding at batch 128 and 512 in training mode. GFLOP/s counts the matrix products our algorithm performs
+// (1.62 GFLOP per sample forward with the patch-max split; the reference's 2.0 GFLOP without it is the "floor"
+// figure of spec/performance.md), backward twice the forward. The PyTorch peer is bench/torch_encoder.py.
+#include <benchmark/benchmark.h>
+
+#include "pprl/encoder/encoder.hpp"
+
+#if defined(_OPENMP)
+#include <omp.h>
+#endif
+
+using namespace pprl;
+using namespace pprl::encoder;
+using nn::Mat;
+using nn::Mode;
+
+namespace {
+
+using Encoder = PointPatchEncoder<FarthestPointSampler<Ratio<1, 16>, RandomStart>, KnnGrouper<32>,
+                                  MiniPointNet<6, 384>, Transformer<384, 3, 6, 3>, nn::SequencePooling<384>, 47,
+                                  MaskedPadding>;
+
+void set_threads(int t) {
+#if defined(_OPENMP)
+  omp_set_num_threads(t);
+#endif
+  Eigen::setNbThreads(t);
+}
+
+double forward_flops_per_sample() {
+  const double tokenizer = 1600.0 * MiniPointNet<6, 384>::macs_per_point(32);
+  const double blocks = 50.0 * 3 * Transformer<384, 3, 6, 3>::Block::linear_macs_per_token() + 3 * 2.0 * 50 * 50 * 384;
+  return 2.0 * (tokenizer + blocks + 384.0 * 47);
+}
+
+CloudBatch<6> make_batch(Index B, std::uint64_t seed) {
+  Rng rng(seed);
+  CloudBatch<6> batch;
+  std::vector<float> v(800 * 6);
+  for (Index b = 0; b < B; ++b) {
+    for (Index i = 0; i < 800; ++i) {
+      for (int c = 0; c < 3; ++c) v[i * 6 + c] = static_cast<float>(rng.uniform(-1, 1));
+      for (int c = 3; c < 6; ++c) v[i * 6 + c] = static_cast<float>(rng.uniform());
+    }
+    batch.push_back({v.data(), 800});
+  }
+  return batch;
+}
+
+void BM_encoder_forward_batch1(benchmark::State& state) {
+  set_threads(static_cast<int>(state.range(0)));
+  Rng rng(1);
+  Encoder enc(rng, 2);
+  const auto batch = make_batch(1, 3);
+  Mat<float> st = Mat<float>::Random(1, 47), out(1, 768);
+  enc.forward(batch.view(), st, out, Mode::eval);  // warm-up: sizes the workspaces
+  for (auto _ : state) {
+    enc.forward(batch.view(), st, out, Mode::eval);
+    benchmark::DoNotOptimize(out.data());
+  }
+  state.counters["GFLOP/s"] =
+      benchmark::Counter(forward_flops_per_sample() * 1e-9, benchmark::Counter::kIsIterationInvariantRate);
+}
+
+void BM_encoder_forward_backward(benchmark::State& state) {
+  const Index B = state.range(0);
+  set_threads(static_cast<int>(state.range(1)));
+  Rng rng(1);
+  Encoder enc(rng, 2);
+  const auto batch = make_batch(B, 3);
+  Mat<float> st = Mat<float>::Random(B, 47), out(B, 768), dout = Mat<float>::Random(B, 768);
+  Encoder::Cache cache;
+  enc.forward(batch.view(), st, out, Mode::train, &cache);  // warm-up
+  enc.backward(dout, cache);
+  for (auto _ : state) {
+    enc.forward(batch.view(), st, out, Mode::train, &cache);
+    enc.backward(dout, cache);
+    benchmark::DoNotOptimize(out.data());
+  }
+  state.counters["GFLOP/s"] =
+      benchmark::Counter(3.0 * B * forward_flops_per_sample() * 1e-9, benchmark::Counter::kIsIterationInvariantRate);
+}
+
+}  // namespace
+
+BENCHMARK(BM_encoder_forward_batch1)->Arg(1)->Arg(2)->ArgNames({"threads"})->UseRealTime()
+    ->Unit(benchmark::kMillisecond);
+BENCHMARK(BM_encoder_forward_backward)->ArgsProduct({{128, 512}, {1, 2}})->ArgNames({"B", "threads"})
+    ->UseRealTime()->Unit(benchmark::kMillisecond);
+
+BENCHMARK_MAIN();

@@ -1,0 +1,75 @@
+#!/usr/bin/env python3
+"""PyTorch peer of bench/bench_encoder.cpp: the reference encoder built from torch.nn (tools/gen_encoder_fixtures.py's
+model: PyG-equivalent tokenizer, 3 reference blocks, sequence pooling, state projection), 800 points with colour,
+50 patches, state 47. Batch-1 forward (eval, no_grad) and forward+backward of the embedding at batch 128 / 512
+(train). The patches (FPS + kNN) are computed beforehand in numpy and NOT timed, which favours PyTorch (pprl's
+figures include its FPS and kNN). Medians.
+
+    OPENBLAS_CORETYPE=Cooperlake /usr/bin/python3 bench/torch_encoder.py --threads 1
+"""
+import argparse
+import os
+import statistics
+import sys
+import time
+
+import numpy as np
+import torch
+
+sys.path.insert(0, os.path.join(os.path.dirname(__file__), "..", "tools"))
+import gen_encoder_fixtures as ref  # noqa: E402
+
+
+def make_inputs(B, seed):
+    rs = np.random.RandomState(seed)
+    pts = np.concatenate([np.concatenate([rs.uniform(-1, 1, (800, 3)), rs.uniform(0, 1, (800, 3))], 1)
+                          for _ in range(B)]).astype(np.float32)
+    offsets = np.arange(B + 1, dtype=np.int64) * 800
+    centres, centre_offsets, groups, _ = ref.patching(pts, offsets)
+    return (torch.from_numpy(pts), torch.from_numpy(centres), torch.from_numpy(centre_offsets),
+            torch.from_numpy(groups), torch.randn(B, 47))
+
+
+def timeit(fn, reps, warmup=1):
+    for _ in range(warmup):
+        fn()
+    ts = []
+    for _ in range(reps):
+        t0 = time.perf_counter()
+        fn()
+        ts.append(time.perf_counter() - t0)
+    return statistics.median(ts)
+
+
+def main():
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--threads", type=int, default=1)
+    ap.add_argument("--batches", type=int, nargs="*", default=[128, 512])
+    ap.add_argument("--reps", type=int, default=3)
+    args = ap.parse_args()
+    torch.set_num_threads(args.threads)
+    torch.manual_seed(0)
+    model = ref.Encoder(6, 47)
+    print(f"torch {torch.__version__}, threads {torch.get_num_threads()}")
+    inp = make_inputs(1, 1)
+    model.eval()
+    with torch.no_grad():
+        t = timeit(lambda: model(*inp[:4], state=inp[4]), 20, warmup=3)
+    print(f"encoder_forward_batch1: {t * 1e3:.2f} ms")
+    model.train()
+    for B in args.batches:
+        inp = make_inputs(B, 2)
+        g = torch.randn(B, 768)
+
+        def fb():
+            model.zero_grad(set_to_none=False)
+            out, _ = model(*inp[:4], state=inp[4])
+            out.backward(g)
+
+        reps = args.reps if B <= 128 else 1
+        t = timeit(fb, reps, warmup=1 if B <= 128 else 0)
+        print(f"encoder_forward_backward B={B}: {t * 1e3:.0f} ms")
+
+
+if __name__ == "__main__":
+    main()
