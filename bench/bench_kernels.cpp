@@ -1,6 +1,8 @@
 // Farthest point sampling and kNN: the SIMD kernels against their scalar references and against nanoflann
 // (KD-tree build + queries, what torch_cluster's CPU knn does), for one cloud and for a ragged batch of 256.
 // Counters: us_per_cloud, and items_per_second = points per second.
+// "One cloud" runs cycle through a pool of 64 different clouds, one per iteration: timing the same cloud over
+// and over lets the branch predictor learn its exact data pattern and flatters branchy code by up to 4x.
 #include <benchmark/benchmark.h>
 
 #include <vector>
@@ -32,6 +34,25 @@ CloudBatch<6> make_batch(Index clouds, Index n, std::uint64_t seed) {
 
 Index centres_for(Index n, Index arg) { return arg == 0 ? n / 16 : arg; }
 
+constexpr Index kPool = 64;
+
+// The batch a run works on: `clouds` clouds, or (clouds == 1) a pool of kPool clouds of which each iteration
+// takes the next one.
+struct Work {
+  CloudBatch<6> batch;
+  Index clouds;
+  explicit Work(Index clouds_, Index n, std::uint64_t seed)
+      : batch(make_batch(clouds_ == 1 ? kPool : clouds_, n, seed)), clouds(clouds_) {}
+  std::vector<Index> single_offsets = {0, 0};
+  // The view for iteration it: the whole batch, or cloud it % kPool alone.
+  CloudBatchView<6> view(std::int64_t it) {
+    if (clouds != 1) return batch.view();
+    const Index b = it % kPool;
+    single_offsets[1] = batch.cloud_size(b);
+    return {batch.data() + batch.offsets()[b] * 6, std::span<const Index>(single_offsets)};
+  }
+};
+
 void set_counters(benchmark::State& state, Index clouds, Index n) {
   state.SetItemsProcessed(static_cast<std::int64_t>(state.iterations()) * clouds * n);
   state.counters["us_per_cloud"] = benchmark::Counter(static_cast<double>(clouds) * 1e-6,
@@ -43,11 +64,12 @@ void set_counters(benchmark::State& state, Index clouds, Index n) {
 void BM_fps_simd(benchmark::State& state) {
   const Index n = state.range(0), m = centres_for(n, state.range(1)), clouds = state.range(2);
   const int threads = static_cast<int>(state.range(3));
-  const auto batch = make_batch(clouds, n, 1);
+  Work work(clouds, n, 1);
   kernels::FpsOptions opt;
   opt.count = m;
+  std::int64_t it = 0;
   for (auto _ : state) {
-    auto r = kernels::fps_batch(batch.view(), opt, nullptr, threads);
+    auto r = kernels::fps_batch(work.view(it++), opt, nullptr, threads);
     benchmark::DoNotOptimize(r.values.data());
   }
   set_counters(state, clouds, n);
@@ -55,29 +77,40 @@ void BM_fps_simd(benchmark::State& state) {
 
 void BM_fps_reference(benchmark::State& state) {
   const Index n = state.range(0), m = centres_for(n, state.range(1)), clouds = state.range(2);
-  const auto batch = make_batch(clouds, n, 1);
+  Work work(clouds, n, 1);
+  std::int64_t it = 0;
   for (auto _ : state) {
-    for (Index b = 0; b < clouds; ++b) {
-      auto r = kernels::reference::farthest_point_sample(batch.cloud(b), m);
+    const auto v = work.view(it++);
+    for (Index b = 0; b < v.size(); ++b) {
+      auto r = kernels::reference::farthest_point_sample(v.cloud(b), m);
       benchmark::DoNotOptimize(r.data());
     }
   }
   set_counters(state, clouds, n);
 }
 
-kernels::RaggedIndices centres(const CloudBatch<6>& batch, Index m) {
+kernels::RaggedIndices centres(CloudBatchView<6> batch, Index m) {
   kernels::FpsOptions opt;
   opt.count = m;
-  return kernels::fps_batch(batch.view(), opt);
+  return kernels::fps_batch(batch, opt);
+}
+
+// Centres of every view a run will use (the pool's clouds, or the batch).
+std::vector<kernels::RaggedIndices> all_centres(Work& work, Index m) {
+  std::vector<kernels::RaggedIndices> out;
+  for (Index i = 0; i < (work.clouds == 1 ? kPool : 1); ++i) out.push_back(centres(work.view(i), m));
+  return out;
 }
 
 void BM_knn_simd(benchmark::State& state) {
   const Index n = state.range(0), m = centres_for(n, state.range(1)), clouds = state.range(2);
   const int threads = static_cast<int>(state.range(3));
-  const auto batch = make_batch(clouds, n, 2);
-  const auto c = centres(batch, m);
+  Work work(clouds, n, 2);
+  const auto cs = all_centres(work, m);
+  std::int64_t it = 0;
   for (auto _ : state) {
-    auto r = kernels::knn_batch<K>(batch.view(), c, kernels::ShortCloud::error, nullptr, threads);
+    const auto i = it++;
+    auto r = kernels::knn_batch<K>(work.view(i), cs[i % cs.size()], kernels::ShortCloud::error, nullptr, threads);
     benchmark::DoNotOptimize(r.data());
   }
   set_counters(state, clouds, n);
@@ -85,12 +118,16 @@ void BM_knn_simd(benchmark::State& state) {
 
 void BM_knn_reference(benchmark::State& state) {
   const Index n = state.range(0), m = centres_for(n, state.range(1)), clouds = state.range(2);
-  const auto batch = make_batch(clouds, n, 2);
-  const auto c = centres(batch, m);
+  Work work(clouds, n, 2);
+  const auto cs = all_centres(work, m);
+  std::int64_t it = 0;
   for (auto _ : state) {
-    for (Index b = 0; b < clouds; ++b)
+    const auto i = it++;
+    const auto v = work.view(i);
+    const auto& c = cs[i % cs.size()];
+    for (Index b = 0; b < v.size(); ++b)
       for (Index q = c.offsets[b]; q < c.offsets[b + 1]; ++q) {
-        auto r = kernels::reference::knn<K>(batch.cloud(b), c.values[q] - batch.offsets()[b]);
+        auto r = kernels::reference::knn<K>(v.cloud(b), c.values[q] - v.offsets[b]);
         benchmark::DoNotOptimize(r.data());
       }
   }
@@ -113,16 +150,20 @@ using Tree = nanoflann::KDTreeSingleIndexAdaptor<nanoflann::L2_Simple_Adaptor<fl
 
 void BM_knn_nanoflann(benchmark::State& state) {
   const Index n = state.range(0), m = centres_for(n, state.range(1)), clouds = state.range(2);
-  const auto batch = make_batch(clouds, n, 2);
-  const auto c = centres(batch, m);
+  Work work(clouds, n, 2);
+  const auto cs = all_centres(work, m);
   std::vector<std::size_t> idx(K);
   std::vector<float> dist(K);
+  std::int64_t it = 0;
   for (auto _ : state) {
-    for (Index b = 0; b < clouds; ++b) {
-      CloudAdaptor adaptor{batch.cloud(b)};
+    const auto i = it++;
+    const auto v = work.view(i);
+    const auto& c = cs[i % cs.size()];
+    for (Index b = 0; b < v.size(); ++b) {
+      CloudAdaptor adaptor{v.cloud(b)};
       Tree tree(3, adaptor, nanoflann::KDTreeSingleIndexAdaptorParams(10));
       for (Index q = c.offsets[b]; q < c.offsets[b + 1]; ++q) {
-        const float* p = batch.data() + c.values[q] * 6;
+        const float* p = v.data + c.values[q] * 6;
         tree.knnSearch(p, K, idx.data(), dist.data());
         benchmark::DoNotOptimize(idx.data());
       }

@@ -16,10 +16,14 @@ void check_all_queries(const PointCloud<3, T>& cloud, kernels::ShortCloud policy
   std::vector<T> d(K);
   const Index step = std::max<Index>(1, cloud.size() / max_queries);
   for (Index q = 0; q < cloud.size(); q += step) {
+    CAPTURE(q);
+    // the dispatching entry (the AVX-512 path for float where compiled), then the generic path
     kernels::knn_query<K>(soa, cloud(q, 0), cloud(q, 1), cloud(q, 2), out.data(), d.data(), scratch, policy);
     std::vector<T> ref_d;
     const auto ref = kernels::reference::knn<K, T>(cloud.view(), q, policy, &ref_d);
-    CAPTURE(q);
+    REQUIRE(out == ref);
+    REQUIRE(d == ref_d);
+    kernels::knn_query_generic<K>(soa, cloud(q, 0), cloud(q, 1), cloud(q, 2), out.data(), d.data(), scratch, policy);
     REQUIRE(out == ref);
     REQUIRE(d == ref_d);
   }
