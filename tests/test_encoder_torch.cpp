@@ -142,3 +142,67 @@ TEST_CASE("PPRL encoder without colour and without state matches the PyTorch ref
                                 Transformer<384, 3, 6, 3>, nn::SequencePooling<384>, 0, ReferencePadding<0>>;
   check_case<Enc>("nocolour");
 }
+
+#include "pprl/io/state_dict.hpp"
+
+TEST_CASE("a PyTorch state_dict exported to safetensors loads by name and gives PyTorch's embedding") {
+  using Enc = PointPatchEncoder<FarthestPointSampler<Ratio<1, 16>>, KnnGrouper<32>, MiniPointNet<6, 384>,
+                                Transformer<384, 3, 6, 3>, nn::SequencePooling<384>, 47, ReferencePadding<0>>;
+  const auto st = load("colour");
+  const auto sd = io::SafeTensors::load(std::string(PPRL_TEST_DATA_DIR) + "/encoder/colour_state_dict.safetensors");
+  const auto pts = st.get<float>("points");
+  const auto off = st.get<std::int64_t>("offsets");
+  CloudBatch<6> batch(std::vector<float>(pts.begin(), pts.end()), std::vector<Index>(off.begin(), off.end()));
+  Rng rng(5);
+  Enc enc(rng);  // random weights, overwritten by the checkpoint
+  io::load_state_dict(enc, sd);
+  const Mat<float> state = pprl::test::tensor(st, "state", 3, 47);
+  Mat<float> out(3, 768);
+  enc.forward(batch.view(), state, out, Mode::eval);
+  PPRL_CHECK_CLOSE(out, pprl::test::tensor(st, "output_eval", 3, 768), 1e-4);
+
+  SUBCASE("save, then load into another encoder: the same embedding") {
+    const auto path = std::filesystem::temp_directory_path() / "pprl_enc_ckpt.safetensors";
+    io::save_state_dict(enc, path);
+    Rng rng2(9);
+    Enc other(rng2);
+    io::load_state_dict(other, path);
+    Mat<float> out2(3, 768);
+    other.forward(batch.view(), state, out2, Mode::eval);
+    CHECK(out2 == out);  // bit-identical: results do not depend on where buffers live
+    std::filesystem::remove(path);
+  }
+  SUBCASE("a checkpoint of the wrong configuration names the parameter and both shapes, and changes nothing") {
+    using Narrow = PointPatchEncoder<FarthestPointSampler<Ratio<1, 16>>, KnnGrouper<32>, MiniPointNet<6, 384>,
+                                     Transformer<384, 3, 6, 3>, nn::SequencePooling<384>, 40, ReferencePadding<0>>;
+    Rng rng3(1);
+    Narrow narrow(rng3);
+    const Mat<float> before = narrow.tokenizer.lin1.weight.value;
+    CHECK_THROWS_WITH_AS(io::load_state_dict(narrow, sd),
+                         doctest::Contains("parameter 'state_embedder.weight' has shape [384, 47] in the checkpoint, "
+                                           "the model expects [384, 40]"),
+                         ShapeError);
+    CHECK(narrow.tokenizer.lin1.weight.value == before);
+  }
+  SUBCASE("missing and unexpected tensors") {
+    using NoState = PointPatchEncoder<FarthestPointSampler<Ratio<1, 16>>, KnnGrouper<32>, MiniPointNet<6, 384>,
+                                      Transformer<384, 3, 6, 3>, nn::SequencePooling<384>, 0, ReferencePadding<0>>;
+    Rng rng4(1);
+    NoState ns(rng4);
+    CHECK_THROWS_WITH_AS(io::load_state_dict(ns, sd), doctest::Contains("'state_embedder.bias' is not part of the model"),
+                         IoError);
+    CHECK_NOTHROW(io::load_state_dict(ns, sd, /*strict=*/false));
+    Enc full(rng4);
+    std::vector<io::TensorRef> refs;
+    std::vector<std::vector<float>> keep;
+    keep.reserve(sd.names().size());
+    for (const auto& n : sd.names()) {
+      if (n == "pooling.norm.bias" || n.ends_with("num_batches_tracked")) continue;
+      keep.push_back(sd.get<float>(n));
+      refs.push_back(io::TensorRef::of<float>(n, sd.info(n).shape, keep.back().data()));
+    }
+    const auto partial = io::SafeTensors::parse(io::serialize_safetensors(refs), "partial");
+    CHECK_THROWS_WITH_AS(io::load_state_dict(full, partial), doctest::Contains("has no tensor 'pooling.norm.bias'"),
+                         IoError);
+  }
+}

@@ -34,6 +34,15 @@ s = n // 512, plus "grad_norm.<param>" F32 [1] (Frobenius norm) and
 "grad_sum.<param>" F32 [1] (sum) of the full gradient, both computed in float64
 from the float32 gradient.
 
+For "colour" only, <out>/colour_state_dict.safetensors holds exactly model.state_dict()
+as it is after the train-mode forward (what safetensors.torch.save_file(model.state_dict(),
+path) stores): every entry under its state_dict key, in state_dict order, own dtype
+and shape (F32; I64 0-d "<bn>.num_batches_tracked" = 1), BN running stats updated
+(= the fixture's running_*_after), metadata {"format": "pt"}. It is read back
+bit-exactly, loaded into a fresh Encoder(6, 47) with load_state_dict(strict=True),
+and its eval-mode forward on the fixture's inputs must reproduce "output_eval"
+bit-exactly.
+
 Checks: parameter names and count (4,951,937 for P = 6, state 47), same patches
 with float32 distances, no exact max-pool ties, finite tensors, a gradient for
 every parameter, a float64 twin of the model (outputs, running stats, grads),
@@ -420,6 +429,12 @@ def make_case(name, point_dim, state_dim, sizes):
         t[bn + ".running_mean_after"] = sd[bn + ".running_mean"].clone()
         t[bn + ".running_var_after"] = sd[bn + ".running_var"].clone()
     assert not torch.equal(t[BN_PREFIXES[0] + ".running_mean"], t[BN_PREFIXES[0] + ".running_mean_after"])
+    # model.state_dict() as it is now (after the train forward): parameters, updated BN running
+    # stats, num_batches_tracked = 1 (I64, 0-d), in state_dict order (see write_state_dict)
+    state_dict = {k: v.detach().clone() for k, v in model.state_dict().items()}
+    for bn in BN_PREFIXES:
+        nbt = state_dict[bn + ".num_batches_tracked"]
+        assert nbt.dtype == torch.int64 and nbt.shape == () and int(nbt) == 1, (bn, nbt)
 
     model.eval()  # running stats as they are after the train forward; autograd stays on (no MHA fast path)
     out_eval, _ = model(pts_t, c_t, co_t, g_t, st_t)
@@ -493,6 +508,10 @@ def make_case(name, point_dim, state_dim, sizes):
         if v.dtype.is_floating_point:
             assert v.dtype == torch.float32, (name, n, v.dtype)
             assert torch.isfinite(v).all(), (name, n)
+    # the eval forward and the max-pool probe left the state as it was after the train forward
+    sd_now = model.state_dict()
+    assert list(sd_now) == list(state_dict)
+    assert all(torch.equal(sd_now[k], v) for k, v in state_dict.items())
 
     meta = {
         "case": name, "seed": seed, "torch_version": torch.__version__,
@@ -525,7 +544,65 @@ def make_case(name, point_dim, state_dim, sizes):
               "f64_grad_fro": dev_fro, "f64_grad_max": dev_max, "zero_grad": zero_grad,
               "flips": flips, "min_gap": min_gap,
               "knn_gap": knn_gap, "params": n_params, "G": meta["centres_per_cloud"]}
-    return t, {k: str(v) for k, v in meta.items()}, report
+    return t, {k: str(v) for k, v in meta.items()}, report, state_dict
+
+
+# --------------------------------------------------------------------------- #
+# State-dict file (what safetensors.torch.save_file(model.state_dict(), path) holds)
+# --------------------------------------------------------------------------- #
+
+STATE_DICT_CASES = ("colour",)  # <case>_state_dict.safetensors is written for these
+STATE_DICT_METADATA = {"format": "pt"}
+
+
+def write_state_dict(path, state_dict):
+    """Every state_dict entry under its own key, in state_dict order, own dtype and shape."""
+    for k, v in state_dict.items():
+        assert v.dtype in (torch.float32, torch.int64), (k, v.dtype)
+    safetensors_io.save(path, state_dict, STATE_DICT_METADATA)
+
+
+def check_state_dict(path, state_dict, fixture_path, point_dim, state_dim):
+    """Read back bit-exactly; load into a fresh Encoder (strict) and reproduce output_eval.
+
+    Returns (number of output_eval elements that differ, max |difference|).
+    """
+    import json
+    loaded, meta = safetensors_io.load_with_metadata(path)
+    assert meta == STATE_DICT_METADATA, meta
+    assert list(loaded) == list(state_dict), "keys / order differ"
+    with open(path, "rb") as f:
+        n = int.from_bytes(f.read(8), "little")
+        header = json.loads(f.read(n).decode("utf-8"))
+    assert (8 + n) % 8 == 0
+    for k, v in state_dict.items():
+        ref = v.numpy()
+        got = loaded[k]
+        want_dtype = "I64" if v.dtype == torch.int64 else "F32"
+        assert header[k]["dtype"] == want_dtype, (k, header[k]["dtype"])
+        assert header[k]["shape"] == list(v.shape), (k, header[k]["shape"])
+        b, e = header[k]["data_offsets"]
+        assert e - b == v.numel() * v.element_size(), k
+        assert got.dtype == ref.dtype and got.shape == ref.shape, (k, got.dtype, got.shape)
+        assert got.tobytes() == ref.tobytes(), k  # bit-exact
+
+    fix = safetensors_io.load(fixture_path)
+    for bn in BN_PREFIXES:  # the stats are the fixture's running_*_after
+        for s_ in (".running_mean", ".running_var"):
+            assert loaded[bn + s_].tobytes() == fix[bn + s_ + "_after"].tobytes(), bn + s_
+
+    fresh = Encoder(point_dim, state_dim)
+    fresh.load_state_dict({k: torch.from_numpy(v) for k, v in loaded.items()}, strict=True)
+    fresh.eval()  # as in make_case: autograd on (no MHA fast path)
+    T = {k: torch.from_numpy(fix[k]) for k in ("points", "centres", "centre_offsets", "groups")}
+    st = torch.from_numpy(fix["state"]) if state_dim > 0 else None
+    out, _ = fresh(T["points"], T["centres"], T["centre_offsets"], T["groups"], st)
+    out = out.detach().numpy()
+    ref = fix["output_eval"]
+    assert out.shape == ref.shape and out.dtype == ref.dtype, (out.shape, ref.shape)
+    n_diff = int((out.view(np.uint32) != ref.view(np.uint32)).sum())
+    max_diff = float(np.abs(out.astype(np.float64) - ref.astype(np.float64)).max())
+    return n_diff, max_diff
 
 
 def main():
@@ -536,7 +613,7 @@ def main():
     args = ap.parse_args()
     os.makedirs(args.out, exist_ok=True)
     for name in args.cases or list(CASES):
-        tensors, metadata, rep = make_case(name, **CASES[name])
+        tensors, metadata, rep, state_dict = make_case(name, **CASES[name])
         path = os.path.join(args.out, name + ".safetensors")
         safetensors_io.save(path, tensors, metadata)
         verify(path, tensors, metadata)
@@ -549,6 +626,15 @@ def main():
         print(f"{'':9s} max-pool argmax flips f32 vs f64: {rep['flips']}, min top-2 gap "
               f"{rep['min_gap'][0]:.1e} / {rep['min_gap'][1]:.1e}; min kNN rel. gap k/k+1 {rep['knn_gap']:.1e}")
         print(f"{'':9s} zero true gradient (float noise): {', '.join(rep['zero_grad'])}")
+        if name in STATE_DICT_CASES:
+            sd_path = os.path.join(args.out, name + "_state_dict.safetensors")
+            write_state_dict(sd_path, state_dict)
+            n_diff, max_diff = check_state_dict(sd_path, state_dict, path, CASES[name]["point_dim"],
+                                                CASES[name]["state_dim"])
+            print(f"{'':9s} {os.path.basename(sd_path)}: {os.path.getsize(sd_path)} B, {len(state_dict)} "
+                  f"entries, read back bit-exact; fresh Encoder + load_state_dict(strict) eval: "
+                  f"{n_diff} output_eval values differ (max |diff| {max_diff:.1e})")
+            assert n_diff == 0, "output_eval not reproduced bit-exactly from the state dict"
 
 
 if __name__ == "__main__":

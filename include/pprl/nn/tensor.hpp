@@ -3,6 +3,7 @@
 // feature width), named parameters with gradients, grow-only workspaces (no allocation once a layer has seen
 // its largest batch), and the train/eval mode.
 #include <Eigen/Core>
+#include <xsimd/memory/xsimd_aligned_allocator.hpp>
 
 #include <cstdint>
 #include <string>
@@ -59,7 +60,9 @@ struct Buffer {
 };
 
 /// A grow-only scratch area that hands out row-major views; it reallocates only when a larger view is asked
-/// for than ever before, so steady-state forward/backward passes do not allocate.
+/// for than ever before, so steady-state forward/backward passes do not allocate. The storage is 64-byte
+/// aligned: Eigen's vectorised reductions peel differently at other alignments, so results would otherwise
+/// depend, in the last bit, on where the heap put the buffer.
 template <class T>
 class Workspace {
  public:
@@ -78,7 +81,7 @@ class Workspace {
   std::size_t capacity() const { return storage_.size(); }
 
  private:
-  std::vector<T> storage_;
+  std::vector<T, xsimd::aligned_allocator<T, 64>> storage_;
 };
 
 /// Checks a runtime shape against the expected one (ShapeError naming the layer and both shapes).
