@@ -65,3 +65,25 @@ std::vector<Index> knn(CloudView<Width, S> cloud, Index query, ShortCloud short_
 }
 
 }  // namespace pprl::kernels::reference
+
+namespace pprl::kernels::reference {
+
+/// Nearest neighbour of each point of a in b by a full scan: squared distance and the lowest argmin.
+template <class T = float>
+void nearest_neighbours(const T* a, Index na, Index sa, const T* b, Index nb, Index sb, T* dist, Index* idx) {
+  for (Index i = 0; i < na; ++i) {
+    T best = std::numeric_limits<T>::infinity();
+    Index arg = 0;
+    for (Index j = 0; j < nb; ++j) {
+      const T d = squared_distance(b[j * sb] - a[i * sa], b[j * sb + 1] - a[i * sa + 1], b[j * sb + 2] - a[i * sa + 2]);
+      if (d < best) {
+        best = d;
+        arg = j;
+      }
+    }
+    dist[i] = best;
+    idx[i] = arg;
+  }
+}
+
+}  // namespace pprl::kernels::reference

@@ -1,0 +1,57 @@
+#pragma once
+// Morton (z-order) codes of patch centres as the PointPatchRL+Aux reference computes them (reference.md 5.1):
+// each coordinate is quantised in float32 to q = int32(round_half_even(2^20 * (p + 1))), masked to 21 bits
+// (values outside [-1, 1) wrap, as in the reference), and the bits are interleaved with x least significant:
+// code = S(qx) | S(qy) << 1 | S(qz) << 2. Patches are ordered by descending code; ties (equal codes) keep the
+// lower index first (the reference's argsort leaves them arbitrary).
+#include <algorithm>
+#include <cfenv>
+#include <cmath>
+#include <cstdint>
+#include <numeric>
+#include <vector>
+
+#include "pprl/cloud/batch.hpp"
+
+namespace pprl::kernels {
+
+/// Spreads the low 21 bits of v so that bit i lands at bit 3i (the standard magic numbers).
+constexpr std::uint64_t morton_spread(std::uint64_t v) {
+  v &= 0x1FFFFFull;
+  v = (v | v << 32) & 0x1F00000000FFFFull;
+  v = (v | v << 16) & 0x1F0000FF0000FFull;
+  v = (v | v << 8) & 0x100F00F00F00F00Full;
+  v = (v | v << 4) & 0x10C30C30C30C30C3ull;
+  v = (v | v << 2) & 0x1249249249249249ull;
+  return v;
+}
+
+/// The reference's 21-bit quantisation of one coordinate (float32 arithmetic, round half to even).
+inline std::uint64_t morton_quantise(float p) {
+  const float t = (p + 1.0f) * 1048576.0f;  // 2^20 (p + 1), as float32
+  const float r = std::nearbyint(t);        // the default rounding mode: ties to even, as torch.round
+  // int32 conversion (out-of-range values saturate in practice; the reference's overflow is UB-free here),
+  // then the low 21 bits of the two's complement value
+  const double rd = static_cast<double>(r);
+  const std::int64_t q = rd >= 2147483647.0 ? 2147483647 : rd <= -2147483648.0 ? -2147483648LL : static_cast<std::int64_t>(r);
+  return static_cast<std::uint64_t>(q) & 0x1FFFFFull;
+}
+
+/// The Morton code of a point.
+inline std::uint64_t morton_code(float x, float y, float z) {
+  return morton_spread(morton_quantise(x)) | morton_spread(morton_quantise(y)) << 1 |
+         morton_spread(morton_quantise(z)) << 2;
+}
+
+/// The order of n points (xyz rows with the given stride) by descending Morton code, lower index first on ties.
+inline std::vector<Index> morton_order(const float* xyz, Index n, Index stride = 3) {
+  require(fegetround() == FE_TONEAREST, "morton_order: the floating-point rounding mode must be round-to-nearest");
+  std::vector<std::uint64_t> codes(static_cast<std::size_t>(n));
+  for (Index i = 0; i < n; ++i) codes[i] = morton_code(xyz[i * stride], xyz[i * stride + 1], xyz[i * stride + 2]);
+  std::vector<Index> order(static_cast<std::size_t>(n));
+  std::iota(order.begin(), order.end(), Index(0));
+  std::stable_sort(order.begin(), order.end(), [&](Index a, Index b) { return codes[a] > codes[b]; });
+  return order;
+}
+
+}  // namespace pprl::kernels
