@@ -116,40 +116,31 @@ void knn_query_generic(const SoaXyz<T, A>& soa, T qx, T qy, T qz, Index* out, T*
     tau = Key::dist(keys[K - 1]);  // later points tying it have larger indices: strict from now on
     strict = true;
   };
-  auto last_mask = [&](Index j) -> std::uint64_t {
-    return j + L > n ? (std::uint64_t(1) << (n - j)) - 1 : ~std::uint64_t(0);
-  };
-
-  const B cx(qx), cy(qy), cz(qz);
   B tau_b(tau);
-  for (Index j = 0; j < n; j += L) {
-    const B d = squared_distance(B::load_aligned(x + j) - cx, B::load_aligned(y + j) - cy, B::load_aligned(z + j) - cz);
-    d.store_aligned(dbuf + j);
+  // Keeps the lanes of d (distances of points j..j+L-1, already in dbuf) that pass the threshold.
+  auto keep = [&](const B& d, Index j) {
     std::uint64_t bits = strict ? bitmask(d < tau_b) : bitmask(d <= tau_b);
-    if (bits == 0) continue;
-    bits &= last_mask(j);
+    if (bits == 0) return;
+    if (j + L > n) bits &= (std::uint64_t(1) << (n - j)) - 1;  // drop the padding lanes
     detail::append_lanes<Key>(bits, dbuf + j, j, keys.data(), count);
     if (count > capacity - L) {
       cut();
       tau_b = B(tau);
     }
+  };
+
+  const B cx(qx), cy(qy), cz(qz);
+  for (Index j = 0; j < n; j += L) {
+    const B d = squared_distance(B::load_aligned(x + j) - cx, B::load_aligned(y + j) - cy, B::load_aligned(z + j) - cz);
+    d.store_aligned(dbuf + j);
+    keep(d, j);
   }
   while (count < std::min<Index>(K, n)) {  // the hint was too tight: widen it over the stored distances
     count = 0;
     tau = tau > T(0) && tau < inf / T(4) ? tau * T(4) : inf;
     strict = tau < inf;
     tau_b = B(tau);
-    for (Index j = 0; j < n; j += L) {
-      const B d = B::load_aligned(dbuf + j);
-      std::uint64_t bits = strict ? bitmask(d < tau_b) : bitmask(d <= tau_b);
-      if (bits == 0) continue;
-      bits &= last_mask(j);
-      detail::append_lanes<Key>(bits, dbuf + j, j, keys.data(), count);
-      if (count > capacity - L) {
-        cut();
-        tau_b = B(tau);
-      }
-    }
+    for (Index j = 0; j < n; j += L) keep(B::load_aligned(dbuf + j), j);
   }
   const Index kept = std::min<Index>(count, K);
   if (count > kept) std::nth_element(keys.begin(), keys.begin() + (kept - 1), keys.begin() + count);
