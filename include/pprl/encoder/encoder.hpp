@@ -24,7 +24,13 @@ template <int D, int Depth, int Heads, int MlpRatio, class Style = nn::Normalise
 struct Transformer {
   static constexpr int width = D;
   static constexpr int depth = Depth;
+  static constexpr int heads = Heads;
+  static constexpr int mlp_ratio = MlpRatio;
+  using scalar_type = T;
   using Block = nn::TransformerBlock<D, Heads, MlpRatio, Style, Act, T>;
+  /// The same stack with another depth (the PPRL+Aux decoder mirrors the encoder's blocks).
+  template <int NewDepth>
+  using with_depth = Transformer<D, NewDepth, Heads, MlpRatio, Style, Act, T>;
   std::array<Block, Depth> blocks;
 
   /// Block inputs (x + pos) and block caches.
@@ -105,6 +111,8 @@ class PointPatchEncoder {
   static constexpr int K = GrouperT::group_size;
   static constexpr int P = Tokenizer::point_features;
   static constexpr int state_dim = StateDim;
+  using TransformerType = TransformerT;
+  using PaddingType = PaddingT;
   static constexpr int output_width = StateDim > 0 ? 2 * D : D;
   static_assert(Tokenizer::token_width == TransformerT::width,
                 "PointPatchEncoder: the tokenizer's token width differs from the transformer's width");
@@ -163,24 +171,13 @@ class PointPatchEncoder {
                                            "] (one state vector of length ", StateDim, " per cloud), got [",
                                            state.rows(), " x ", state.cols(), "]"));
     }
-    c.centres = sampler.sample(batch, rng);
-    c.groups = grouper.group(batch, c.centres);
-    const Eigen::Index G = static_cast<Eigen::Index>(c.centres.values.size());
+    const Eigen::Index G = make_patches(batch, c.centres, c.groups, c.points, /*validated=*/true);
     Eigen::Index L = 0;
     for (Index b = 0; b < B; ++b) L = std::max<Eigen::Index>(L, c.centres.count(b));
     c.batch = B;
     c.length = L;
     c.patches = G;
-    // patch points: xyz relative to the centre (+ the point's rgb)
-    MatMap<T> pts = c.points.view(G * K, P);
-    for (Eigen::Index g = 0; g < G; ++g) {
-      const S* ctr = batch.data + c.centres.values[g] * W;
-      for (int s = 0; s < K; ++s) {
-        const S* p = batch.data + c.groups[g * K + s] * W;
-        for (int k = 0; k < 3; ++k) pts(g * K + s, k) = static_cast<T>(p[k] - ctr[k]);
-        for (int k = 3; k < P; ++k) pts(g * K + s, k) = static_cast<T>(p[k]);
-      }
-    }
+    const MatMap<T> pts = c.points.view(G * K, P);
     MatMap<T> tok = c.tokens.view(G, D);
     tokenizer.forward(pts, tok, K, mode, &c.tokenizer);
     // pad to [B, L]: tokens and centres hold the padding value; mask the padding when the policy says so
@@ -218,6 +215,30 @@ class PointPatchEncoder {
     static_assert(StateDim == 0, "PointPatchEncoder: this encoder needs a state; pass one");
     Mat<T> none(batch.size(), 0);
     forward(batch, none, out, mode, cache);
+  }
+
+  /// Patches a batch: samples the centres (global point indices, per cloud), groups K points around each, and
+  /// writes the patch points [patches*K, P] (xyz relative to the centre, then the point's rgb when P is 6).
+  /// Validates the batch unless told it already was. Returns the number of patches. The PPRL+Aux reconstruction
+  /// patches with this too (its own call, so a random start differs from the embedding's, as in the reference).
+  template <int W, class S>
+  Eigen::Index make_patches(CloudBatchView<W, S> batch, kernels::RaggedIndices& centres, std::vector<Index>& groups,
+                            Workspace<T>& points, bool validated = false) {
+    static_assert(P == 3 || W == 6, "PointPatchEncoder: a tokenizer with colour (P = 6) needs xyz+rgb clouds");
+    if (!validated) validate(batch);
+    centres = sampler.sample(batch, rng);
+    groups = grouper.group(batch, centres);
+    const Eigen::Index G = static_cast<Eigen::Index>(centres.values.size());
+    MatMap<T> pts = points.view(G * K, P);
+    for (Eigen::Index g = 0; g < G; ++g) {
+      const S* ctr = batch.data + centres.values[g] * W;
+      for (int s = 0; s < K; ++s) {
+        const S* p = batch.data + groups[g * K + s] * W;
+        for (int k = 0; k < 3; ++k) pts(g * K + s, k) = static_cast<T>(p[k] - ctr[k]);
+        for (int k = 3; k < P; ++k) pts(g * K + s, k) = static_cast<T>(p[k]);
+      }
+    }
+    return G;
   }
 
   /// Accumulates every parameter gradient from the gradient of the output [B, output_width].
