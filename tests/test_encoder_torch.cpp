@@ -17,7 +17,7 @@
 #include <cmath>
 #include <numbers>
 
-#include "nn_testing.hpp"
+#include "torch_fixture.hpp"
 #include "pprl/encoder/encoder.hpp"
 
 using namespace pprl;
@@ -26,33 +26,6 @@ using nn::Mat;
 using nn::Mode;
 
 namespace {
-
-std::uint32_t crc32(const std::string& s) {
-  std::uint32_t c = 0xFFFFFFFFu;
-  for (unsigned char ch : s) {
-    c ^= ch;
-    for (int k = 0; k < 8; ++k) c = (c >> 1) ^ (0xEDB88320u & (0u - (c & 1u)));
-  }
-  return c ^ 0xFFFFFFFFu;
-}
-
-// The script's deterministic_value: an exact integer phase, libm sin, a scale per kind of parameter.
-template <class Module>
-void fill_deterministic(Module& m) {
-  m.for_each_param([](const std::string& name, nn::Param<float>& p) {
-    const std::uint32_t crc = crc32(name);
-    const bool norm_weight = p.shape.size() == 1 && name.size() > 7 && name.ends_with(".weight");
-    const bool bias = name.ends_with("bias");
-    const double scale = p.shape.size() == 2 ? 1.0 / std::sqrt(static_cast<double>(p.shape[1])) : 0.1;
-    for (Eigen::Index i = 0; i < p.size(); ++i) {
-      const auto k = static_cast<std::uint32_t>(i + 1);
-      const std::uint32_t u = crc + 2654435769u * (k * k);
-      const double s = std::sin(static_cast<double>(u) * (2.0 * std::numbers::pi / 4294967296.0));
-      const double v = norm_weight ? 1.0 + 0.1 * s : bias ? 0.1 * s : scale * s;
-      p.value.data()[i] = static_cast<float>(v);
-    }
-  });
-}
 
 io::SafeTensors load(const std::string& name) {
   return io::SafeTensors::load(std::string(PPRL_TEST_DATA_DIR) + "/encoder/" + name + ".safetensors");
@@ -69,7 +42,7 @@ void check_case(const std::string& name) {
   const Index B = batch.size();
   Rng rng(0);
   Enc enc(rng);
-  fill_deterministic(enc);
+  pprl::test::fill_deterministic(enc);
   Mat<float> state(B, std::max(Enc::state_dim, 0));
   if constexpr (Enc::state_dim > 0) state = pprl::test::tensor(st, "state", B, Enc::state_dim);
   Mat<float> out(B, Enc::output_width);
@@ -92,36 +65,8 @@ void check_case(const std::string& name) {
 
   nn::zero_grad(enc);
   enc.backward(pprl::test::tensor(st, "grad_output", B, Enc::output_width), cache);
-  int checked = 0;
-  enc.for_each_param([&](const std::string& n, nn::Param<float>& p) {
-    INFO("parameter ", n);
-    const double tol = n.starts_with("tokenizer.") ? 5e-3 : 1e-4;
-    if (st.contains("grad." + n)) {
-      const auto ref = pprl::test::tensor(st, "grad." + n, p.value.rows(), p.value.cols());
-      if (ref.cwiseAbs().maxCoeff() < 2e-4f) {  // zero in exact arithmetic
-        CHECK(p.grad.cwiseAbs().maxCoeff() < 2e-4f);
-      } else {
-        PPRL_CHECK_CLOSE(p.grad, ref, tol);
-      }
-    } else {
-      const auto idx = st.get<std::int64_t>("grad_index." + n);
-      const auto ref = st.get<float>("grad_sample." + n);
-      Mat<float> ours(1, static_cast<Eigen::Index>(idx.size())), theirs(1, static_cast<Eigen::Index>(idx.size()));
-      for (std::size_t i = 0; i < idx.size(); ++i) {
-        ours(0, static_cast<Eigen::Index>(i)) = p.grad.data()[idx[i]];
-        theirs(0, static_cast<Eigen::Index>(i)) = ref[i];
-      }
-      PPRL_CHECK_CLOSE(ours, theirs, tol);
-      if (std::getenv("PPRL_DEBUG")) {
-        Eigen::Index w, w0;
-        (ours - theirs).cwiseAbs().maxCoeff(&w0, &w);
-        std::printf("%s worst sample %ld (flat %ld): %g vs %g, max |ref| %g\n", n.c_str(), (long)w, (long)idx[w], ours(0, w), theirs(0, w), theirs.cwiseAbs().maxCoeff());
-      }
-      const double norm = st.get<double>("grad_norm." + n)[0];
-      CHECK(p.grad.template cast<double>().norm() == doctest::Approx(norm).epsilon(tol));
-    }
-    ++checked;
-  });
+  const int checked = pprl::test::check_gradients(
+      st, enc, [](const std::string& n) { return n.starts_with("tokenizer.") ? 5e-3 : 1e-4; });
   CHECK(checked > 40);
 
   Mat<float> out_eval(B, Enc::output_width);

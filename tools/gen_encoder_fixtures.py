@@ -233,39 +233,47 @@ class Tokenizer(nn.Module):
 
 
 class BlockMLP(nn.Module):
-    def __init__(self):
+    """PyG MLP([384, 1152, 384], gelu): dropout (PPRL+Aux: 0.1) after the GELU only, none after the last Linear."""
+
+    def __init__(self, dropout=0.0):
         super().__init__()
+        self.dropout = dropout
         self.lins = nn.ModuleList([nn.Linear(D, MLP_RATIO * D), nn.Linear(MLP_RATIO * D, D)])
 
     def forward(self, x):
-        return self.lins[1](nn.functional.gelu(self.lins[0](x), approximate="none"))
+        h = nn.functional.gelu(self.lins[0](x), approximate="none")
+        if self.dropout > 0:
+            h = nn.functional.dropout(h, self.dropout, self.training)
+        return self.lins[1](h)
 
 
 class Block(nn.Module):
     """Normalised-residual block: h = LN1(x); h += MHA(h); h2 = LN2(h); out = h2 + MLP(h2)."""
 
-    def __init__(self):
+    def __init__(self, dropout=0.0):  # dropout: attention probabilities and MLP (PPRL 0, PPRL+Aux 0.1)
         super().__init__()
         self.norm1 = nn.LayerNorm(D, eps=LN_EPS)
-        self.attn = nn.MultiheadAttention(D, HEADS, dropout=0.0, bias=True, batch_first=True)
+        self.attn = nn.MultiheadAttention(D, HEADS, dropout=dropout, bias=True, batch_first=True)
         self.norm2 = nn.LayerNorm(D, eps=LN_EPS)
-        self.mlp = BlockMLP()
+        self.mlp = BlockMLP(dropout)
 
-    def forward(self, x):
+    def forward(self, x, attn_mask=None, key_padding_mask=None):
         h = self.norm1(x)
-        h = h + self.attn(h, h, h, need_weights=False)[0]  # no masks (reference)
+        # no masks in the reference RL path; the PPRL+Aux reconstruction passes both (True = masked)
+        h = h + self.attn(h, h, h, need_weights=False, attn_mask=attn_mask,
+                          key_padding_mask=key_padding_mask)[0]
         h2 = self.norm2(h)
         return h2 + self.mlp(h2)
 
 
 class TransformerEncoder(nn.Module):
-    def __init__(self):
+    def __init__(self, dropout=0.0):
         super().__init__()
-        self.blocks = nn.ModuleList([Block() for _ in range(DEPTH)])
+        self.blocks = nn.ModuleList([Block(dropout) for _ in range(DEPTH)])
 
-    def forward(self, x, pos):
+    def forward(self, x, pos, attn_mask=None, key_padding_mask=None):
         for blk in self.blocks:
-            x = blk(x + pos)
+            x = blk(x + pos, attn_mask, key_padding_mask)
         return x  # no final norm
 
 
@@ -293,26 +301,34 @@ def sincos_pe(p):
 
 
 class Encoder(nn.Module):
-    def __init__(self, point_dim, state_dim):
+    def __init__(self, point_dim, state_dim, dropout=0.0):
         super().__init__()
         self.point_dim, self.state_dim = point_dim, state_dim
         self.tokenizer = Tokenizer(point_dim)
-        self.transformer_encoder = TransformerEncoder()
+        self.transformer_encoder = TransformerEncoder(dropout)
         self.pooling = SequencePooling()
         if state_dim > 0:
             self.state_embedder = nn.Linear(state_dim, D)
 
-    def forward(self, points, centres, centre_offsets, groups, state=None):
-        """points [sumN, P]; centres [sumG], groups [sumG, 32] global indices. Returns (out, tokens)."""
+    def neighbourhoods(self, points, centres, groups):
+        """[S, 32, P] patch points: [xyz - centre, rgb] (P = 6) or xyz - centre (P = 3)."""
         xyz = points[:, :3]
         rel = xyz[groups] - xyz[centres][:, None, :]  # [S, 32, 3]
-        feats = torch.cat([rel, points[groups][..., 3:]], dim=-1) if self.point_dim == 6 else rel
+        return torch.cat([rel, points[groups][..., 3:]], dim=-1) if self.point_dim == 6 else rel
+
+    def forward(self, points, centres, centre_offsets, groups, state=None, padding_value=0.0):
+        """points [sumN, P]; centres [sumG], groups [sumG, 32] global indices. Returns (out, tokens).
+
+        padding_value: 0.0 (PPRL's Tokenizer) or -1.0 (PPRL+Aux's GPTTokenizer), tokens and centres.
+        """
+        xyz = points[:, :3]
+        feats = self.neighbourhoods(points, centres, groups)
         tokens = self.tokenizer(feats)  # [S, D]
         counts = (centre_offsets[1:] - centre_offsets[:-1]).tolist()
         x = nn.utils.rnn.pad_sequence(list(torch.split(tokens, counts)), batch_first=True,
-                                      padding_value=0.0)  # [B, Gmax, D]
+                                      padding_value=padding_value)  # [B, Gmax, D]
         c = nn.utils.rnn.pad_sequence(list(torch.split(xyz[centres], counts)), batch_first=True,
-                                      padding_value=0.0)  # [B, Gmax, 3]
+                                      padding_value=padding_value)  # [B, Gmax, 3]
         x = self.transformer_encoder(x, sincos_pe(c))
         e = self.pooling(x)
         if self.state_dim > 0:
@@ -345,6 +361,20 @@ def expected_param_count(point_dim, state_dim):
 
 
 BN_PREFIXES = ("tokenizer.mlp_1.norms.0", "tokenizer.mlp_2.norms.0")
+
+
+def store_grad(t, n, g):
+    """Add the gradient g of parameter n to the tensor dict t: in full, or sampled (see the docstring)."""
+    if g.numel() <= GRAD_FULL_MAX:
+        t["grad." + n] = g
+    else:
+        flat = g.reshape(-1)
+        idx = torch.arange(0, g.numel(), g.numel() // GRAD_SAMPLES, dtype=torch.int64)
+        g64 = flat.double()
+        t["grad_sample." + n] = flat[idx].clone()
+        t["grad_index." + n] = idx
+        t["grad_norm." + n] = g64.norm().reshape(1).float()
+        t["grad_sum." + n] = g64.sum().reshape(1).float()
 
 
 # --------------------------------------------------------------------------- #
@@ -415,16 +445,7 @@ def make_case(name, point_dim, state_dim, sizes):
         assert p.grad is not None, f"{name}: no grad for {n}"
         g = p.grad.detach().clone()
         grads[n] = g
-        if g.numel() <= GRAD_FULL_MAX:
-            t["grad." + n] = g
-        else:
-            flat = g.reshape(-1)
-            idx = torch.arange(0, g.numel(), g.numel() // GRAD_SAMPLES, dtype=torch.int64)
-            g64 = flat.double()
-            t["grad_sample." + n] = flat[idx].clone()
-            t["grad_index." + n] = idx
-            t["grad_norm." + n] = g64.norm().reshape(1).float()
-            t["grad_sum." + n] = g64.sum().reshape(1).float()
+        store_grad(t, n, g)
     for bn in BN_PREFIXES:
         t[bn + ".running_mean_after"] = sd[bn + ".running_mean"].clone()
         t[bn + ".running_var_after"] = sd[bn + ".running_var"].clone()
