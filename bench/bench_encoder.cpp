@@ -3,9 +3,12 @@
 // embedding at batch 128 and 512 in training mode. GFLOP/s counts the matrix products our algorithm performs
 // (1.62 GFLOP per sample forward with the patch-max split; the reference's 2.0 GFLOP without it is the "floor"
 // figure of spec/performance.md), backward twice the forward. The PyTorch peer is bench/torch_encoder.py.
+// PPRL+Aux at batch 128: the RL embedding and the masked reconstruction (its own patching and tokenizer pass,
+// the 3 shared blocks masked, 3 decoder blocks, head, Chamfer + colour loss), dropout 0.1, both backwards; its
+// peer is bench/torch_aux.py.
 #include <benchmark/benchmark.h>
 
-#include "pprl/encoder/encoder.hpp"
+#include "pprl/aux/reconstruction.hpp"
 
 #if defined(_OPENMP)
 #include <omp.h>
@@ -22,6 +25,10 @@ using Encoder = PointPatchEncoder<FarthestPointSampler<Ratio<1, 16>, RandomStart
                                   MiniPointNet<6, 384>, Transformer<384, 3, 6, 3>, nn::SequencePooling<384>, 47,
                                   MaskedPadding>;
 
+using AuxEncoder = aux::AuxPointPatchEncoder<
+    PointPatchEncoder<FarthestPointSampler<Ratio<1, 16>, RandomStart>, KnnGrouper<32>, MiniPointNet<6, 384>,
+                      Transformer<384, 3, 6, 3>, nn::SequencePooling<384>, 47, ReferencePadding<-1>>>;
+
 void set_threads(int t) {
 #if defined(_OPENMP)
   omp_set_num_threads(t);
@@ -29,10 +36,13 @@ void set_threads(int t) {
   Eigen::setNbThreads(t);
 }
 
-double forward_flops_per_sample() {
-  const double tokenizer = 1600.0 * MiniPointNet<6, 384>::macs_per_point(32);
-  const double blocks = 50.0 * 3 * Transformer<384, 3, 6, 3>::Block::linear_macs_per_token() + 3 * 2.0 * 50 * 50 * 384;
-  return 2.0 * (tokenizer + blocks + 384.0 * 47);
+constexpr double tokenizer_macs = 1600.0 * MiniPointNet<6, 384>::macs_per_point(32);
+constexpr double blocks_macs = 50.0 * 3 * Transformer<384, 3, 6, 3>::Block::linear_macs_per_token() +
+                               3 * 2.0 * 50 * 50 * 384;
+double forward_flops_per_sample() { return 2.0 * (tokenizer_macs + blocks_macs + 384.0 * 47); }
+// embedding + reconstruction: two tokenizer passes, the blocks three times (RL, masked encoder, decoder), the head
+double aux_forward_flops_per_sample() {
+  return 2.0 * (2 * tokenizer_macs + 3 * blocks_macs + 384.0 * 47 + 50.0 * 384 * 192);
 }
 
 CloudBatch<6> make_batch(Index B, std::uint64_t seed) {
@@ -83,11 +93,36 @@ void BM_encoder_forward_backward(benchmark::State& state) {
       benchmark::Counter(3.0 * B * forward_flops_per_sample() * 1e-9, benchmark::Counter::kIsIterationInvariantRate);
 }
 
+void BM_aux_forward_backward(benchmark::State& state) {
+  const Index B = state.range(0);
+  set_threads(static_cast<int>(state.range(1)));
+  Rng rng(1);
+  AuxEncoder model(rng, 2);  // the reference's dropout 0.1
+  const auto batch = make_batch(B, 3);
+  Mat<float> st = Mat<float>::Random(B, 47), out(B, 768), dout = Mat<float>::Random(B, 768);
+  AuxEncoder::Encoder::Cache cache;
+  AuxEncoder::Reconstruction::Cache aux_cache;
+  auto step = [&] {
+    model.encoder.forward(batch.view(), st, out, Mode::train, &cache);
+    const auto loss = model.aux.forward(model.encoder, batch.view(), Mode::train, aux_cache);
+    model.encoder.backward(dout, cache);
+    model.aux.backward(model.encoder, aux_cache);
+    benchmark::DoNotOptimize(loss.total);
+  };
+  step();  // warm-up
+  for (auto _ : state) step();
+  state.counters["GFLOP/s"] = benchmark::Counter(3.0 * B * aux_forward_flops_per_sample() * 1e-9,
+                                                 benchmark::Counter::kIsIterationInvariantRate);
+}
+
 }  // namespace
 
 BENCHMARK(BM_encoder_forward_batch1)->Arg(1)->Arg(2)->ArgNames({"threads"})->UseRealTime()
     ->Unit(benchmark::kMillisecond);
 BENCHMARK(BM_encoder_forward_backward)->ArgsProduct({{128, 512}, {1, 2}})->ArgNames({"B", "threads"})
     ->UseRealTime()->Unit(benchmark::kMillisecond);
+
+BENCHMARK(BM_aux_forward_backward)->ArgsProduct({{128}, {1, 2}})->ArgNames({"B", "threads"})->UseRealTime()
+    ->Unit(benchmark::kMillisecond);
 
 BENCHMARK_MAIN();
