@@ -115,6 +115,26 @@ void BM_aux_forward_backward(benchmark::State& state) {
                                                  benchmark::Counter::kIsIterationInvariantRate);
 }
 
+// The reconstruction alone: its patching and tokenizer pass, masked encoder, decoder, head, loss, backward.
+void BM_aux_loss_forward_backward(benchmark::State& state) {
+  const Index B = state.range(0);
+  set_threads(static_cast<int>(state.range(1)));
+  Rng rng(1);
+  AuxEncoder model(rng, 2);
+  const auto batch = make_batch(B, 3);
+  AuxEncoder::Reconstruction::Cache aux_cache;
+  auto step = [&] {
+    const auto loss = model.aux.forward(model.encoder, batch.view(), Mode::train, aux_cache);
+    model.aux.backward(model.encoder, aux_cache);
+    benchmark::DoNotOptimize(loss.total);
+  };
+  step();
+  for (auto _ : state) step();
+  const double flops = 2.0 * (tokenizer_macs + 2 * blocks_macs + 50.0 * 384 * 192);
+  state.counters["GFLOP/s"] =
+      benchmark::Counter(3.0 * B * flops * 1e-9, benchmark::Counter::kIsIterationInvariantRate);
+}
+
 }  // namespace
 
 BENCHMARK(BM_encoder_forward_batch1)->Arg(1)->Arg(2)->ArgNames({"threads"})->UseRealTime()
@@ -123,6 +143,9 @@ BENCHMARK(BM_encoder_forward_backward)->ArgsProduct({{128, 512}, {1, 2}})->ArgNa
     ->UseRealTime()->Unit(benchmark::kMillisecond);
 
 BENCHMARK(BM_aux_forward_backward)->ArgsProduct({{128}, {1, 2}})->ArgNames({"B", "threads"})->UseRealTime()
+    ->Unit(benchmark::kMillisecond);
+
+BENCHMARK(BM_aux_loss_forward_backward)->ArgsProduct({{128}, {1, 2}})->ArgNames({"B", "threads"})->UseRealTime()
     ->Unit(benchmark::kMillisecond);
 
 BENCHMARK_MAIN();

@@ -14,6 +14,7 @@ after the MLP's GELU in every block, train mode (BN batch statistics). One timed
 The patching (FPS from index 0 + kNN 32) is computed beforehand in NumPy and NOT timed, which favours PyTorch
 (the reference runs torch_cluster's FPS/kNN each step). The Morton order and the masks are computed inside the
 timed region, in torch, as the reference does. The weights are torch's default initialisation.
+--aux-only times the reconstruction alone (its tokenizer call, blocks, head, loss, backward).
 Prints each repetition and the median over --reps (after one warm-up iteration), then a parseable line
 `torch_aux B=<batch> threads=<threads> median_s=<seconds>`.
 
@@ -38,6 +39,8 @@ def main():
     ap.add_argument("--batch", type=int, default=128)
     ap.add_argument("--reps", type=int, default=3)
     ap.add_argument("--warmup", type=int, default=1)
+    ap.add_argument("--aux-only", action="store_true",
+                    help="time the reconstruction alone (no RL embedding), forward + backward of the aux loss")
     args = ap.parse_args()
     torch.set_num_threads(args.threads)
     torch.manual_seed(0)
@@ -53,9 +56,12 @@ def main():
 
     def step():
         model.zero_grad(set_to_none=False)
-        emb, _ = model(pts, centres, centre_offsets, groups, state=state, padding_value=aux.PADDING)
         r = aux.aux_forward(model, pts, centres, centre_offsets, groups)
-        ((emb * g).sum() + r["loss"]).backward()
+        if args.aux_only:
+            r["loss"].backward()
+        else:
+            emb, _ = model(pts, centres, centre_offsets, groups, state=state, padding_value=aux.PADDING)
+            ((emb * g).sum() + r["loss"]).backward()
         return r["loss"].item()
 
     for i in range(args.warmup):
@@ -69,9 +75,9 @@ def main():
         ts.append(time.perf_counter() - t0)
         print(f"rep {i}: {ts[-1]:.2f} s (aux loss {loss:.4f})", flush=True)
     med = statistics.median(ts)
-    print(f"PPRL+Aux training step (RL embedding + aux loss, forward + backward) B={B}: median {med:.2f} s "
-          f"over {args.reps} reps")
-    print(f"torch_aux B={B} threads={args.threads} median_s={med:.3f}")
+    what = "aux loss alone" if args.aux_only else "RL embedding + aux loss"
+    print(f"PPRL+Aux training step ({what}, forward + backward) B={B}: median {med:.2f} s over {args.reps} reps")
+    print(f"torch_aux B={B} threads={args.threads} aux_only={int(args.aux_only)} median_s={med:.3f}")
 
 
 if __name__ == "__main__":

@@ -4,12 +4,14 @@
 #include <doctest/doctest.h>
 
 #include <algorithm>
+#include <filesystem>
 #include <limits>
 #include <set>
 
 #include "cloud_gen.hpp"
 #include "nn_testing.hpp"
 #include "pprl/aux/reconstruction.hpp"
+#include "pprl/io/state_dict.hpp"
 
 using namespace pprl;
 using namespace pprl::encoder;
@@ -281,4 +283,30 @@ TEST_CASE("PPRL+Aux: Morton order, shifted input, and bad input") {
     CHECK_THROWS_WITH_AS(aux.forward(enc, bad.view(), Mode::train, c), "cloud 0: point 3 has a NaN coordinate (z)",
                          InvalidArgument);
   }
+}
+
+TEST_CASE("PPRL+Aux checkpoints: save, load into a fresh model, same loss; a mismatched shape is refused") {
+  using Enc = SmallEncoder<6>;
+  using Model = AuxPointPatchEncoder<Enc, 1>;
+  Rng a(21), b(22);
+  Model trained(a, 1, 0.0), fresh(b, 1, 0.0);
+  const auto batch = make_batch({40, 56}, 50);
+  Model::Reconstruction::Cache c1, c2;
+  const double l1 = trained.aux.forward(trained.encoder, batch.view(), Mode::eval, c1).total;
+  const std::vector<char> mask(c1.masks.random(), c1.masks.random() + 2 * 7);
+  const auto path = std::filesystem::temp_directory_path() / "pprl_test_aux_checkpoint.safetensors";
+  io::save_state_dict(trained, path);
+  CHECK(fresh.aux.forward(fresh.encoder, batch.view(), Mode::eval, c2, reinterpret_cast<const bool*>(mask.data())).total != doctest::Approx(l1));
+  io::load_state_dict(fresh, path);
+  CHECK(fresh.aux.forward(fresh.encoder, batch.view(), Mode::eval, c2, reinterpret_cast<const bool*>(mask.data())).total == l1);
+  // a checkpoint of another configuration (a decoder of width 12 but 2 blocks) names what is missing
+  using Other = AuxPointPatchEncoder<Enc, 2>;
+  Rng d(23);
+  Other other(d, 1, 0.0);
+  const auto other_path = std::filesystem::temp_directory_path() / "pprl_test_aux_other.safetensors";
+  io::save_state_dict(other, other_path);
+  CHECK_THROWS_WITH_AS(io::load_state_dict(fresh, other_path),
+                       doctest::Contains("gpt_decoder.transformer_decoder.blocks.1"), Error);
+  std::filesystem::remove(path);
+  std::filesystem::remove(other_path);
 }
