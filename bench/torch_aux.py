@@ -16,7 +16,7 @@ The patching (FPS from index 0 + kNN 32) is computed beforehand in NumPy and NOT
 timed region, in torch, as the reference does. The weights are torch's default initialisation.
 --aux-only times the reconstruction alone (its tokenizer call, blocks, head, loss, backward).
 Prints each repetition and the median over --reps (after one warm-up iteration), then a parseable line
-`torch_aux B=<batch> threads=<threads> median_s=<seconds>`.
+`torch_aux B=<batch> threads=<threads> aux_only=<0|1> median_s=<seconds>`.
 
     OPENBLAS_CORETYPE=Cooperlake /usr/bin/python3 bench/torch_aux.py --threads 1 --reps 3
 """

@@ -6,6 +6,8 @@
 #include <algorithm>
 #include <filesystem>
 #include <limits>
+#include <memory>
+#include <span>
 #include <set>
 
 #include "cloud_gen.hpp"
@@ -30,6 +32,13 @@ template <int P>
 using SmallEncoder = PointPatchEncoder<FarthestPointSampler<Ratio<1, 8>>, KnnGrouper<8>, MiniPointNet<P, 12, double>,
                                        Transformer<12, 2, 3, 2, nn::NormalisedResidual, nn::GELU, double>,
                                        nn::SequencePooling<12, double>, 0, ReferencePadding<-1>>;
+
+// A recorded mask as an owned bool array.
+std::unique_ptr<bool[]> copy_bools(const bool* src, std::size_t n) {
+  std::unique_ptr<bool[]> out(new bool[n]);
+  std::copy(src, src + n, out.get());
+  return out;
+}
 
 CloudBatch<6> make_batch(std::initializer_list<Index> sizes, std::uint64_t seed) {
   CloudBatch<6> b;
@@ -110,17 +119,22 @@ TEST_CASE("masks: kept prefix, the masked fraction, causality, self-attention, p
   GptMasks replay;
   replay.build_from(counts, L, m.random());
   CHECK(std::equal(m.attn(), m.attn() + 4 * L * L, replay.attn()));
-  std::vector<char> bad(m.random(), m.random() + 4 * L);
+  auto bad = copy_bools(m.random(), static_cast<std::size_t>(4 * L));
   bad[1 * L + 2] = true;  // a kept-first position of sample 1
-  CHECK_THROWS_WITH_AS(replay.build_from(counts, L, reinterpret_cast<const bool*>(bad.data())),
-                       doctest::Contains("sample 1 hides position 2"), InvalidArgument);
+  CHECK_THROWS_WITH_AS(replay.build_from(counts, L, bad.get()), doctest::Contains("sample 1 hides position 2"),
+                       InvalidArgument);
   bad[1 * L + 2] = false;
-  const auto it = std::find(bad.begin() + 3 * L, bad.begin() + 3 * L + 6, char(1));
-  REQUIRE(it != bad.begin() + 3 * L + 6);
+  bool* it = std::find(bad.get() + 3 * L, bad.get() + 3 * L + 6, true);
+  REQUIRE(it != bad.get() + 3 * L + 6);
   *it = false;
-  CHECK_THROWS_WITH_AS(replay.build_from(counts, L, reinterpret_cast<const bool*>(bad.data())),
+  CHECK_THROWS_WITH_AS(replay.build_from(counts, L, bad.get()),
                        doctest::Contains("sample 3 hides 3 of its 6 real tokens"), InvalidArgument);
   CHECK_THROWS_AS(m.build({0}, 4, rng), InvalidArgument);
+  // ratios outside [0, 1) would overrun the rows: refused, naming the setting
+  CHECK_THROWS_WITH_AS(m.build(counts, L, rng, MaskOptions{1.0f, 0.15f}),
+                       doctest::Contains("mask_ratio must be in [0, 1), got 1"), InvalidArgument);
+  CHECK_THROWS_WITH_AS(m.build(counts, L, rng, MaskOptions{0.7f, -0.1f}),
+                       doctest::Contains("keep_first_ratio must be in [0, 1)"), InvalidArgument);
 }
 
 namespace {
@@ -200,8 +214,8 @@ void check_aux_gradients() {
   const auto batch = make_batch({40, 56, 48}, 30);  // 5, 7 and 6 patches: padded, varied mask counts
   typename Aux::Cache cache;
   aux.forward(enc, batch.view(), Mode::train, cache);
-  const std::vector<char> recorded(cache.masks.random(), cache.masks.random() + 3 * 7);
-  const bool* rm = reinterpret_cast<const bool*>(recorded.data());
+  const auto recorded = copy_bools(cache.masks.random(), 3 * 7);
+  const std::span<const bool> rm(recorded.get(), 3 * 7);
   auto loss = [&] { return aux.forward(enc, batch.view(), Mode::train, cache, rm).total; };
   const double l0 = loss();
   CHECK(std::isfinite(l0));
@@ -275,6 +289,26 @@ TEST_CASE("PPRL+Aux: Morton order, shifted input, and bad input") {
     CHECK_THROWS_WITH_AS(aux.forward(enc, small.view(), Mode::train, c),
                          "PointPatchEncoder: cloud 1 has 7 points, fewer than the patch size 8", InvalidArgument);
   }
+  SUBCASE("a recorded mask that does not fit the batch changes nothing") {
+    const Rng fps_before = enc.rng;
+    const auto mean_before = enc.tokenizer.bn1.running_mean.value;
+    std::unique_ptr<bool[]> wrong(new bool[13]());
+    CHECK_THROWS_WITH_AS(aux.forward(enc, batch.view(), Mode::train, c, std::span<const bool>(wrong.get(), 13)),
+                         "MaskedReconstruction: the random mask has 13 values; this batch needs 2 x 7 = 14",
+                         ShapeError);
+    std::unique_ptr<bool[]> kept(new bool[14]());
+    kept[0] = true;  // one masked token where sample 0 (5 patches) needs int(5 * 0.7) = 3
+    CHECK_THROWS_WITH_AS(aux.forward(enc, batch.view(), Mode::train, c, std::span<const bool>(kept.get(), 14)),
+                         doctest::Contains("sample 0 hides 1 of its 5 real tokens"), InvalidArgument);
+    CHECK(enc.tokenizer.bn1.running_mean.value == mean_before);
+    Rng a = enc.rng, b2 = fps_before;
+    CHECK(a() == b2());
+  }
+  SUBCASE("an empty batch") {
+    CloudBatch<6> empty;
+    CHECK_THROWS_WITH_AS(aux.forward(enc, empty.view(), Mode::train, c), "MaskedReconstruction: the batch has no clouds",
+                         InvalidArgument);
+  }
   SUBCASE("NaN coordinates") {
     auto cloud = pprl::test::make_cloud<6>(40, pprl::test::Shape::uniform, 1);
     cloud(3, 2) = std::numeric_limits<float>::quiet_NaN();
@@ -285,7 +319,7 @@ TEST_CASE("PPRL+Aux: Morton order, shifted input, and bad input") {
   }
 }
 
-TEST_CASE("PPRL+Aux checkpoints: save, load into a fresh model, same loss; a mismatched shape is refused") {
+TEST_CASE("PPRL+Aux checkpoints: save, load into a fresh model, same loss; another configuration is refused") {
   using Enc = SmallEncoder<6>;
   using Model = AuxPointPatchEncoder<Enc, 1>;
   Rng a(21), b(22);
@@ -293,13 +327,14 @@ TEST_CASE("PPRL+Aux checkpoints: save, load into a fresh model, same loss; a mis
   const auto batch = make_batch({40, 56}, 50);
   Model::Reconstruction::Cache c1, c2;
   const double l1 = trained.aux.forward(trained.encoder, batch.view(), Mode::eval, c1).total;
-  const std::vector<char> mask(c1.masks.random(), c1.masks.random() + 2 * 7);
+  const auto recorded = copy_bools(c1.masks.random(), 2 * 7);
+  const std::span<const bool> mask(recorded.get(), 2 * 7);
   const auto path = std::filesystem::temp_directory_path() / "pprl_test_aux_checkpoint.safetensors";
   io::save_state_dict(trained, path);
-  CHECK(fresh.aux.forward(fresh.encoder, batch.view(), Mode::eval, c2, reinterpret_cast<const bool*>(mask.data())).total != doctest::Approx(l1));
+  CHECK(fresh.aux.forward(fresh.encoder, batch.view(), Mode::eval, c2, mask).total != doctest::Approx(l1));
   io::load_state_dict(fresh, path);
-  CHECK(fresh.aux.forward(fresh.encoder, batch.view(), Mode::eval, c2, reinterpret_cast<const bool*>(mask.data())).total == l1);
-  // a checkpoint of another configuration (a decoder of width 12 but 2 blocks) names what is missing
+  CHECK(fresh.aux.forward(fresh.encoder, batch.view(), Mode::eval, c2, mask).total == l1);
+  // a checkpoint of another configuration (a second decoder block) names the tensor the model lacks
   using Other = AuxPointPatchEncoder<Enc, 2>;
   Rng d(23);
   Other other(d, 1, 0.0);
@@ -309,4 +344,49 @@ TEST_CASE("PPRL+Aux checkpoints: save, load into a fresh model, same loss; a mis
                        doctest::Contains("gpt_decoder.transformer_decoder.blocks.1"), Error);
   std::filesystem::remove(path);
   std::filesystem::remove(other_path);
+}
+
+TEST_CASE("a training step's order (RL forward, aux forward, RL backward, aux backward) adds the two gradients") {
+  using Enc = PointPatchEncoder<FarthestPointSampler<Ratio<1, 8>>, KnnGrouper<8>, MiniPointNet<6, 12, double>,
+                                Transformer<12, 2, 3, 2, nn::NormalisedResidual, nn::GELU, double>,
+                                nn::SequencePooling<12, double>, 5, ReferencePadding<-1>>;
+  using Model = AuxPointPatchEncoder<Enc, 1>;
+  Rng init(31);
+  Model model(init, 1, 0.0);
+  const auto batch = make_batch({40, 56}, 60);
+  Mat<double> state = Mat<double>::Random(2, 5), out(2, 24), dout = Mat<double>::Random(2, 24);
+  Model::Encoder::Cache ec;
+  Model::Reconstruction::Cache ac;
+  model.aux.forward(model.encoder, batch.view(), Mode::train, ac);
+  const auto recorded = copy_bools(ac.masks.random(), 2 * 7);
+  const std::span<const bool> mask(recorded.get(), 2 * 7);
+  auto grads = [&] {
+    std::vector<Mat<double>> g;
+    model.for_each_param([&](const std::string&, nn::Param<double>& p) { g.push_back(p.grad); });
+    return g;
+  };
+  // separately
+  nn::zero_grad(model);
+  model.encoder.forward(batch.view(), state, out, Mode::train, &ec);
+  model.encoder.backward(dout, ec);
+  const auto rl = grads();
+  nn::zero_grad(model);
+  model.aux.forward(model.encoder, batch.view(), Mode::train, ac, mask);
+  model.aux.backward(model.encoder, ac);
+  const auto ax = grads();
+  // interleaved, sharing the tokenizer and blocks between the two passes
+  nn::zero_grad(model);
+  model.encoder.forward(batch.view(), state, out, Mode::train, &ec);
+  model.aux.forward(model.encoder, batch.view(), Mode::train, ac, mask);
+  model.encoder.backward(dout, ec);
+  model.aux.backward(model.encoder, ac);
+  const auto both = grads();
+  REQUIRE(both.size() == rl.size());
+  int touched_by_both = 0;
+  for (std::size_t i = 0; i < both.size(); ++i) {
+    const Mat<double> sum = rl[i] + ax[i];
+    CHECK((both[i] - sum).cwiseAbs().maxCoeff() <= 1e-12 * std::max(1.0, sum.cwiseAbs().maxCoeff()));
+    touched_by_both += rl[i].cwiseAbs().maxCoeff() > 0 && ax[i].cwiseAbs().maxCoeff() > 0;
+  }
+  CHECK(touched_by_both > 20);  // the tokenizer and the shared blocks
 }

@@ -7,6 +7,9 @@
 // BatchNorm-cancelled gradients float32 cannot pin down tighter).
 #include <doctest/doctest.h>
 
+#include <memory>
+#include <span>
+
 #include "pprl/aux/reconstruction.hpp"
 #include "torch_fixture.hpp"
 
@@ -44,8 +47,9 @@ void check_case(const std::string& name) {
   typename Aux::Cache c;
   REQUIRE(mask.size() % static_cast<std::size_t>(B) == 0);
   const Eigen::Index L = static_cast<Eigen::Index>(mask.size()) / B, N = B * L;
-  const std::vector<char> m(mask.begin(), mask.end());
-  const aux::LossValue value = aux.forward(enc, batch.view(), Mode::train, c, reinterpret_cast<const bool*>(m.data()));
+  std::unique_ptr<bool[]> m(new bool[mask.size()]);
+  for (std::size_t i = 0; i < mask.size(); ++i) m[i] = mask[i] != 0;
+  const aux::LossValue value = aux.forward(enc, batch.view(), Mode::train, c, std::span<const bool>(m.get(), mask.size()));
   REQUIRE(c.length == L);
 
   const auto centres = st.get<std::int64_t>("centres");
@@ -77,6 +81,7 @@ void check_case(const std::string& name) {
   CHECK(checked == 12 + 3 * 12 + 2 + 3 * 12 + 2 + 2 + 2);  // tokenizer, shared blocks, aux
   // the RL pooling and the state projection are not on the reconstruction path
   enc.pooling.for_each_param([](const std::string&, nn::Param<float>& p) { CHECK(p.grad.isZero(0)); });
+  enc.state_embedder.for_each_param([](const std::string&, nn::Param<float>& p) { CHECK(p.grad.isZero(0)); });
 }
 
 }  // namespace

@@ -36,6 +36,7 @@ class GptMasks {
   /// Draws every sample's random mask: the reference's row [K x false] + shuffle([M x true] +
   /// [(n-K-M) x false]) + [(M_max - M) x true] + [false ...], the tail lying on padding.
   void build(const std::vector<Index>& counts, Index length, Rng& rng, const MaskOptions& o = {}) {
+    check(o);
     setup(counts, length);
     Index m_max = 0;
     for (Index n : counts) m_max = std::max(m_max, mask_counts(n, o).masked);
@@ -54,6 +55,7 @@ class GptMasks {
   /// Uses the given random key masks [batch, length] (true = masked), e.g. to reproduce a recorded run. Each
   /// sample must mask exactly M of its real tokens and none of the first K.
   void build_from(const std::vector<Index>& counts, Index length, const bool* random, const MaskOptions& o = {}) {
+    check(o);
     setup(counts, length);
     for (Index b = 0; b < batch_; ++b) {
       const Index n = counts[b];
@@ -83,6 +85,11 @@ class GptMasks {
   Index length() const { return length_; }
 
  private:
+  static void check(const MaskOptions& o) {
+    require(o.mask_ratio >= 0.0f && o.mask_ratio < 1.0f, "GptMasks: mask_ratio must be in [0, 1), got ", o.mask_ratio);
+    require(o.keep_first_ratio >= 0.0f && o.keep_first_ratio < 1.0f,
+            "GptMasks: keep_first_ratio must be in [0, 1), got ", o.keep_first_ratio);
+  }
   void setup(const std::vector<Index>& counts, Index length) {
     require(length > 0, "GptMasks: the sequence length must be positive");
     batch_ = static_cast<Index>(counts.size());

@@ -12,6 +12,8 @@
 // backward() accumulates into the encoder's tokenizer and transformer and into this module's own parameters,
 // so a training step adds it to the RL loss's gradient.
 #include <cmath>
+#include <limits>
+#include <span>
 #include <string>
 #include <vector>
 
@@ -84,12 +86,15 @@ class MaskedReconstruction {
   void set_dropout(double attn_p, double mlp_p, std::uint64_t seed) { decoder.set_dropout(attn_p, mlp_p, seed); }
 
   /// Patches and tokenises the batch with the encoder's sampler, grouper and tokenizer, runs the masked
-  /// reconstruction and returns the loss. random_mask ([B, L], true = masked) replays given random masks;
-  /// null draws them from rng.
+  /// reconstruction and returns the loss. random_mask ([B, L] values, L the largest patch count, true = masked)
+  /// replays recorded random masks; empty draws them from rng. A mask that does not fit the batch is an error
+  /// raised before anything changes (the encoder's FPS generator is restored, no BatchNorm statistics move).
   template <int W, class S>
   LossValue forward(EncoderT& enc, CloudBatchView<W, S> batch, Mode mode, Cache& c,
-                    const bool* random_mask = nullptr) {
+                    std::span<const bool> random_mask = {}) {
     const Index B = batch.size();
+    require(B > 0, "MaskedReconstruction: the batch has no clouds");
+    const Rng fps_state = enc.rng;
     const Eigen::Index G = enc.make_patches(batch, c.centres, c.groups, c.points);
     c.counts.resize(static_cast<std::size_t>(B));
     Index L = 0;
@@ -98,6 +103,19 @@ class MaskedReconstruction {
     c.length = L;
     c.patches = G;
     const Eigen::Index N = B * L;
+    try {
+      if (!random_mask.empty()) {
+        if (static_cast<Eigen::Index>(random_mask.size()) != N)
+          throw ShapeError(pprl::detail::cat("MaskedReconstruction: the random mask has ", random_mask.size(),
+                                             " values; this batch needs ", B, " x ", L, " = ", N));
+        c.masks.build_from(c.counts, L, random_mask.data(), masking);
+      } else {
+        c.masks.build(c.counts, L, rng, masking);
+      }
+    } catch (...) {
+      enc.rng = fps_state;
+      throw;
+    }
     const MatMap<T> pts = c.points.view(G * K, P);
     MatMap<T> tok = c.tokens.view(G, D);
     enc.tokenizer.forward(pts, tok, K, mode, &c.tokenizer);
@@ -121,10 +139,6 @@ class MaskedReconstruction {
         target.row(r) = Eigen::Map<const Eigen::Matrix<T, 1, K * P>>(pts.data() + g * K * P);
       }
     }
-    if (random_mask)
-      c.masks.build_from(c.counts, L, random_mask, masking);
-    else
-      c.masks.build(c.counts, L, rng, masking);
 
     // encoder input: the start token, then the sequence shifted by one (the last token dropped)
     MatMap<T> x = c.x.view(N, D), pos = c.pos.view(N, D), pe = w_pe_.view(N, D);
@@ -154,10 +168,7 @@ class MaskedReconstruction {
         const Index r = b * L + t;
         const Eigen::Matrix<T, 1, 3> d = ctr.row(r) - ctr.row(r - 1);
         const T len = std::sqrt(d.squaredNorm());
-        for (int k = 0; k < 3; ++k) {
-          const T v = d[k] / len;
-          dirs(r, k) = std::isnan(v) ? T(0) : v;  // 0/0 (repeated centres, padding) -> 0, as nan_to_num
-        }
+        for (int k = 0; k < 3; ++k) dirs(r, k) = nan_to_num(d[k] / len);
       }
     }
     enc.pos_embedder.forward(dirs, dpe);
@@ -194,7 +205,8 @@ class MaskedReconstruction {
     enc.tokenizer.backward(c.points.view(G * K, P), dtok, c.tokenizer);
   }
 
-  /// The names this library gives the branch's parameters: gpt_encoder.norm.*,
+  /// The names this library gives the branch's parameters (modelled on the reference's module names, not checked
+/// against a reference checkpoint): gpt_encoder.norm.*,
   /// gpt_decoder.transformer_decoder.blocks.i.*, gpt_decoder.transformer_decoder.norm.*, gpt_decoder.norm.*,
   /// prediction_head.* (weight [K*P, D]).
   template <class F>
@@ -209,6 +221,12 @@ class MaskedReconstruction {
   void for_each_buffer(F&&, const std::string& = "") {}
 
  private:
+  // torch.nan_to_num: NaN (0/0 for repeated centres and padding) -> 0, +-inf -> the largest finite values
+  static T nan_to_num(T v) {
+    if (std::isnan(v)) return T(0);
+    if (std::isinf(v)) return v > 0 ? std::numeric_limits<T>::max() : std::numeric_limits<T>::lowest();
+    return v;
+  }
   std::vector<float> w_xyz_;
   Workspace<T> w_pe_, w_dirs_, w_dpred_, w_d1_, w_d2_, w_dtok_;
 };
