@@ -40,9 +40,11 @@ constexpr double tokenizer_macs = 1600.0 * MiniPointNet<6, 384>::macs_per_point(
 constexpr double blocks_macs = 50.0 * 3 * Transformer<384, 3, 6, 3>::Block::linear_macs_per_token() +
                                3 * 2.0 * 50 * 50 * 384;
 double forward_flops_per_sample() { return 2.0 * (tokenizer_macs + blocks_macs + 384.0 * 47); }
-// embedding + reconstruction: two tokenizer passes, the blocks three times (RL, masked encoder, decoder), the head
-double aux_forward_flops_per_sample() {
-  return 2.0 * (2 * tokenizer_macs + 3 * blocks_macs + 384.0 * 47 + 50.0 * 384 * 192);
+// the reconstruction: a tokenizer pass, the blocks twice (masked encoder, decoder), the head; with the embedding
+// also its tokenizer pass, the blocks once more and the state projection
+double aux_forward_flops_per_sample(bool with_embedding) {
+  const double aux = tokenizer_macs + 2 * blocks_macs + 50.0 * 384 * 192;
+  return 2.0 * (with_embedding ? aux + tokenizer_macs + blocks_macs + 384.0 * 47 : aux);
 }
 
 CloudBatch<6> make_batch(Index B, std::uint64_t seed) {
@@ -93,7 +95,9 @@ void BM_encoder_forward_backward(benchmark::State& state) {
       benchmark::Counter(3.0 * B * forward_flops_per_sample() * 1e-9, benchmark::Counter::kIsIterationInvariantRate);
 }
 
-void BM_aux_forward_backward(benchmark::State& state) {
+// One PPRL+Aux training step at batch B: the reconstruction and its backward, and with_embedding also the RL
+// embedding and its backward (as a critic update computes them).
+void run_aux_step(benchmark::State& state, bool with_embedding) {
   const Index B = state.range(0);
   set_threads(static_cast<int>(state.range(1)));
   Rng rng(1);
@@ -103,37 +107,21 @@ void BM_aux_forward_backward(benchmark::State& state) {
   AuxEncoder::Encoder::Cache cache;
   AuxEncoder::Reconstruction::Cache aux_cache;
   auto step = [&] {
-    model.encoder.forward(batch.view(), st, out, Mode::train, &cache);
+    if (with_embedding) model.encoder.forward(batch.view(), st, out, Mode::train, &cache);
     const auto loss = model.aux.forward(model.encoder, batch.view(), Mode::train, aux_cache);
-    model.encoder.backward(dout, cache);
+    if (with_embedding) model.encoder.backward(dout, cache);
     model.aux.backward(model.encoder, aux_cache);
     benchmark::DoNotOptimize(loss.total);
   };
   step();  // warm-up
   for (auto _ : state) step();
-  state.counters["GFLOP/s"] = benchmark::Counter(3.0 * B * aux_forward_flops_per_sample() * 1e-9,
+  state.counters["GFLOP/s"] = benchmark::Counter(3.0 * B * aux_forward_flops_per_sample(with_embedding) * 1e-9,
                                                  benchmark::Counter::kIsIterationInvariantRate);
 }
 
+void BM_aux_forward_backward(benchmark::State& state) { run_aux_step(state, true); }
 // The reconstruction alone: its patching and tokenizer pass, masked encoder, decoder, head, loss, backward.
-void BM_aux_loss_forward_backward(benchmark::State& state) {
-  const Index B = state.range(0);
-  set_threads(static_cast<int>(state.range(1)));
-  Rng rng(1);
-  AuxEncoder model(rng, 2);
-  const auto batch = make_batch(B, 3);
-  AuxEncoder::Reconstruction::Cache aux_cache;
-  auto step = [&] {
-    const auto loss = model.aux.forward(model.encoder, batch.view(), Mode::train, aux_cache);
-    model.aux.backward(model.encoder, aux_cache);
-    benchmark::DoNotOptimize(loss.total);
-  };
-  step();
-  for (auto _ : state) step();
-  const double flops = 2.0 * (tokenizer_macs + 2 * blocks_macs + 50.0 * 384 * 192);
-  state.counters["GFLOP/s"] =
-      benchmark::Counter(3.0 * B * flops * 1e-9, benchmark::Counter::kIsIterationInvariantRate);
-}
+void BM_aux_loss_forward_backward(benchmark::State& state) { run_aux_step(state, false); }
 
 }  // namespace
 

@@ -1,5 +1,6 @@
 #pragma once
 // Test clouds: random, with duplicates, collinear, all-equal, on a lattice (many exact distance ties).
+#include <initializer_list>
 #include <vector>
 
 #include "pprl/cloud/batch.hpp"
@@ -59,6 +60,14 @@ PointCloud<Width, T> make_cloud(Index n, Shape shape, std::uint64_t seed) {
     for (int c = 3; c < Width; ++c) p[c] = static_cast<T>(rng.uniform());
   }
   return PointCloud<Width, T>(std::move(v));
+}
+
+/// A batch of uniform clouds of the given sizes, cloud i drawn with seed + i.
+template <int Width>
+CloudBatch<Width> make_uniform_batch(std::initializer_list<Index> sizes, std::uint64_t seed) {
+  CloudBatch<Width> b;
+  for (Index n : sizes) b.push_back(make_cloud<Width>(n, Shape::uniform, seed++).view());
+  return b;
 }
 
 inline constexpr Shape all_shapes[] = {Shape::uniform, Shape::duplicates, Shape::collinear, Shape::all_equal,

@@ -23,9 +23,7 @@ using SmallEncoder = PointPatchEncoder<FarthestPointSampler<Ratio<1, 8>>, KnnGro
                                        nn::SequencePooling<12, double>, 5, Pad>;
 
 CloudBatch<6> make_batch(std::initializer_list<Index> sizes, std::uint64_t seed) {
-  CloudBatch<6> b;
-  for (Index n : sizes) b.push_back(pprl::test::make_cloud<6>(n, pprl::test::Shape::uniform, seed++).view());
-  return b;
+  return pprl::test::make_uniform_batch<6>(sizes, seed);
 }
 }  // namespace
 
