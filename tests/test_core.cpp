@@ -4,6 +4,9 @@
 #include <atomic>
 #include <numeric>
 #include <set>
+#include <stdexcept>
+#include <string>
+#include <type_traits>
 #include <vector>
 
 #include "pprl/core/error.hpp"
@@ -63,6 +66,71 @@ TEST_CASE("require throws the named type with the streamed message") {
     FAIL("no throw");
   } catch (const pprl::Error&) {
     CHECK(true);
+  }
+}
+
+namespace {
+// Throws E("msg") and reports which handlers caught it and what what() said there.
+template <class E>
+void check_error_type(const char* msg) {
+  try {
+    throw E(msg);
+  } catch (const pprl::Error& e) {
+    CHECK(std::string(e.what()) == msg);
+  }
+  try {
+    throw E(msg);
+  } catch (const std::exception& e) {  // exactly one std::exception base: this handler matches
+    CHECK(std::string(e.what()) == msg);
+  }
+  if constexpr (std::is_base_of_v<pprl::InvalidArgument, E>) {
+    try {
+      throw E(msg);
+    } catch (const std::invalid_argument& e) {
+      CHECK(std::string(e.what()) == msg);
+    }
+    try {
+      throw E(msg);
+    } catch (const std::logic_error& e) {
+      CHECK(std::string(e.what()) == msg);
+    }
+  } else {
+    try {
+      throw E(msg);
+    } catch (const std::runtime_error& e) {
+      CHECK(std::string(e.what()) == msg);
+    }
+  }
+  // A handler for the standard base placed after pprl::Error's still sees the same object.
+  bool caught_as_error = false;
+  try {
+    throw E(msg);
+  } catch (const pprl::Error& e) {
+    caught_as_error = true;
+    CHECK(dynamic_cast<const std::exception*>(&e) != nullptr);
+    CHECK(std::string(dynamic_cast<const std::exception&>(e).what()) == e.what());
+  } catch (const std::exception&) {
+  }
+  CHECK(caught_as_error);
+}
+}  // namespace
+
+TEST_CASE("every pprl error is caught as pprl::Error with its message, and as its standard bases") {
+  static_assert(std::is_abstract_v<pprl::Error>);
+  static_assert(std::is_base_of_v<std::invalid_argument, pprl::InvalidArgument>);
+  static_assert(std::is_base_of_v<std::invalid_argument, pprl::ShapeError>);
+  static_assert(std::is_base_of_v<std::runtime_error, pprl::IoError>);
+  static_assert(std::is_convertible_v<pprl::InvalidArgument*, std::exception*>);  // unambiguous base
+  static_assert(std::is_convertible_v<pprl::IoError*, std::exception*>);
+  check_error_type<pprl::InvalidArgument>("bad argument 1");
+  check_error_type<pprl::ShapeError>("bad shape [2, 3]");
+  check_error_type<pprl::IoError>("file.safetensors: truncated");
+  // the message built by require reaches a pprl::Error handler
+  try {
+    pprl::require<pprl::IoError>(false, "tensor '", "w", "' at byte ", 12);
+    FAIL("no throw");
+  } catch (const pprl::Error& e) {
+    CHECK(std::string(e.what()) == "tensor 'w' at byte 12");
   }
 }
 
