@@ -5,6 +5,8 @@
 #include <fstream>
 
 #include "pprl/io/safetensors.hpp"
+#include "pprl/io/state_dict.hpp"
+#include "pprl/nn/mlp.hpp"
 
 using namespace pprl;
 using namespace pprl::io;
@@ -110,4 +112,208 @@ TEST_CASE("atomic save keeps the previous file when the new one cannot be writte
   CHECK(SafeTensors::load(path).get<float>("v") == std::vector<float>{1.f, 2.f});
   std::filesystem::remove_all(dir);
   CHECK_THROWS_WITH_AS(SafeTensors::load(dir / "missing.safetensors"), doctest::Contains("cannot open"), IoError);
+}
+
+namespace {
+using SmallMlp = nn::Mlp<float, nn::WithBatchNorm, nn::ReLU, 4, 8, 3>;
+
+// Every parameter and buffer of a module as name -> values.
+template <class M>
+std::map<std::string, std::vector<float>> snapshot(M& m) {
+  std::map<std::string, std::vector<float>> out;
+  auto add = [&](const std::string& name, auto& t) {
+    out[name] = std::vector<float>(t.value.data(), t.value.data() + t.value.size());
+  };
+  m.for_each_param(add);
+  m.for_each_buffer(add);
+  return out;
+}
+
+// A module's tensors under other names: rename(model key) gives the checkpoint key, "" drops the tensor;
+// `extra` adds tensors the model does not have.
+template <class M, class F>
+SafeTensors renamed_checkpoint(M& m, F rename, const std::map<std::string, std::vector<float>>& extra = {}) {
+  const auto values = snapshot(m);
+  std::map<std::string, std::vector<std::int64_t>> shapes;
+  auto shape = [&](const std::string& name, auto& t) { shapes[name] = t.shape; };
+  m.for_each_param(shape);
+  m.for_each_buffer(shape);
+  std::vector<TensorRef> refs;
+  for (const auto& [name, v] : values) {
+    const std::string key = rename(name);
+    if (!key.empty()) refs.push_back(TensorRef::of<float>(key, shapes.at(name), v.data()));
+  }
+  for (const auto& [name, v] : extra)
+    refs.push_back(TensorRef::of<float>(name, {static_cast<std::int64_t>(v.size())}, v.data()));
+  return SafeTensors::parse(serialize_safetensors(refs), "renamed");
+}
+}  // namespace
+
+TEST_CASE("NameMap maps checkpoint keys to model keys: exact rules, then the longest prefix, else unchanged") {
+  NameMap map;
+  map.prefix("gpt_encoder.transformer_encoder.", "transformer_encoder.")
+      .prefix("gpt_encoder.", "enc.")
+      .rename("gpt_encoder.transformer_encoder.blocks.0.x", "special")
+      .skip("critic.");
+  CHECK(map("gpt_encoder.transformer_encoder.blocks.1.attn.in_proj_weight") ==
+        "transformer_encoder.blocks.1.attn.in_proj_weight");
+  CHECK(map("gpt_encoder.norm.weight") == "enc.norm.weight");
+  CHECK(map("gpt_encoder.transformer_encoder.blocks.0.x") == "special");
+  CHECK(map("tokenizer.mlp_1.lins.0.weight") == "tokenizer.mlp_1.lins.0.weight");
+  CHECK(map.skipped("critic.q1.weight"));
+  CHECK(!map.skipped("tokenizer.critic.weight"));
+  CHECK(NameMap{}.empty());
+  const NameMap from_std = std::map<std::string, std::string>{{"a.weight", "b.weight"}};
+  CHECK(from_std("a.weight") == "b.weight");
+  CHECK(from_std("a.bias") == "a.bias");
+}
+
+TEST_CASE("load_state_dict through a name map: prefix and exact renames, saved module reloaded") {
+  Rng rng(3), rng2(4);
+  SmallMlp src(rng), dst(rng2);
+  // give the BN statistics distinct values so that buffers are checked too
+  src.for_each_buffer([&](const std::string&, auto& b) {
+    for (Eigen::Index i = 0; i < b.value.size(); ++i) b.value.data()[i] = 0.5f + 0.25f * static_cast<float>(i);
+  });
+  REQUIRE(snapshot(src) != snapshot(dst));
+  const auto dir = std::filesystem::temp_directory_path() / "pprl_test_namemap";
+  std::filesystem::create_directories(dir);
+
+  SUBCASE("prefix rule") {
+    // the checkpoint's module sits under "agent.encoder." and calls the norms "bn."
+    const auto st = renamed_checkpoint(src, [](const std::string& n) {
+      return "agent.encoder." + (n.starts_with("norms.") ? "bn." + n.substr(6) : n);
+    });
+    std::vector<TensorRef> refs;
+    std::vector<std::vector<float>> keep;
+    for (const auto& n : st.names()) {
+      keep.push_back(st.get<float>(n));
+      refs.push_back(TensorRef::of<float>(n, st.info(n).shape, keep.back().data()));
+    }
+    const auto path = dir / "renamed.safetensors";
+    save_safetensors(path, refs);
+    // without the map nothing matches
+    CHECK_THROWS_AS(load_state_dict(dst, path), IoError);
+    NameMap map;
+    map.prefix("agent.encoder.", "").prefix("agent.encoder.bn.", "norms.");
+    load_state_dict(dst, path, map);
+    CHECK(snapshot(dst) == snapshot(src));
+  }
+  SUBCASE("exact renames from a std::map, and skipped keys") {
+    const auto st = renamed_checkpoint(
+        src, [](const std::string& n) { return n == "lins.1.weight" ? std::string("head.w") : n; },
+        {{"critic.q.weight", {1.f, 2.f}}});
+    const std::map<std::string, std::string> exact{{"head.w", "lins.1.weight"}};
+    // the critic tensor is unused: strict refuses, the skip rule leaves it out
+    CHECK_THROWS_WITH_AS(load_state_dict(dst, st, exact), doctest::Contains("'critic.q.weight' is not part of the model"),
+                         IoError);
+    NameMap map(exact);
+    map.skip("critic.");
+    load_state_dict(dst, st, map);
+    CHECK(snapshot(dst) == snapshot(src));
+  }
+  SUBCASE("two checkpoint keys renamed to the same model key are refused") {
+    const auto st = renamed_checkpoint(src, [](const std::string& n) { return "m." + n; },
+                                       {{"lins.0.bias", std::vector<float>(8, 1.f)}});
+    const auto before = snapshot(dst);
+    NameMap map;
+    map.prefix("m.", "");
+    CHECK_THROWS_WITH_AS(load_state_dict(dst, st, map),
+                         doctest::Contains("checkpoint tensors 'lins.0.bias' and 'm.lins.0.bias' are both renamed to "
+                                           "'lins.0.bias'"),
+                         IoError);
+    CHECK(snapshot(dst) == before);
+  }
+  std::filesystem::remove_all(dir);
+}
+
+TEST_CASE("load_state_dict reports every unmatched key on both sides and changes nothing") {
+  Rng rng(5), rng2(6);
+  SmallMlp src(rng), dst(rng2);
+  // three model tensors lack a checkpoint entry (two renamed wrongly, one dropped), three checkpoint tensors
+  // are unknown to the model (the two wrong names and one extra)
+  const auto st = renamed_checkpoint(
+      src,
+      [](const std::string& n) -> std::string {
+        if (n == "lins.1.weight") return "lins.one.weight";
+        if (n == "norms.0.running_var") return "norms.0.running_variance";
+        if (n == "lins.0.bias") return "";
+        return n;
+      },
+      {{"extra.scale", {1.f}}});
+  const auto before = snapshot(dst);
+  std::string msg;
+  try {
+    load_state_dict(dst, st);
+    FAIL("no throw");
+  } catch (const IoError& e) {
+    msg = e.what();
+  }
+  INFO(msg);
+  CHECK(msg.starts_with("renamed: the checkpoint does not match the model (3 model tensors missing from the "
+                        "checkpoint, 3 checkpoint tensors not used by the model):"));
+  // model side
+  CHECK(msg.find("checkpoint has no tensor 'lins.1.weight' (the model needs shape [3, 8])") != std::string::npos);
+  CHECK(msg.find("checkpoint has no tensor 'lins.0.bias' (the model needs shape [8])") != std::string::npos);
+  CHECK(msg.find("checkpoint has no tensor 'norms.0.running_var' (the model needs shape [8])") != std::string::npos);
+  // checkpoint side
+  CHECK(msg.find("checkpoint tensor 'lins.one.weight' is not part of the model, shape [3, 8]") != std::string::npos);
+  CHECK(msg.find("checkpoint tensor 'norms.0.running_variance' is not part of the model") != std::string::npos);
+  CHECK(msg.find("checkpoint tensor 'extra.scale' is not part of the model") != std::string::npos);
+  CHECK(std::count(msg.begin(), msg.end(), '\n') == 6);  // one line per problem
+  CHECK(snapshot(dst) == before);
+
+  // not strict: only the model side is an error, still every key of it
+  try {
+    load_state_dict(dst, st, /*strict=*/false);
+    FAIL("no throw");
+  } catch (const Error& e) {
+    msg = e.what();
+  }
+  CHECK(msg.find("(3 model tensors missing from the checkpoint):") != std::string::npos);
+  CHECK(msg.find("'lins.1.weight'") != std::string::npos);
+  CHECK(msg.find("'lins.0.bias'") != std::string::npos);
+  CHECK(msg.find("'norms.0.running_var'") != std::string::npos);
+  CHECK(msg.find("not part of the model") == std::string::npos);
+  CHECK(snapshot(dst) == before);
+
+  // through a name map the messages say that the names were renamed
+  NameMap map;
+  map.prefix("lins.one.", "lins.1.");
+  try {
+    load_state_dict(dst, st, map);
+    FAIL("no throw");
+  } catch (const Error& e) {
+    msg = e.what();
+  }
+  CHECK(msg.find("(2 model tensors missing from the checkpoint, 2 checkpoint tensors not used by the model)") !=
+        std::string::npos);
+  CHECK(msg.find("checkpoint has no tensor 'lins.0.bias' after renaming") != std::string::npos);
+  CHECK(msg.find("'lins.1.weight'") == std::string::npos);  // found through the rule
+  CHECK(snapshot(dst) == before);
+}
+
+TEST_CASE("load_state_dict lists several shape mismatches as one ShapeError, with the renamed key") {
+  Rng rng(7), rng2(8);
+  nn::Mlp<float, nn::WithBatchNorm, nn::ReLU, 4, 8, 3> small(rng);
+  nn::Mlp<float, nn::WithBatchNorm, nn::ReLU, 5, 8, 2> other(rng2);
+  const auto st = renamed_checkpoint(small, [](const std::string& n) { return "net." + n; });
+  const auto before = snapshot(other);
+  NameMap map;
+  map.prefix("net.", "");
+  try {
+    load_state_dict(other, st, map);
+    FAIL("no throw");
+  } catch (const ShapeError& e) {
+    const std::string msg = e.what();
+    INFO(msg);
+    CHECK(msg.find("(3 shape mismatches)") != std::string::npos);
+    CHECK(msg.find("parameter 'lins.0.weight' has shape [8, 4] in the checkpoint, the model expects [8, 5] "
+                   "(checkpoint tensor 'net.lins.0.weight')") != std::string::npos);
+    CHECK(msg.find("parameter 'lins.1.weight' has shape [3, 8] in the checkpoint, the model expects [2, 8]") !=
+          std::string::npos);
+    CHECK(msg.find("parameter 'lins.1.bias' has shape [3] in the checkpoint, the model expects [2]") !=
+          std::string::npos);
+  }
+  CHECK(snapshot(other) == before);
 }
