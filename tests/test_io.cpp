@@ -6,6 +6,7 @@
 
 #include "pprl/io/safetensors.hpp"
 #include "pprl/io/state_dict.hpp"
+#include "pprl/nn/linear.hpp"
 #include "pprl/nn/mlp.hpp"
 
 using namespace pprl;
@@ -316,4 +317,51 @@ TEST_CASE("load_state_dict lists several shape mismatches as one ShapeError, wit
           std::string::npos);
   }
   CHECK(snapshot(other) == before);
+}
+
+namespace {
+std::string convert_dir() { return std::string(PPRL_TEST_DATA_DIR) + "/convert/"; }
+nn::Mat<float> matrix(const SafeTensors& st, const std::string& name) {
+  const auto& shape = st.info(name).shape;
+  REQUIRE(shape.size() == 2);
+  const auto v = st.get<float>(name);
+  nn::Mat<float> m(shape[0], shape[1]);
+  std::copy(v.begin(), v.end(), m.data());
+  return m;
+}
+}  // namespace
+
+TEST_CASE("a PyG MLP converted by tools/convert_torch.py loads into nn::Mlp and reproduces torch's eval output") {
+  // tests/data/convert/mlp_bn*: written by tools/gen_convert_fixtures.py (PyTorch 1.13); the BatchNorm wrapper's
+  // norms.0.module.* keys are renamed to norms.0.*, num_batches_tracked dropped.
+  const auto st = SafeTensors::load(convert_dir() + "mlp_bn.safetensors");
+  CHECK(st.names() == std::vector<std::string>{"lins.0.bias", "lins.0.weight", "lins.1.bias", "lins.1.weight",
+                                               "norms.0.bias", "norms.0.running_mean", "norms.0.running_var",
+                                               "norms.0.weight"});
+  Rng rng(11);
+  SmallMlp mlp(rng);
+  load_state_dict(mlp, st);  // strict
+  // the running statistics were moved by three train-mode forwards: they are not the defaults
+  CHECK(mlp.norms[boost::hana::int_c<0>].running_var.value(0, 0) != 1.f);
+  const auto io = SafeTensors::load(convert_dir() + "mlp_bn_io.safetensors");
+  const nn::Mat<float> x = matrix(io, "input"), expected = matrix(io, "output");
+  REQUIRE(x.cols() == 4);
+  nn::Mat<float> y(x.rows(), 3);
+  mlp.forward(x, y, nn::Mode::eval);
+  CHECK((y - expected).cwiseAbs().maxCoeff() <= 1e-5f);
+  CHECK(expected.cwiseAbs().maxCoeff() > 0.1f);  // not a trivial output
+}
+
+TEST_CASE("a Conv1d(D, K*P, 1) head converted to a [K*P, D] weight loads into nn::Linear through a prefix rule") {
+  const auto st = SafeTensors::load(convert_dir() + "head.safetensors");
+  CHECK(st.info("prediction_head.weight").shape == std::vector<std::int64_t>{6, 8});
+  nn::Linear<8, 6, float> head;
+  NameMap map;
+  map.prefix("prediction_head.", "");
+  load_state_dict(head, st, map);
+  const auto io = SafeTensors::load(convert_dir() + "head_io.safetensors");
+  const nn::Mat<float> x = matrix(io, "input"), expected = matrix(io, "output");
+  nn::Mat<float> y(x.rows(), 6);
+  head.forward(x, y);
+  CHECK((y - expected).cwiseAbs().maxCoeff() <= 1e-5f);
 }
