@@ -33,6 +33,13 @@ TEST_CASE("CloudBatch construction checks sizes and structure") {
   CHECK_THROWS_WITH(CloudBatch<3>(std::vector<float>(9), {0, 3, 3}), doctest::Contains("cloud 1 has zero points"));
   CHECK_THROWS_WITH(CloudBatch<3>(std::vector<float>(9), {1, 3}), doctest::Contains("offsets[0] must be 0"));
   CHECK_NOTHROW(CloudBatch<3>(std::vector<float>(9), {0, 1, 3}));
+  // found by tests/fuzz/fuzz_cloud_batch: offsets so large that offsets.back() * Width overflowed (undefined
+  // behaviour, reported by UBSan in the sanitizer build); now compared in points
+  CHECK_THROWS_WITH_AS(CloudBatch<6>(std::vector<float>(6), {0, std::int64_t(1) << 62}),
+                       doctest::Contains("offsets end at 4611686018427387904 points but the buffer holds 1"),
+                       pprl::ShapeError);
+  CHECK_THROWS_AS(CloudBatch<3>(std::vector<float>(3), {0, 1, std::numeric_limits<std::int64_t>::max()}),
+                  pprl::ShapeError);
 }
 
 TEST_CASE("validate names the cloud, the point and the problem") {

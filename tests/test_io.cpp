@@ -96,6 +96,17 @@ TEST_CASE("safetensors parsing is strict") {
                     IoError);
     CHECK_THROWS_AS(SafeTensors::parse(make_file(R"([1,2])", 0)), IoError);
   }
+  SUBCASE("a shape whose element count overflows (found by tests/fuzz/fuzz_safetensors)") {
+    // 2^32 x 2^32 elements overflowed int64 in numel() (undefined behaviour) before the byte count was compared
+    auto bytes = make_file(R"({"a":{"dtype":"F64","shape":[4294967296,4294967296],"data_offsets":[0,8]}})", 8);
+    CHECK_THROWS_WITH_AS(SafeTensors::parse(bytes, "f"),
+                         "f: tensor 'a': shape [4294967296, 4294967296] of F64 needs more than the 8 bytes of the "
+                         "data section",
+                         IoError);
+    // a zero dimension makes any other dimension harmless
+    bytes = make_file(R"({"a":{"dtype":"F32","shape":[0,9223372036854775807],"data_offsets":[0,0]}})", 0);
+    CHECK(SafeTensors::parse(bytes, "f").get<float>("a").empty());
+  }
 }
 
 TEST_CASE("atomic save keeps the previous file when the new one cannot be written") {

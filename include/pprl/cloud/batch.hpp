@@ -153,7 +153,7 @@ class CloudBatch {
     require<ShapeError>(values_.size() % Width == 0, "cloud batch: buffer of ", values_.size(),
                         " scalars is not a multiple of the point width ", Width);
     validate_structure(view());
-    require<ShapeError>(offsets_.back() * Width == static_cast<Index>(values_.size()), "cloud batch: offsets end at ",
+    require<ShapeError>(offsets_.back() == static_cast<Index>(values_.size() / Width), "cloud batch: offsets end at ",
                         offsets_.back(), " points but the buffer holds ", values_.size() / Width);
   }
 

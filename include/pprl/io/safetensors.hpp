@@ -222,11 +222,23 @@ class SafeTensors {
       throw bad(pprl::detail::cat("truncated: data ends at byte ", en, " but the data section has ", data_size, " bytes"));
     t.begin = static_cast<std::size_t>(b);
     t.end = static_cast<std::size_t>(en);
-    const std::int64_t numel = t.numel();
-    if (numel < 0 || static_cast<std::uint64_t>(en - b) != static_cast<std::uint64_t>(numel) * dtype_size(t.dtype))
-      throw bad(pprl::detail::cat("shape ", shape_string(t.shape), " of ", dt, " needs ",
-                            static_cast<std::uint64_t>(numel) * dtype_size(t.dtype), " bytes, data_offsets give ",
-                            en - b));
+    // The element count is formed step by step against what the data section can hold, so that a huge shape
+    // is an error here rather than an overflow in numel().
+    const std::uint64_t max_numel = static_cast<std::uint64_t>(data_size) / dtype_size(t.dtype);
+    std::uint64_t numel = 1;
+    bool zero = false;
+    for (const auto d : t.shape) zero = zero || d == 0;
+    if (!zero)
+      for (const auto d : t.shape) {
+        if (static_cast<std::uint64_t>(d) > max_numel / numel)
+          throw bad(pprl::detail::cat("shape ", shape_string(t.shape), " of ", dt, " needs more than the ", data_size,
+                                      " bytes of the data section"));
+        numel *= static_cast<std::uint64_t>(d);
+      }
+    if (zero) numel = 0;
+    if (static_cast<std::uint64_t>(en - b) != numel * dtype_size(t.dtype))
+      throw bad(pprl::detail::cat("shape ", shape_string(t.shape), " of ", dt, " needs ", numel * dtype_size(t.dtype),
+                                  " bytes, data_offsets give ", en - b));
     return t;
   }
   template <class T>
