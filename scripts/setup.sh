@@ -14,7 +14,8 @@ for arg in "$@"; do
   esac
 done
 pkgs=(build-essential cmake ninja-build pkg-config
-      libeigen3-dev xtl-dev libxsimd-dev libboost-dev doctest-dev libbenchmark-dev libnanoflann-dev)
+      libeigen3-dev xtl-dev libxsimd-dev libboost-dev doctest-dev libbenchmark-dev libnanoflann-dev
+      clang libclang-rt-14-dev)  # clang++ with libFuzzer and its sanitizers, for scripts/fuzz.sh
 if [ "$want_examples" = 1 ]; then
   pkgs+=(libdart-dev libdart-collision-bullet-dev libdart-utils-urdf-dev libdart-utils-dev libdart-external-ikfast-dev)
 fi

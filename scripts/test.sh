@@ -1,7 +1,8 @@
 #!/usr/bin/env bash
 # Builds and runs the whole test suite: the Release build (tests, benchmarks and examples compile, CTest runs
-# the tests), the same tests under AddressSanitizer + UndefinedBehaviorSanitizer, and a downstream project
-# built against the installed package. Run scripts/setup.sh first.
+# the tests), the same tests under AddressSanitizer + UndefinedBehaviorSanitizer, a downstream project
+# built against the installed package, and the libFuzzer targets for a bounded time (scripts/fuzz.sh). Run
+# scripts/setup.sh first.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 jobs=${PPRL_JOBS:-2}
@@ -23,4 +24,7 @@ cmake --install build/release --prefix build/prefix
 cmake -S tests/consumer -B build/consumer -DCMAKE_PREFIX_PATH="$PWD/build/prefix" -DCMAKE_BUILD_TYPE=Release
 cmake --build build/consumer -j"$jobs"
 ./build/consumer/pprl_consumer
+
+echo "== libFuzzer (safetensors reader, cloud batch validation; PPRL_FUZZ_SECONDS per target, default 60)"
+bash scripts/fuzz.sh
 echo "== all test stages passed"
