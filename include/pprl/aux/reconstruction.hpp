@@ -219,6 +219,12 @@ class MaskedReconstruction {
   }
   template <class F>
   void for_each_buffer(F&&, const std::string& = "") {}
+  /// Visits the mask generator and the decoder's dropout generators.
+  template <class F>
+  void for_each_rng(F&& f, const std::string& prefix = "") {
+    f(prefix + "gpt_encoder.mask_rng", rng);
+    decoder.for_each_rng(f, prefix + "gpt_decoder.transformer_decoder.");
+  }
 
  private:
   // torch.nan_to_num: NaN (0/0 for repeated centres and padding) -> 0, +-inf -> the largest finite values
@@ -260,6 +266,11 @@ struct AuxPointPatchEncoder {
   template <class F>
   void for_each_buffer(F&& f, const std::string& prefix = "") {
     encoder.for_each_buffer(f, prefix);
+  }
+  template <class F>
+  void for_each_rng(F&& f, const std::string& prefix = "") {
+    encoder.for_each_rng(f, prefix);
+    aux.for_each_rng(f, prefix);
   }
 };
 

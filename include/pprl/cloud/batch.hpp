@@ -162,6 +162,14 @@ class CloudBatch {
     values_.insert(values_.end(), cloud.data, cloud.data + cloud.n * Width);
     offsets_.push_back(offsets_.back() + cloud.n);
   }
+  /// Appends a cloud of n points and returns where to write its n * Width values.
+  Scalar* append_cloud(Index n) {
+    require(n >= 0, "cloud batch: a cloud cannot have ", n, " points");
+    const std::size_t at = values_.size();
+    values_.resize(at + static_cast<std::size_t>(n * Width));
+    offsets_.push_back(offsets_.back() + n);
+    return values_.data() + at;
+  }
   void clear() {
     values_.clear();
     offsets_.assign(1, 0);

@@ -2,6 +2,8 @@
 // Seeded, platform-independent random numbers. The standard distributions differ between standard libraries,
 // so pprl draws everything from its own generator (xoshiro256**, seeded by splitmix64) and its own transforms:
 // the same seed gives the same clouds, masks and weights on every platform.
+#include <array>
+#include <bit>
 #include <cmath>
 #include <cstdint>
 #include <limits>
@@ -80,6 +82,17 @@ class Rng {
   }
   /// Normal draw with mean and standard deviation.
   double normal(double mean, double stddev) { return mean + stddev * normal(); }
+
+  /// The full generator state (four words, the cached normal draw and its flag as two more words), for
+  /// checkpoints: set_state(state()) continues the stream exactly.
+  std::array<std::uint64_t, 6> state() const {
+    return {s_[0], s_[1], s_[2], s_[3], std::bit_cast<std::uint64_t>(spare_), has_spare_ ? 1u : 0u};
+  }
+  void set_state(const std::array<std::uint64_t, 6>& st) {
+    for (int i = 0; i < 4; ++i) s_[i] = st[static_cast<std::size_t>(i)];
+    spare_ = std::bit_cast<double>(st[4]);
+    has_spare_ = st[5] != 0;
+  }
 
   /// Fisher-Yates shuffle of [first, last).
   template <class It>

@@ -92,6 +92,10 @@ struct Transformer {
   }
   template <class F>
   void for_each_buffer(F&&, const std::string& = "") {}
+  template <class F>
+  void for_each_rng(F&& f, const std::string& prefix = "") {
+    for (int i = 0; i < Depth; ++i) blocks[i].for_each_rng(f, prefix + "blocks." + std::to_string(i) + ".");
+  }
 
  private:
   Cache scratch_;
@@ -267,6 +271,12 @@ class PointPatchEncoder {
   template <class F>
   void for_each_buffer(F&& f, const std::string& prefix = "") {
     tokenizer.for_each_buffer(f, prefix + "tokenizer.");
+  }
+  /// Visits (name, generator) pairs: the FPS start generator and the blocks' dropout generators.
+  template <class F>
+  void for_each_rng(F&& f, const std::string& prefix = "") {
+    f(prefix + "sampler_rng", rng);
+    transformer.for_each_rng(f, prefix + "transformer_encoder.");
   }
 
  private:

@@ -20,13 +20,14 @@ using nn::Mode;
 using nn::Out;
 using nn::Workspace;
 
-/// Mini-PointNet from P point features (3: xyz relative to the centre; 6: plus the point's rgb) to Dout.
-template <int P, int Dout, class T = float>
+/// Mini-PointNet from P point features (3: xyz relative to the centre; 6: plus the point's rgb) to Dout. The
+/// hidden widths H1, H2, H3 are the reference's 128, 256, 512 unless a smaller configuration asks for others.
+template <int P, int Dout, class T = float, int H1 = 128, int H2 = 256, int H3 = 512>
 struct MiniPointNet {
   static_assert(P == 3 || P == 6, "MiniPointNet: a patch point has 3 (xyz) or 6 (xyz+rgb) features");
   static constexpr int point_features = P;
   static constexpr int token_width = Dout;
-  static constexpr int h1 = 128, h2 = 256, h3 = 512;
+  static constexpr int h1 = H1, h2 = H2, h3 = H3;
   using scalar_type = T;
 
   nn::Linear<P, h1, T> lin1;

@@ -162,6 +162,11 @@ struct MultiheadAttention {
   }
   template <class F>
   void for_each_buffer(F&&, const std::string& = "") {}
+  /// Visits (name, generator) pairs: the dropout generator (for checkpoints of the training state).
+  template <class F>
+  void for_each_rng(F&& f, const std::string& prefix = "") {
+    f(prefix + "dropout_rng", rng);
+  }
 
  private:
   Cache scratch_cache_;  // used by inference calls without a cache

@@ -135,6 +135,12 @@ struct TransformerBlock {
   }
   template <class F>
   void for_each_buffer(F&&, const std::string& = "") {}
+  /// Visits the dropout generators (attention and MLP).
+  template <class F>
+  void for_each_rng(F&& f, const std::string& prefix = "") {
+    attn.for_each_rng(f, prefix + "attn.");
+    f(prefix + "mlp.dropout_rng", mlp_dropout.rng);
+  }
 
   /// Multiply-accumulates of the linear layers per token (attention scores excluded).
   static constexpr double linear_macs_per_token() { return 4.0 * D * D + 2.0 * D * hidden; }

@@ -1,0 +1,230 @@
+#pragma once
+// Checkpoints of an agent, as safetensors files written atomically (a temporary file, then a rename: a crash
+// during a save leaves the previous file intact):
+//   the inference policy  encoder.* and actor.* parameters and the encoder's BatchNorm buffers, small, loadable by
+//                         a deployment program (InferencePolicy) or by PyTorch users;
+//   the training state    every network and target, the Adam moments and step counts, log alpha, every random
+//                         generator, the caller's counters and, optionally, the replay buffer and the
+//                         environments, so that training resumes bit-identically.
+// Loading checks every name and size before anything is changed.
+#include <cstring>
+#include <deque>
+#include <filesystem>
+#include <functional>
+#include <map>
+#include <string>
+#include <vector>
+
+#include "pprl/io/safetensors.hpp"
+#include "pprl/io/state_dict.hpp"
+#include "pprl/rl/sac.hpp"
+
+namespace pprl::rl {
+
+/// Collects tensors to write: pointers to live data, or owned copies of computed values.
+class TensorArchive {
+ public:
+  template <class T>
+  void add(const std::string& name, std::vector<std::int64_t> shape, const T* data) {
+    refs_.push_back(io::TensorRef::of<T>(name, std::move(shape), data));
+  }
+  template <class T>
+  void add_copy(const std::string& name, std::vector<T> values) {
+    auto& buf = owned_.emplace_back(values.size() * sizeof(T));
+    if (!values.empty()) std::memcpy(buf.data(), values.data(), buf.size());
+    refs_.push_back(io::TensorRef::of<T>(name, {static_cast<std::int64_t>(values.size())},
+                                         reinterpret_cast<const T*>(buf.data())));
+  }
+  void add_rng(const std::string& name, const Rng& rng) {
+    std::vector<std::int64_t> v;
+    for (auto w : rng.state()) v.push_back(static_cast<std::int64_t>(w));
+    add_copy(name, std::move(v));
+  }
+  /// Writes the file atomically.
+  void save(const std::filesystem::path& path, const std::map<std::string, std::string>& metadata) const {
+    io::save_safetensors(path, refs_, metadata);
+  }
+
+ private:
+  std::vector<io::TensorRef> refs_;
+  std::deque<std::vector<std::uint8_t>> owned_;
+};
+
+namespace detail {
+inline void require_tensor(const io::SafeTensors& st, const std::string& name, std::int64_t numel) {
+  if (!st.contains(name))
+    throw IoError(pprl::detail::cat(st.source(), ": the checkpoint has no tensor '", name, "'"));
+  if (numel >= 0 && st.info(name).numel() != numel)
+    throw IoError(pprl::detail::cat(st.source(), ": tensor '", name, "' has ", st.info(name).numel(),
+                                    " values, expected ", numel));
+}
+inline Rng read_rng(const io::SafeTensors& st, const std::string& name) {
+  require_tensor(st, name, 6);
+  const auto v = st.get<std::int64_t>(name);
+  std::array<std::uint64_t, 6> s{};
+  for (std::size_t i = 0; i < 6; ++i) s[i] = static_cast<std::uint64_t>(v[i]);
+  Rng r;
+  r.set_state(s);
+  return r;
+}
+}  // namespace detail
+
+/// Saves the inference policy (encoder + actor) of an agent.
+template <class SacT>
+void save_policy(SacT& sac, const std::filesystem::path& path) {
+  TensorArchive ar;
+  auto add = [&](const std::string& name, auto& t) {
+    using T = typename std::decay_t<decltype(t.value)>::Scalar;
+    ar.add<T>(name, t.shape, t.value.data());
+  };
+  sac.for_each_policy_param(add);
+  sac.for_each_policy_buffer(add);
+  ar.save(path, {{"format", "pt"},
+                 {"pprl", "policy"},
+                 {"action_dim", std::to_string(SacT::A)},
+                 {"embedding_width", std::to_string(SacT::E)}});
+}
+
+/// The deployable policy: encoder and actor, acting deterministically (tanh of the mean) or by sampling.
+template <RlEncoder EncoderT, int ActionDim, class ActorHead = PaperHead>
+struct InferencePolicy {
+  using T = typename EncoderT::T;
+  static constexpr int A = ActionDim, E = EncoderT::output_width;
+  using Actor = typename ActorHead::template Net<T, E, 2 * A>;
+  using Obs = ObsBatch<EncoderT::cloud_width, EncoderT::state_dim>;
+  EncoderT encoder;
+  Actor actor;
+
+  template <class F>
+  void for_each_param(F&& f, const std::string& prefix = "") {
+    encoder.for_each_param(f, prefix + "encoder.");
+    actor.for_each_param(f, prefix + "actor.");
+  }
+  template <class F>
+  void for_each_buffer(F&& f, const std::string& prefix = "") {
+    encoder.for_each_buffer(f, prefix + "encoder.");
+  }
+  /// Loads a file written by save_policy (strict: every name and shape must match).
+  void load(const std::filesystem::path& path) { io::load_state_dict(*this, path, /*strict=*/true); }
+
+  /// Actions [B, A] (eval mode).
+  void act(const Obs& obs, nn::Out<T> actions, ActMode mode = ActMode::deterministic, Rng* noise = nullptr) {
+    const Eigen::Index B = obs.size();
+    nn::MatMap<T> emb = w_emb_.view(B, E), params = w_params_.view(B, 2 * A);
+    encoder.forward(obs, emb, nn::Mode::eval, nullptr);
+    actor.forward(emb, params, nn::Mode::eval);
+    Rng none(0);
+    TanhGaussian<A, T>::act(params, noise ? *noise : none, mode, 0.0, actions);
+  }
+
+ private:
+  nn::Workspace<T> w_emb_, w_params_;
+};
+
+/// Adds an agent's training state to an archive: networks, buffers, optimiser moments, generators.
+template <class SacT>
+void archive_agent(SacT& sac, TensorArchive& ar) {
+  auto add = [&](const std::string& name, auto& t) {
+    using T = typename std::decay_t<decltype(t.value)>::Scalar;
+    ar.add<T>("agent." + name, t.shape, t.value.data());
+  };
+  sac.for_each_param(add);
+  sac.for_each_buffer(add);
+  sac.for_each_rng([&](const std::string& name, Rng& r) { ar.add_rng("rng." + name, r); });
+  sac.for_each_optimizer([&](const std::string& oname, auto& opt, auto&& visit) {
+    ar.add_copy<std::int64_t>(oname + ".step", {opt.steps()});
+    std::size_t i = 0;
+    visit([&](const std::string& pname, auto& p) {
+      using T = typename std::decay_t<decltype(p.value)>::Scalar;
+      if (i < opt.first_moments().size()) {
+        ar.add<T>(oname + ".exp_avg." + pname, p.shape, opt.first_moments()[i].data());
+        ar.add<T>(oname + ".exp_avg_sq." + pname, p.shape, opt.second_moments()[i].data());
+      }
+      ++i;
+    });
+  });
+  ar.add_copy<std::int64_t>("agent.updates", {sac.updates});
+}
+
+/// Restores what archive_agent wrote. check_only: verifies names and sizes without changing anything.
+template <class SacT>
+void restore_agent(SacT& sac, const io::SafeTensors& st, bool check_only) {
+  auto param = [&](const std::string& name, auto& t) {
+    using T = typename std::decay_t<decltype(t.value)>::Scalar;
+    detail::require_tensor(st, "agent." + name, t.value.size());
+    if (!check_only) {
+      const auto v = st.get<T>("agent." + name);
+      std::copy(v.begin(), v.end(), t.value.data());
+    }
+  };
+  sac.for_each_param(param);
+  sac.for_each_buffer(param);
+  sac.for_each_rng([&](const std::string& name, Rng& r) {
+    const Rng saved = detail::read_rng(st, "rng." + name);
+    if (!check_only) r = saved;
+  });
+  sac.for_each_optimizer([&](const std::string& oname, auto& opt, auto&& visit) {
+    detail::require_tensor(st, oname + ".step", 1);
+    const std::int64_t steps = st.get<std::int64_t>(oname + ".step")[0];
+    using T = typename std::decay_t<decltype(opt.first_moments())>::value_type::Scalar;
+    std::vector<nn::Mat<T>> m, v;
+    visit([&](const std::string& pname, auto& p) {
+      if (steps == 0) return;
+      const std::string a = oname + ".exp_avg." + pname, b = oname + ".exp_avg_sq." + pname;
+      detail::require_tensor(st, a, p.value.size());
+      detail::require_tensor(st, b, p.value.size());
+      if (check_only) return;
+      nn::Mat<T> ma(p.value.rows(), p.value.cols()), va(p.value.rows(), p.value.cols());
+      const auto av = st.get<T>(a), bv = st.get<T>(b);
+      std::copy(av.begin(), av.end(), ma.data());
+      std::copy(bv.begin(), bv.end(), va.data());
+      m.push_back(std::move(ma));
+      v.push_back(std::move(va));
+    });
+    if (!check_only) {
+      opt.first_moments() = std::move(m);
+      opt.second_moments() = std::move(v);
+      opt.set_steps(steps);
+    }
+  });
+  detail::require_tensor(st, "agent.updates", 1);
+  if (!check_only) sac.updates = st.get<std::int64_t>("agent.updates")[0];
+}
+
+/// Adds a replay buffer (all its arrays, counters and generator) to an archive.
+template <class ReplayT>
+void archive_replay(ReplayT& replay, TensorArchive& ar) {
+  replay.for_each_array([&](const char* name, auto& vec) {
+    using V = typename std::decay_t<decltype(vec)>::value_type;
+    ar.add<V>(std::string("replay.") + name, {static_cast<std::int64_t>(vec.size())}, vec.data());
+  });
+  ar.add_copy<std::int64_t>("replay.counters", replay.counters());
+  ar.add_rng("replay.rng", replay.rng());
+}
+/// Restores what archive_replay wrote (check_only: verifies without changing anything).
+template <class ReplayT>
+void restore_replay(ReplayT& replay, const io::SafeTensors& st, bool check_only) {
+  detail::require_tensor(st, "replay.counters", 6);
+  const Rng saved = detail::read_rng(st, "replay.rng");
+  replay.for_each_array([&](const char* name, auto& vec) {
+    using V = typename std::decay_t<decltype(vec)>::value_type;
+    const std::string key = std::string("replay.") + name;
+    const bool fixed = ReplayT::fixed_size_array(name);
+    detail::require_tensor(st, key, fixed ? static_cast<std::int64_t>(vec.size()) : -1);
+    if (!fixed)
+      require<IoError>(st.info(key).numel() <= 3 * static_cast<std::int64_t>(replay.point_capacity()), st.source(),
+                       ": replay array '", name, "' exceeds the buffer's point capacity");
+    if (!check_only) {
+      auto v = st.get<V>(key);
+      vec.assign(v.begin(), v.end());
+    }
+  });
+  if (check_only) {
+    replay.check_counters(st.get<std::int64_t>("replay.counters"));
+    return;
+  }
+  replay.set_counters(st.get<std::int64_t>("replay.counters"));
+  replay.rng() = saved;
+}
+
+}  // namespace pprl::rl

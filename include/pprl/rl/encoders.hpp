@@ -1,0 +1,129 @@
+#pragma once
+// The observation encoders SAC is composed with, behind one interface (RlEncoder):
+//   StateEncoder<S>                 no network: the embedding is the state itself (state-only SAC)
+//   CloudEncoder<Net, CloudWidth>   a point-cloud encoder (PointPatchEncoder or PointNetEncoder) over ObsBatch
+//   AuxCloudEncoder<AuxNet, W>      the PPRL+Aux encoder: the embedding plus the reconstruction loss, which SAC
+//                                   adds to the critic loss
+// Each has forward(obs, out, mode, cache), backward(dout, cache), and the visitors for parameters, buffers and
+// generators (for the optimiser, Polyak averaging and checkpoints).
+#include <concepts>
+#include <string>
+
+#include "pprl/aux/reconstruction.hpp"
+#include "pprl/encoder/encoder.hpp"
+#include "pprl/encoder/pointnet.hpp"
+#include "pprl/rl/environment.hpp"
+
+namespace pprl::rl {
+
+/// What SAC needs of an encoder.
+template <class E>
+concept RlEncoder = requires(E e, const ObsBatch<E::cloud_width, E::state_dim>& obs, nn::Mat<typename E::T>& out,
+                             typename E::Cache& cache) {
+  { E::output_width } -> std::convertible_to<int>;
+  { E::has_aux } -> std::convertible_to<bool>;
+  e.forward(obs, nn::Out<typename E::T>(out), nn::Mode::train, &cache);
+  e.backward(nn::In<typename E::T>(out), cache);
+};
+
+/// The cache type of an encoder's reconstruction loss (None for encoders without one).
+template <class E>
+struct AuxCacheOf {
+  using type = None;
+};
+template <class E>
+  requires requires { typename E::AuxCache; }
+struct AuxCacheOf<E> {
+  using type = typename E::AuxCache;
+};
+
+/// The identity on the state: SAC on low-dimensional observations.
+template <int StateDim, class Scalar = float>
+struct StateEncoder {
+  using T = Scalar;
+  static constexpr int cloud_width = 0, state_dim = StateDim, output_width = StateDim;
+  static constexpr bool has_aux = false;
+  static_assert(StateDim > 0, "StateEncoder: needs a state");
+  struct Cache {};
+  StateEncoder() = default;
+  explicit StateEncoder(Rng&, std::uint64_t = 0) {}
+  void forward(const ObsBatch<0, StateDim>& obs, nn::Out<T> out, nn::Mode, Cache* = nullptr) {
+    nn::check_shape(out, obs.size(), StateDim, "StateEncoder::forward output");
+    out = obs.state_rows().template cast<T>();
+  }
+  void backward(nn::In<T>, Cache&) {}
+  template <class F>
+  void for_each_param(F&&, const std::string& = "") {}
+  template <class F>
+  void for_each_buffer(F&&, const std::string& = "") {}
+  template <class F>
+  void for_each_rng(F&&, const std::string& = "") {}
+};
+
+/// A point-cloud encoder over observations of CloudWidth values per point.
+template <class Net, int CloudWidth>
+struct CloudEncoder {
+  using T = typename Net::T;
+  static constexpr int cloud_width = CloudWidth, state_dim = Net::state_dim, output_width = Net::output_width;
+  static constexpr bool has_aux = false;
+  using Cache = typename Net::Cache;
+  Net net;
+
+  CloudEncoder() = default;
+  explicit CloudEncoder(Rng& init, std::uint64_t seed = 0) : net(init, seed) {}
+  void forward(const ObsBatch<CloudWidth, state_dim>& obs, nn::Out<T> out, nn::Mode mode, Cache* cache = nullptr) {
+    net.forward(obs.clouds.view(), obs.state_rows(), out, mode, cache);
+  }
+  void backward(nn::In<T> dout, Cache& cache) { net.backward(dout, cache); }
+  template <class F>
+  void for_each_param(F&& f, const std::string& prefix = "") {
+    net.for_each_param(f, prefix);
+  }
+  template <class F>
+  void for_each_buffer(F&& f, const std::string& prefix = "") {
+    net.for_each_buffer(f, prefix);
+  }
+  template <class F>
+  void for_each_rng(F&& f, const std::string& prefix = "") {
+    net.for_each_rng(f, prefix);
+  }
+};
+
+/// The PPRL+Aux encoder: the embedding as CloudEncoder, plus aux_forward / aux_backward for the reconstruction
+/// loss (the reference's 0.5 Chamfer + 0.1 colour), which SAC adds to the critic loss.
+template <class AuxNet, int CloudWidth>
+struct AuxCloudEncoder {
+  using Net = typename AuxNet::Encoder;
+  using T = typename Net::T;
+  static constexpr int cloud_width = CloudWidth, state_dim = Net::state_dim, output_width = Net::output_width;
+  static constexpr bool has_aux = true;
+  using Cache = typename Net::Cache;
+  using AuxCache = typename AuxNet::Reconstruction::Cache;
+  AuxNet net;
+
+  AuxCloudEncoder() = default;
+  explicit AuxCloudEncoder(Rng& init, std::uint64_t seed = 0, double dropout = 0.1) : net(init, seed, dropout) {}
+  void forward(const ObsBatch<CloudWidth, state_dim>& obs, nn::Out<T> out, nn::Mode mode, Cache* cache = nullptr) {
+    net.encoder.forward(obs.clouds.view(), obs.state_rows(), out, mode, cache);
+  }
+  void backward(nn::In<T> dout, Cache& cache) { net.encoder.backward(dout, cache); }
+  /// The reconstruction loss of the batch's clouds (its own patching, as the reference).
+  double aux_forward(const ObsBatch<CloudWidth, state_dim>& obs, nn::Mode mode, AuxCache& cache) {
+    return static_cast<double>(net.aux.forward(net.encoder, obs.clouds.view(), mode, cache).total);
+  }
+  void aux_backward(AuxCache& cache, T scale = T(1)) { net.aux.backward(net.encoder, cache, scale); }
+  template <class F>
+  void for_each_param(F&& f, const std::string& prefix = "") {
+    net.for_each_param(f, prefix);
+  }
+  template <class F>
+  void for_each_buffer(F&& f, const std::string& prefix = "") {
+    net.for_each_buffer(f, prefix);
+  }
+  template <class F>
+  void for_each_rng(F&& f, const std::string& prefix = "") {
+    net.for_each_rng(f, prefix);
+  }
+};
+
+}  // namespace pprl::rl

@@ -1,0 +1,201 @@
+#pragma once
+// Pendulum-v1 with Gymnasium's dynamics exactly (g 10, m 1, l 1, dt 0.05, max speed 8, max torque 2,
+// reward -(angle_normalize(theta)^2 + 0.1 thetadot^2 + 0.001 u^2), 200 steps then truncation, initial theta
+// uniform in [-pi, pi] and thetadot in [-1, 1]; theta = 0 is upright), and a variant seen only as a 3-D point
+// cloud: points on the rod and on the bob's sphere, xyz+rgb, in a camera frame jittered per episode, plus the
+// angular velocity as the only state. The action is in [-1, 1] and scaled to the torque range.
+#include <algorithm>
+#include <array>
+#include <cmath>
+#include <numbers>
+#include <span>
+#include <vector>
+
+#include "pprl/core/random.hpp"
+#include "pprl/rl/environment.hpp"
+
+namespace pprl::rl {
+
+/// The pendulum's physics and reward, shared by both observation variants.
+struct PendulumDynamics {
+  static constexpr double g = 10.0, m = 1.0, l = 1.0, dt = 0.05, max_speed = 8.0, max_torque = 2.0;
+  static constexpr int max_steps = 200;
+  double theta = 0.0, theta_dot = 0.0;
+  int steps = 0;
+
+  /// ((x + pi) mod 2 pi) - pi with a non-negative modulo, as Python's %.
+  static double angle_normalize(double x) {
+    double r = std::fmod(x + std::numbers::pi, 2.0 * std::numbers::pi);
+    if (r < 0) r += 2.0 * std::numbers::pi;
+    return r - std::numbers::pi;
+  }
+  void reset(Rng& rng) {
+    theta = rng.uniform(-std::numbers::pi, std::numbers::pi);
+    theta_dot = rng.uniform(-1.0, 1.0);
+    steps = 0;
+  }
+  /// Applies the torque (action in [-1, 1] scaled by max_torque, clipped as Gymnasium) and returns the reward.
+  double step(double action) {
+    const double u = std::clamp(action * max_torque, -max_torque, max_torque);
+    const double cost = std::pow(angle_normalize(theta), 2) + 0.1 * theta_dot * theta_dot + 0.001 * u * u;
+    double new_dot = theta_dot + (3.0 * g / (2.0 * l) * std::sin(theta) + 3.0 / (m * l * l) * u) * dt;
+    new_dot = std::clamp(new_dot, -max_speed, max_speed);
+    theta = theta + new_dot * dt;
+    theta_dot = new_dot;
+    ++steps;
+    return -cost;
+  }
+  bool truncated() const { return steps >= max_steps; }
+};
+
+/// Pendulum-v1: observation [cos theta, sin theta, theta_dot].
+class Pendulum {
+ public:
+  using Obs = Observation<0, 3>;
+  static constexpr int action_dim = 1;
+
+  Obs reset(std::uint64_t seed) {
+    rng_.reseed(seed);
+    dyn_.reset(rng_);
+    return observe();
+  }
+  StepResult<Obs> step(std::span<const float> action) {
+    require<ShapeError>(action.size() == 1, "Pendulum::step: expected 1 action value, got ", action.size());
+    const double r = dyn_.step(action[0]);
+    return {observe(), r, false, dyn_.truncated(), false};
+  }
+  const PendulumDynamics& dynamics() const { return dyn_; }
+  PendulumDynamics& dynamics() { return dyn_; }
+
+  std::vector<double> save_state() const {
+    std::vector<double> s{dyn_.theta, dyn_.theta_dot, static_cast<double>(dyn_.steps)};
+    for (auto w : rng_.state()) s.push_back(std::bit_cast<double>(w));
+    return s;
+  }
+  void load_state(std::span<const double> s) {
+    require<IoError>(s.size() == 9, "Pendulum::load_state: expected 9 values, got ", s.size());
+    dyn_.theta = s[0];
+    dyn_.theta_dot = s[1];
+    dyn_.steps = static_cast<int>(s[2]);
+    std::array<std::uint64_t, 6> st{};
+    for (std::size_t i = 0; i < 6; ++i) st[i] = std::bit_cast<std::uint64_t>(s[3 + i]);
+    rng_.set_state(st);
+  }
+
+ private:
+  Obs observe() const {
+    Obs o;
+    o.state = {static_cast<float>(std::cos(dyn_.theta)), static_cast<float>(std::sin(dyn_.theta)),
+               static_cast<float>(dyn_.theta_dot)};
+    return o;
+  }
+  PendulumDynamics dyn_;
+  Rng rng_{0};
+};
+
+/// The pendulum seen as a point cloud: rod points (grey) from the pivot to the bob, and points on the bob's
+/// sphere (red), min_points..max_points in all (a new count every frame, so batches are ragged), seen by a
+/// camera whose pose is jittered per episode (translation uniform in +-jitter m on each axis, rotation uniform in
+/// +-jitter_angle rad about each axis). The state is the angular velocity / max_speed. The pendulum swings in the
+/// x-y plane of the world (y up); the camera looks along -z.
+class PointCloudPendulum {
+ public:
+  using Obs = Observation<6, 1>;
+  static constexpr int action_dim = 1;
+
+  struct Options {
+    int min_points = 40, max_points = 56;
+    double bob_radius = 0.15;
+    double jitter = 0.05, jitter_angle = 0.05;
+  };
+  PointCloudPendulum() = default;
+  explicit PointCloudPendulum(Options o) : opt_(o) {
+    require(o.min_points >= 8 && o.max_points >= o.min_points, "PointCloudPendulum: bad point counts ",
+            o.min_points, "..", o.max_points);
+  }
+
+  Obs reset(std::uint64_t seed) {
+    rng_.reseed(seed);
+    dyn_.reset(rng_);
+    for (auto& t : offset_) t = rng_.uniform(-opt_.jitter, opt_.jitter);
+    const double ax = rng_.uniform(-opt_.jitter_angle, opt_.jitter_angle);
+    const double ay = rng_.uniform(-opt_.jitter_angle, opt_.jitter_angle);
+    const double az = rng_.uniform(-opt_.jitter_angle, opt_.jitter_angle);
+    set_rotation(ax, ay, az);
+    return observe();
+  }
+  StepResult<Obs> step(std::span<const float> action) {
+    require<ShapeError>(action.size() == 1, "PointCloudPendulum::step: expected 1 action value, got ", action.size());
+    const double r = dyn_.step(action[0]);
+    return {observe(), r, false, dyn_.truncated(), false};
+  }
+  const PendulumDynamics& dynamics() const { return dyn_; }
+
+  std::vector<double> save_state() const {
+    std::vector<double> s{dyn_.theta, dyn_.theta_dot, static_cast<double>(dyn_.steps)};
+    s.insert(s.end(), offset_.begin(), offset_.end());
+    s.insert(s.end(), rot_.begin(), rot_.end());
+    for (auto w : rng_.state()) s.push_back(std::bit_cast<double>(w));
+    return s;
+  }
+  void load_state(std::span<const double> s) {
+    require<IoError>(s.size() == 3 + 3 + 9 + 6, "PointCloudPendulum::load_state: expected 21 values, got ", s.size());
+    dyn_.theta = s[0];
+    dyn_.theta_dot = s[1];
+    dyn_.steps = static_cast<int>(s[2]);
+    std::copy(s.begin() + 3, s.begin() + 6, offset_.begin());
+    std::copy(s.begin() + 6, s.begin() + 15, rot_.begin());
+    std::array<std::uint64_t, 6> st{};
+    for (std::size_t i = 0; i < 6; ++i) st[i] = std::bit_cast<std::uint64_t>(s[15 + i]);
+    rng_.set_state(st);
+  }
+
+ private:
+  void set_rotation(double ax, double ay, double az) {
+    const double cx = std::cos(ax), sx = std::sin(ax), cy = std::cos(ay), sy = std::sin(ay), cz = std::cos(az),
+                 sz = std::sin(az);
+    // R = Rz * Ry * Rx, row-major
+    rot_ = {cz * cy, cz * sy * sx - sz * cx, cz * sy * cx + sz * sx,
+            sz * cy, sz * sy * sx + cz * cx, sz * sy * cx - cz * sx,
+            -sy,     cy * sx,                cy * cx};
+  }
+  void add_point(Obs& o, double x, double y, double z, float r, float g, float b) {
+    const double p[3] = {x, y, z};
+    float q[6];
+    for (int i = 0; i < 3; ++i)
+      q[i] = static_cast<float>(rot_[3 * i] * p[0] + rot_[3 * i + 1] * p[1] + rot_[3 * i + 2] * p[2] + offset_[i]);
+    q[3] = r;
+    q[4] = g;
+    q[5] = b;
+    o.cloud.push_back(q);
+  }
+  Obs observe() {
+    Obs o;
+    const int n = opt_.min_points + static_cast<int>(rng_.below(static_cast<std::uint64_t>(opt_.max_points - opt_.min_points + 1)));
+    const int n_bob = n / 2, n_rod = n - n_bob;
+    const double bx = PendulumDynamics::l * std::sin(dyn_.theta), by = PendulumDynamics::l * std::cos(dyn_.theta);
+    o.cloud.reserve(n);
+    const float grey = 128.0f / 255.0f, red = 1.0f, dark = 32.0f / 255.0f;
+    for (int i = 0; i < n_rod; ++i) {  // the rod: a thin line from the pivot to the bob, a little thickness
+      const double t = rng_.uniform();
+      add_point(o, t * bx + rng_.uniform(-0.01, 0.01), t * by + rng_.uniform(-0.01, 0.01), rng_.uniform(-0.01, 0.01),
+                grey, grey, grey);
+    }
+    for (int i = 0; i < n_bob; ++i) {  // the bob: uniform on its sphere (normalised Gaussian direction)
+      double d[3] = {rng_.normal(), rng_.normal(), rng_.normal()};
+      const double norm = std::sqrt(d[0] * d[0] + d[1] * d[1] + d[2] * d[2]) + 1e-12;
+      add_point(o, bx + opt_.bob_radius * d[0] / norm, by + opt_.bob_radius * d[1] / norm,
+                opt_.bob_radius * d[2] / norm, red, dark, dark);
+    }
+    o.state = {static_cast<float>(dyn_.theta_dot / PendulumDynamics::max_speed)};
+    return o;
+  }
+
+  Options opt_{};
+  PendulumDynamics dyn_;
+  Rng rng_{0};
+  std::array<double, 3> offset_{};
+  std::array<double, 9> rot_{1, 0, 0, 0, 1, 0, 0, 0, 1};
+};
+
+}  // namespace pprl::rl

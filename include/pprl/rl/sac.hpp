@@ -1,0 +1,390 @@
+#pragma once
+// Soft Actor-Critic (Haarnoja et al. 2018) as the PointPatchRL reference runs it (parllel's SAC, spec
+// reference.md section 6), composed by policies: the observation encoder (RlEncoder), the actor head and the
+// critic head (MLPs with compile-time hidden widths). One update on a sampled batch:
+//   critic step   e = enc(s) (train mode, with gradient); Q1, Q2 on [e ; a];
+//                 no gradient: a', log pi(a'|s') from the actor on enc(s') (the online encoder), Q1', Q2' on
+//                 [enc'(s') ; a'] (the target encoder and target critics, train mode as the reference);
+//                 y = r + gamma (1 - terminated) (min(Q1', Q2') - alpha log pi(a'|s'));
+//                 L_Q = 0.5 mean((y - Q1)^2 + (y - Q2)^2) (+ the reconstruction loss with PPRL+Aux), one Adam
+//                 over {Q1, Q2, encoder}; gradient norms clipped per module (q1, q2, encoder).
+//   actor step    on the detached e: a~, log pi(a~|s) reparameterised; L_pi = mean(alpha log pi - min(Q1, Q2))
+//                 with the critics frozen (their parameters do not move); Adam over the actor.
+//   alpha step    L_alpha = -log alpha (mean log pi + target entropy), Adam over log alpha.
+//   targets       Polyak averaging of the target encoder and target critics (parameters and BatchNorm
+//                 buffers) with tau, every target_update_interval updates.
+#include <cmath>
+#include <cstdint>
+#include <limits>
+#include <string>
+
+#include "pprl/nn/mlp.hpp"
+#include "pprl/nn/optim.hpp"
+#include "pprl/rl/distributions.hpp"
+#include "pprl/rl/encoders.hpp"
+#include "pprl/rl/replay.hpp"
+
+namespace pprl::rl {
+
+/// An MLP head with compile-time hidden widths and activation (no normalisation), the reference's MlpModel.
+template <class Act, int... Hidden>
+struct MlpHead {
+  template <class T, int In, int Out>
+  using Net = nn::Mlp<T, nn::NoNorm, Act, In, Hidden..., Out>;
+};
+/// The paper's heads: three hidden layers of 1024 with ELU.
+using PaperHead = MlpHead<nn::ELU, 1024, 1024, 1024>;
+
+/// The SAC hyperparameters; the defaults are the reference's (section 6).
+struct SacConfig {
+  double gamma = 0.99;
+  double tau = 0.01;
+  int target_update_interval = 1;
+  double actor_lr = 1e-4, critic_lr = 1e-4, alpha_lr = 1e-4;
+  double adam_beta1 = 0.9, adam_beta2 = 0.999, adam_eps = 1e-8;
+  double initial_alpha = 0.1;
+  bool learn_alpha = true;
+  double target_entropy = std::numeric_limits<double>::quiet_NaN();  ///< NaN: -action_dim
+  double max_grad_norm = 1e8;  ///< per module; 0 or infinity: no clipping
+  double aux_coeff = 1.0;      ///< scales the reconstruction loss (its 0.5 / 0.1 weights are in the loss policy)
+
+  void validate() const {
+    require(gamma >= 0.0 && gamma <= 1.0, "SacConfig: gamma must be in [0, 1], got ", gamma);
+    require(tau > 0.0 && tau <= 1.0, "SacConfig: tau must be in (0, 1], got ", tau);
+    require(target_update_interval >= 1, "SacConfig: target_update_interval must be >= 1");
+    require(actor_lr > 0 && critic_lr > 0 && alpha_lr > 0, "SacConfig: learning rates must be positive");
+    require(initial_alpha > 0.0, "SacConfig: initial_alpha must be positive, got ", initial_alpha);
+    require(max_grad_norm >= 0.0, "SacConfig: max_grad_norm must be >= 0");
+  }
+};
+
+/// What one update measured.
+struct UpdateInfo {
+  double critic_loss = 0, actor_loss = 0, alpha_loss = 0, alpha = 0, aux_loss = 0, q_mean = 0, log_prob_mean = 0;
+};
+
+/// The learned temperature as a one-parameter module (so that Adam and the checkpoints treat it like the rest).
+template <class T>
+struct LogAlpha {
+  nn::Param<T> value = nn::Param<T>::vector(1);
+  template <class F>
+  void for_each_param(F&& f, const std::string& prefix = "") {
+    f(prefix + "log_alpha", value);
+  }
+  template <class F>
+  void for_each_buffer(F&&, const std::string& = "") {}
+};
+
+/// SAC over observations embedded by EncoderT, with ActionDim actions in [-1, 1].
+template <RlEncoder EncoderT, int ActionDim, class ActorHead = PaperHead, class CriticHead = PaperHead>
+class Sac {
+ public:
+  using Encoder = EncoderT;
+  using T = typename EncoderT::T;
+  static constexpr int A = ActionDim;
+  static constexpr int E = EncoderT::output_width;
+  static constexpr int cloud_width = EncoderT::cloud_width, state_dim = EncoderT::state_dim;
+  using Actor = typename ActorHead::template Net<T, E, 2 * A>;
+  using Critic = typename CriticHead::template Net<T, E + A, 1>;
+  using Policy = TanhGaussian<A, T>;
+  using Obs = ObsBatch<cloud_width, state_dim>;
+  using Batch = TransitionBatch<cloud_width, state_dim, A>;
+  using CMatMap = nn::CMatMap<T>;
+  static_assert(ActionDim > 0, "Sac: ActionDim must be positive");
+
+  SacConfig config;
+  EncoderT encoder, target_encoder;
+  Actor actor;
+  Critic q1, q2, q1_target, q2_target;
+  LogAlpha<T> log_alpha;
+  nn::Adam<T> critic_opt, actor_opt, alpha_opt;
+  Rng rng;                    ///< the noise of the updates' policy samples
+  std::int64_t updates = 0;   ///< updates done
+
+  /// Takes the (initialised) encoder; the heads are initialised from init (PyTorch's Linear default), the targets
+  /// are copies. seed starts the update noise.
+  Sac(const SacConfig& cfg, EncoderT enc, Rng& init, std::uint64_t seed = 0)
+      : config(cfg), encoder(std::move(enc)), rng(seed) {
+    config.validate();
+    target_encoder = encoder;
+    actor.reset(init);
+    q1.reset(init);
+    q2.reset(init);
+    q1_target = q1;
+    q2_target = q2;
+    log_alpha.value.value(0, 0) = static_cast<T>(std::log(config.initial_alpha));
+    critic_opt = nn::Adam<T>(config.critic_lr, config.adam_beta1, config.adam_beta2, config.adam_eps);
+    actor_opt = nn::Adam<T>(config.actor_lr, config.adam_beta1, config.adam_beta2, config.adam_eps);
+    alpha_opt = nn::Adam<T>(config.alpha_lr, config.adam_beta1, config.adam_beta2, config.adam_eps);
+  }
+
+  double alpha() const { return std::exp(static_cast<double>(log_alpha.value.value(0, 0))); }
+  double target_entropy() const { return std::isnan(config.target_entropy) ? -double(A) : config.target_entropy; }
+
+  /// Actions [B, A] for a batch of observations (encoder in eval mode: running BatchNorm statistics, no dropout).
+  void act(const Obs& obs, nn::Out<T> actions, ActMode mode, Rng& noise, double fixed_std = 0.75) {
+    const Eigen::Index B = obs.size();
+    nn::check_shape(actions, B, A, "Sac::act actions");
+    if (mode == ActMode::uniform) {
+      nn::Mat<T> none(B, 2 * A);
+      none.setZero();
+      Policy::act(none, noise, mode, fixed_std, actions);
+      return;
+    }
+    nn::MatMap<T> emb = w_act_emb_.view(B, E), params = w_act_params_.view(B, 2 * A);
+    encoder.forward(obs, emb, nn::Mode::eval, nullptr);
+    actor.forward(emb, params, nn::Mode::eval);
+    Policy::act(params, noise, mode, fixed_std, actions);
+  }
+
+  /// One SAC update on a batch (see the header comment for the order and the gradient flow).
+  UpdateInfo update(const Batch& batch) {
+    const Eigen::Index B = batch.size();
+    require(B > 0, "Sac::update: empty batch");
+    UpdateInfo info;
+    info.alpha = alpha();
+    nn::MatMap<T> y = w_y_.view(B, 1);
+    // the critic pass first (its encoder forward, in train mode, comes before the target's), then the target
+    critic_forward(batch, &info.q_mean);
+    td_target(batch, y);
+    info.critic_loss = critic_loss(y);
+    info.aux_loss = critic_backward(batch, y);
+    clip(q1);
+    clip(q2);
+    clip(encoder);
+    critic_opt.step(q1, q2, encoder);
+    info.actor_loss = actor_step(embedding(), &info.log_prob_mean);
+    info.alpha_loss = alpha_step(info.log_prob_mean);
+    update_targets();
+    return info;
+  }
+
+  /// The TD target y = r + gamma (1 - terminated) (min(Q1', Q2')(enc'(s'), a') - alpha log pi(a'|s')), with
+  /// a' drawn from the actor on the online encoder's embedding of s' (no gradient; train mode as the reference).
+  void td_target(const Batch& batch, nn::Out<T> y) {
+    const Eigen::Index B = batch.size();
+    nn::check_shape(y, B, 1, "Sac::td_target output");
+    const T alpha_now = static_cast<T>(alpha());
+    nn::MatMap<T> emb_next = w_emb_next_.view(B, E), params = w_params_next_.view(B, 2 * A);
+    nn::MatMap<T> a_next = w_a_next_.view(B, A), lp_next = w_lp_next_.view(B, 1);
+    encoder.forward(batch.next_obs, emb_next, nn::Mode::train, nullptr);
+    actor.forward(emb_next, params, nn::Mode::train);
+    Policy::sample(params, rng, a_next, lp_next, nullptr);
+    nn::MatMap<T> temb_next = w_temb_next_.view(B, E);
+    target_encoder.forward(batch.next_obs, temb_next, nn::Mode::train, nullptr);
+    nn::MatMap<T> xt = w_xt_.view(B, E + A);
+    xt.leftCols(E) = temb_next;
+    xt.rightCols(A) = a_next;
+    nn::MatMap<T> t1 = w_t1_.view(B, 1), t2 = w_t2_.view(B, 1);
+    q1_target.forward(xt, t1, nn::Mode::train);
+    q2_target.forward(xt, t2, nn::Mode::train);
+    const T gamma = static_cast<T>(config.gamma);
+    for (Eigen::Index b = 0; b < B; ++b) {
+      const T soft = std::min(t1(b, 0), t2(b, 0)) - alpha_now * lp_next(b, 0);
+      y(b, 0) = static_cast<T>(batch.rewards(b, 0)) + gamma * (T(1) - static_cast<T>(batch.terminated(b, 0))) * soft;
+    }
+  }
+
+  /// The critic pass: e = enc(s) in train mode, Q1 and Q2 on [e ; a] (the loss needs the target: see
+  /// critic_loss). q_mean receives mean (Q1 + Q2) / 2.
+  void critic_forward(const Batch& batch, double* q_mean = nullptr) {
+    const Eigen::Index B = batch.size();
+    nn::MatMap<T> emb = w_emb_.view(B, E);
+    encoder.forward(batch.obs, emb, nn::Mode::train, &enc_cache_);
+    nn::MatMap<T> xq = w_xq_.view(B, E + A);
+    xq.leftCols(E) = emb;
+    xq.rightCols(A) = batch.actions.template cast<T>();
+    nn::MatMap<T> v1 = w_q1_.view(B, 1), v2 = w_q2_.view(B, 1);
+    q1.forward(xq, v1, nn::Mode::train, &q1_cache_);
+    q2.forward(xq, v2, nn::Mode::train, &q2_cache_);
+    if (q_mean) *q_mean = 0.5 * static_cast<double>((v1 + v2).sum()) / static_cast<double>(B);
+    rows_ = B;
+  }
+  /// L_Q = 0.5 mean((y - Q1)^2 + (y - Q2)^2) of the last critic_forward.
+  double critic_loss(nn::In<T> y) const {
+    const CMatMap v1(w_q1_.data(), rows_, 1), v2(w_q2_.data(), rows_, 1);
+    double l = 0.0;
+    for (Eigen::Index b = 0; b < rows_; ++b) {
+      const double e1 = static_cast<double>(v1(b, 0) - y(b, 0)), e2 = static_cast<double>(v2(b, 0) - y(b, 0));
+      l += e1 * e1 + e2 * e2;
+    }
+    return 0.5 * l / static_cast<double>(rows_);
+  }
+  /// The critic step's gradients (set, not accumulated): of L_Q into Q1, Q2 and the encoder, plus, with
+  /// PPRL+Aux, of aux_coeff times the reconstruction loss (whose value is returned; 0 otherwise).
+  double critic_backward(const Batch& batch, nn::In<T> y) {
+    const Eigen::Index B = rows_;
+    nn::zero_grad(encoder);
+    nn::zero_grad(q1);
+    nn::zero_grad(q2);
+    const CMatMap v1(w_q1_.data(), B, 1), v2(w_q2_.data(), B, 1);
+    nn::MatMap<T> d1 = w_d1_.view(B, 1), d2 = w_d2_.view(B, 1);
+    d1 = (v1 - y) / static_cast<T>(B);  // d/dQ1 of 0.5 mean (y - Q1)^2
+    d2 = (v2 - y) / static_cast<T>(B);
+    const CMatMap xq(w_xq_.data(), B, E + A);
+    nn::MatMap<T> dx1 = w_dx1_.view(B, E + A), dx2 = w_dx2_.view(B, E + A);
+    nn::Out<T> dx1o(dx1), dx2o(dx2);
+    q1.backward(xq, d1, q1_cache_, &dx1o);
+    q2.backward(xq, d2, q2_cache_, &dx2o);
+    nn::MatMap<T> demb = w_demb_.view(B, E);
+    demb = dx1.leftCols(E) + dx2.leftCols(E);
+    double aux_loss = 0.0;
+    if constexpr (EncoderT::has_aux) aux_loss = encoder.aux_forward(batch.obs, nn::Mode::train, aux_cache_);
+    encoder.backward(demb, enc_cache_);
+    if constexpr (EncoderT::has_aux) encoder.aux_backward(aux_cache_, static_cast<T>(config.aux_coeff));
+    return aux_loss;
+  }
+  /// The embedding of the last critic_forward ([B, E]), which the actor step uses detached.
+  CMatMap embedding() const { return CMatMap(w_emb_.data(), rows_, E); }
+
+  /// The actor's loss L_pi = mean(alpha log pi(a~|s) - min(Q1, Q2)(s, a~)) on a detached embedding, with a~ drawn
+  /// from rng; with backward, sets the actor's gradients (the critics are frozen: their parameters and
+  /// gradients are left as they were). log_prob_mean receives mean log pi.
+  double actor_loss(nn::In<T> emb, bool backward, double* log_prob_mean = nullptr) {
+    const Eigen::Index B = emb.rows();
+    const T alpha_now = static_cast<T>(alpha());
+    nn::MatMap<T> params = w_params_.view(B, 2 * A), a = w_a_.view(B, A), lp = w_lp_.view(B, 1);
+    actor.forward(emb, params, nn::Mode::train, &actor_cache_);
+    Policy::sample(params, rng, a, lp, &policy_cache_);
+    nn::MatMap<T> xa = w_xa_.view(B, E + A);
+    xa.leftCols(E) = emb;
+    xa.rightCols(A) = a;
+    nn::MatMap<T> v1 = w_qa1_.view(B, 1), v2 = w_qa2_.view(B, 1);
+    q1.forward(xa, v1, nn::Mode::train, &qa1_cache_);
+    q2.forward(xa, v2, nn::Mode::train, &qa2_cache_);
+    double la = 0.0, lpm = 0.0;
+    nn::MatMap<T> d1 = w_d1_.view(B, 1), d2 = w_d2_.view(B, 1);
+    for (Eigen::Index b = 0; b < B; ++b) {
+      const bool first = v1(b, 0) <= v2(b, 0);
+      la += static_cast<double>(alpha_now * lp(b, 0) - (first ? v1(b, 0) : v2(b, 0)));
+      lpm += static_cast<double>(lp(b, 0));
+      d1(b, 0) = first ? T(-1) / static_cast<T>(B) : T(0);
+      d2(b, 0) = first ? T(0) : T(-1) / static_cast<T>(B);
+    }
+    if (log_prob_mean) *log_prob_mean = lpm / static_cast<double>(B);
+    if (backward) {
+      nn::zero_grad(actor);
+      // dQ/da through the critics: their parameter gradients are computed into a frozen copy's storage and
+      // then restored, so the critics' own gradients are untouched
+      save_critic_grads();
+      nn::MatMap<T> dx1 = w_dx1_.view(B, E + A), dx2 = w_dx2_.view(B, E + A);
+      nn::Out<T> dx1o(dx1), dx2o(dx2);
+      q1.backward(xa, d1, qa1_cache_, &dx1o);
+      q2.backward(xa, d2, qa2_cache_, &dx2o);
+      restore_critic_grads();
+      nn::MatMap<T> da = w_da_.view(B, A), dlp = w_dlp_.view(B, 1), dparams = w_dparams_.view(B, 2 * A);
+      da = dx1.rightCols(A) + dx2.rightCols(A);
+      dlp.setConstant(alpha_now / static_cast<T>(B));
+      Policy::backward(policy_cache_, da, dlp, dparams);
+      actor.backward(emb, dparams, actor_cache_, nullptr);
+    }
+    return la / static_cast<double>(B);
+  }
+  /// The actor step: actor_loss with backward, clipping, one Adam step of the actor. Returns the loss.
+  double actor_step(nn::In<T> emb, double* log_prob_mean = nullptr) {
+    const double l = actor_loss(emb, true, log_prob_mean);
+    clip(actor);
+    actor_opt.step(actor);
+    return l;
+  }
+  /// The temperature step on the actor step's mean log pi: L = -log alpha (mean log pi + target entropy), whose
+  /// gradient in log alpha is -(mean log pi + target entropy). Returns the loss (the step is skipped when alpha is
+  /// not learned).
+  double alpha_step(double log_prob_mean) {
+    const double gap = log_prob_mean + target_entropy();
+    const double loss = -static_cast<double>(log_alpha.value.value(0, 0)) * gap;
+    if (config.learn_alpha) {
+      log_alpha.value.grad(0, 0) = static_cast<T>(-gap);
+      alpha_opt.step(log_alpha);
+    }
+    return loss;
+  }
+  /// Counts the update and blends the targets every target_update_interval updates.
+  void update_targets() {
+    ++updates;
+    if (updates % config.target_update_interval == 0) {
+      nn::polyak_update(target_encoder, encoder, config.tau);
+      nn::polyak_update(q1_target, q1, config.tau);
+      nn::polyak_update(q2_target, q2, config.tau);
+    }
+  }
+
+  /// The inference policy (encoder + actor) under the names encoder.* and actor.*.
+  template <class F>
+  void for_each_policy_param(F&& f) {
+    encoder.for_each_param(f, "encoder.");
+    actor.for_each_param(f, "actor.");
+  }
+  template <class F>
+  void for_each_policy_buffer(F&& f) {
+    encoder.for_each_buffer(f, "encoder.");
+  }
+  /// Every network of the training state: online and target encoders, actor, critics and target critics,
+  /// log alpha.
+  template <class F>
+  void for_each_param(F&& f, const std::string& prefix = "") {
+    encoder.for_each_param(f, prefix + "encoder.");
+    target_encoder.for_each_param(f, prefix + "target_encoder.");
+    actor.for_each_param(f, prefix + "actor.");
+    q1.for_each_param(f, prefix + "q1.");
+    q2.for_each_param(f, prefix + "q2.");
+    q1_target.for_each_param(f, prefix + "q1_target.");
+    q2_target.for_each_param(f, prefix + "q2_target.");
+    log_alpha.for_each_param(f, prefix);
+  }
+  template <class F>
+  void for_each_buffer(F&& f, const std::string& prefix = "") {
+    encoder.for_each_buffer(f, prefix + "encoder.");
+    target_encoder.for_each_buffer(f, prefix + "target_encoder.");
+  }
+  /// Every generator (the update noise and the encoders' sampling, dropout and mask generators).
+  template <class F>
+  void for_each_rng(F&& f, const std::string& prefix = "") {
+    f(prefix + "update_rng", rng);
+    encoder.for_each_rng(f, prefix + "encoder.");
+    target_encoder.for_each_rng(f, prefix + "target_encoder.");
+  }
+  /// The three optimisers with their names (for checkpoints).
+  template <class F>
+  void for_each_optimizer(F&& f) {
+    f("critic_opt", critic_opt, [&](auto&& g) {
+      q1.for_each_param(g, "q1.");
+      q2.for_each_param(g, "q2.");
+      encoder.for_each_param(g, "encoder.");
+    });
+    f("actor_opt", actor_opt, [&](auto&& g) { actor.for_each_param(g, "actor."); });
+    f("alpha_opt", alpha_opt, [&](auto&& g) { log_alpha.for_each_param(g, ""); });
+  }
+
+ private:
+  template <class M>
+  void clip(M& m) {
+    if (config.max_grad_norm > 0.0 && std::isfinite(config.max_grad_norm)) nn::clip_grad_norm(config.max_grad_norm, m);
+  }
+
+  typename EncoderT::Cache enc_cache_;
+  [[no_unique_address]] typename AuxCacheOf<EncoderT>::type aux_cache_{};
+  void save_critic_grads() {
+    saved_grads_.clear();
+    auto save = [&](const std::string&, auto& p) { saved_grads_.push_back(p.grad); };
+    q1.for_each_param(save);
+    q2.for_each_param(save);
+  }
+  void restore_critic_grads() {
+    std::size_t i = 0;
+    auto restore = [&](const std::string&, auto& p) { p.grad.swap(saved_grads_[i++]); };
+    q1.for_each_param(restore);
+    q2.for_each_param(restore);
+  }
+
+  Eigen::Index rows_ = 0;
+  std::vector<nn::Mat<T>> saved_grads_;
+  typename Critic::Cache q1_cache_, q2_cache_, qa1_cache_, qa2_cache_;
+  typename Actor::Cache actor_cache_;
+  typename Policy::Cache policy_cache_;
+  nn::Workspace<T> w_emb_, w_xq_, w_q1_, w_q2_, w_y_, w_emb_next_, w_params_next_, w_a_next_, w_lp_next_, w_temb_next_,
+      w_xt_, w_t1_, w_t2_, w_d1_, w_d2_, w_dx1_, w_dx2_, w_demb_, w_params_, w_a_, w_lp_, w_da_, w_dlp_, w_dparams_, w_xa_, w_qa1_, w_qa2_,
+      w_act_emb_, w_act_params_;
+};
+
+}  // namespace pprl::rl

@@ -1,0 +1,310 @@
+#pragma once
+// The training loop: a VectorEnv acts with warm-up actions (the reference: the policy with a fixed std of
+// 0.75; SB3 and rl-tools: uniform) for warmup_steps environment steps, then with the stochastic policy, and
+// after the warm-up SAC updates run at updates_per_step per environment step (the reference's replay ratio
+// 64 at batch 512 is 64 / 512 = 0.125 updates per step). Periodic evaluation, a one-line progress display on a
+// terminal (plain lines otherwise), CSV logs of the evaluations and of the losses, and checkpoints of the
+// training state (resumable bit-identically) and of the inference policy.
+#include <unistd.h>
+
+#include <chrono>
+#include <cstdio>
+#include <deque>
+#include <filesystem>
+#include <fstream>
+#include <functional>
+#include <optional>
+#include <string>
+
+#include "pprl/rl/checkpoint.hpp"
+#include "pprl/rl/evaluation.hpp"
+#include "pprl/rl/replay.hpp"
+
+namespace pprl::rl {
+
+/// The loop's settings (environment steps count every environment's step).
+struct TrainerConfig {
+  std::int64_t total_steps = 20000;   ///< environment steps to train for
+  std::int64_t warmup_steps = 100;    ///< steps before the first update, acting with warmup_mode
+  ActMode warmup_mode = ActMode::uniform;
+  double warmup_std = 0.75;           ///< the std of ActMode::fixed_std
+  std::int64_t batch_size = 256;
+  double updates_per_step = 1.0;      ///< SAC updates per environment step after the warm-up
+  std::int64_t eval_every = 0;        ///< environment steps between evaluations (0: only at the end)
+  int eval_episodes = 10;
+  bool eval_deterministic = true;     ///< tanh(mean) (the reference evaluates stochastically)
+  std::uint64_t eval_seed = 1000000;  ///< evaluation episodes are seeded eval_seed, eval_seed + 1, ...
+  std::int64_t log_every = 1000;      ///< environment steps per loss-CSV row and plain progress line
+  std::string eval_csv, loss_csv;     ///< empty: no file
+  std::string checkpoint_dir;         ///< empty: no checkpoints
+  std::int64_t checkpoint_every = 0;  ///< environment steps between checkpoints (0: only at the end)
+  bool checkpoint_replay = true;      ///< include the replay buffer (needed for an exact resume)
+  bool progress = true;               ///< print progress (a one-line display on a terminal)
+  std::uint64_t seed = 0;             ///< environment episodes are seeded from it; acting noise too
+
+  void validate() const {
+    require(total_steps >= 0 && warmup_steps >= 0, "TrainerConfig: step counts must be >= 0");
+    require(batch_size > 0, "TrainerConfig: batch_size must be positive");
+    require(updates_per_step >= 0.0, "TrainerConfig: updates_per_step must be >= 0");
+    require(eval_episodes > 0, "TrainerConfig: eval_episodes must be positive");
+    require(log_every > 0, "TrainerConfig: log_every must be positive");
+  }
+};
+
+/// Trains a Sac agent on a VectorEnv of Env, storing transitions in a ReplayT.
+template <class SacT, Environment Env, class ReplayT>
+class Trainer {
+ public:
+  using Obs = typename Env::Obs;
+  static_assert(SacT::A == Env::action_dim, "Trainer: the agent's action dimension differs from the environment's");
+  static_assert(SacT::cloud_width == Obs::cloud_width && SacT::state_dim == Obs::state_dim,
+                "Trainer: the agent's encoder expects other observations than the environment gives");
+
+  TrainerConfig config;
+  SacT& agent;
+  VectorEnv<Env>& envs;
+  ReplayT& replay;
+  std::function<Env()> make_eval_env;
+  std::int64_t env_steps = 0;
+  std::optional<EvalResult> last_eval;
+
+  Trainer(const TrainerConfig& cfg, SacT& sac, VectorEnv<Env>& venv, ReplayT& rb, std::function<Env()> make_env)
+      : config(cfg), agent(sac), envs(venv), replay(rb), make_eval_env(std::move(make_env)), act_rng_(cfg.seed ^ 0xA5A5) {
+    config.validate();
+    require(static_cast<int>(envs.size()) == replay.num_envs(), "Trainer: the replay buffer is for ",
+            replay.num_envs(), " environments, the vector has ", envs.size());
+  }
+
+  /// Trains until total_steps environment steps (continuing from a loaded checkpoint).
+  void run() {
+    start_ = Clock::now();
+    steps_at_start_ = env_steps;
+    tty_ = config.progress && isatty(fileno(stdout));
+    if (!started_) {
+      replay.start(envs.reset(config.seed));
+      started_ = true;
+    }
+    open_logs();
+    const auto N = static_cast<std::int64_t>(envs.size());
+    nn::Mat<float> actions(N, SacT::A);
+    while (env_steps < config.total_steps) {
+      obs_.assign(current_observations());
+      if (env_steps < config.warmup_steps)
+        agent.act(obs_, actions, config.warmup_mode, act_rng_, config.warmup_std);
+      else
+        agent.act(obs_, actions, ActMode::stochastic, act_rng_);
+      const auto& results = envs.step(actions);
+      replay.add(actions, results, [&](int e) -> const Obs& { return envs.final_observation(static_cast<std::size_t>(e)); });
+      const std::int64_t before = env_steps;
+      env_steps += N;
+      for (const auto& ep : envs.episodes()) {
+        recent_.push_back(ep);
+        if (recent_.size() > 20) recent_.pop_front();
+        ++episodes_;
+      }
+      if (env_steps > config.warmup_steps) {
+        debt_ += config.updates_per_step * static_cast<double>(N);
+        while (debt_ >= 1.0) {
+          replay.sample(config.batch_size, batch_);
+          accumulate(agent.update(batch_));
+          debt_ -= 1.0;
+        }
+      }
+      if (crossed(before, config.log_every)) log_losses();
+      if (config.eval_every > 0 && crossed(before, config.eval_every)) run_evaluation();
+      if (!config.checkpoint_dir.empty() && config.checkpoint_every > 0 && crossed(before, config.checkpoint_every))
+        save_checkpoint();
+      show_progress(false);
+    }
+    if (!last_eval || last_eval_step_ != env_steps) run_evaluation();
+    if (!config.checkpoint_dir.empty()) save_checkpoint();
+    show_progress(true);
+    if (tty_) std::printf("\n");
+    std::fflush(stdout);
+  }
+
+  /// Evaluates the current policy (eval_episodes episodes) and logs the result.
+  EvalResult run_evaluation() {
+    Rng noise(config.eval_seed ^ 0x5EED);
+    const ActMode mode = config.eval_deterministic ? ActMode::deterministic : ActMode::stochastic;
+    auto res = evaluate<Env>(make_eval_env, config.eval_episodes, config.eval_seed,
+                             [&](const auto& obs, nn::Out<float> a) { agent.act(obs, a, mode, noise); });
+    last_eval = res;
+    last_eval_step_ = env_steps;
+    if (eval_file_.is_open()) {
+      eval_file_ << env_steps << ',' << agent.updates << ',' << elapsed() << ',' << res.ret.mean << ',' << res.ret.low
+                 << ',' << res.ret.high << ',' << res.success.mean << ',' << res.returns.size() << '\n';
+      eval_file_.flush();
+    }
+    if (config.progress) {
+      if (tty_) std::printf("\r\x1b[K");
+      std::printf("eval @ %lld steps: return %.1f [%.1f, %.1f] success %.2f (%zu episodes)\n",
+                  static_cast<long long>(env_steps), res.ret.mean, res.ret.low, res.ret.high, res.success.mean,
+                  res.returns.size());
+      std::fflush(stdout);
+    }
+    return res;
+  }
+
+  /// Writes training_state.safetensors and policy.safetensors into checkpoint_dir (each atomically).
+  void save_checkpoint() {
+    std::filesystem::create_directories(config.checkpoint_dir);
+    save_state(std::filesystem::path(config.checkpoint_dir) / "training_state.safetensors");
+    save_policy(agent, std::filesystem::path(config.checkpoint_dir) / "policy.safetensors");
+  }
+
+  /// Saves the full training state to one file.
+  void save_state(const std::filesystem::path& path) {
+    TensorArchive ar;
+    archive_agent(agent, ar);
+    const bool with_replay = config.checkpoint_replay;
+    if (with_replay) archive_replay(replay, ar);
+    if constexpr (CheckpointableEnvironment<Env>)
+      if (with_replay && started_) ar.add_copy<double>("envs.state", envs.save_state());
+    ar.add_copy<std::int64_t>("trainer.counters", {env_steps, episodes_, started_ ? 1 : 0});
+    ar.add_copy<double>("trainer.debt", {debt_});
+    ar.add_rng("trainer.act_rng", act_rng_);
+    ar.save(path, {{"pprl", "training_state"}, {"env_steps", std::to_string(env_steps)},
+                   {"updates", std::to_string(agent.updates)}, {"replay", with_replay ? "yes" : "no"}});
+  }
+
+  /// Restores a training state (everything is checked before anything changes). Without a saved replay buffer
+  /// the environments restart their episodes.
+  void load_state(const std::filesystem::path& path) {
+    const auto st = io::SafeTensors::load(path);
+    detail::require_tensor(st, "trainer.counters", 3);
+    detail::require_tensor(st, "trainer.debt", 1);
+    const Rng act = detail::read_rng(st, "trainer.act_rng");
+    const bool with_replay = st.contains("replay.counters");
+    restore_agent(agent, st, /*check_only=*/true);
+    if (with_replay) restore_replay(replay, st, true);
+    restore_agent(agent, st, false);
+    const auto c = st.get<std::int64_t>("trainer.counters");
+    env_steps = c[0];
+    episodes_ = c[1];
+    debt_ = st.get<double>("trainer.debt")[0];
+    act_rng_ = act;
+    if (with_replay) {
+      restore_replay(replay, st, false);
+      started_ = c[2] != 0;
+      if constexpr (CheckpointableEnvironment<Env>) {
+        if (started_ && st.contains("envs.state")) {
+          const auto s = st.get<double>("envs.state");
+          envs.load_state(s, replay.newest_observations());
+        } else if (started_) {
+          started_ = false;
+        }
+      } else {
+        started_ = false;
+      }
+    }
+    resumed_ = true;
+  }
+
+ private:
+  using Clock = std::chrono::steady_clock;
+  bool crossed(std::int64_t before, std::int64_t every) const { return before / every != env_steps / every; }
+  double elapsed() const { return std::chrono::duration<double>(Clock::now() - start_).count(); }
+
+  std::vector<Obs> current_observations() const {
+    std::vector<Obs> o;
+    o.reserve(envs.size());
+    for (const auto& r : envs.current()) o.push_back(r.observation);
+    return o;
+  }
+
+  void open_logs() {
+    const auto mode = resumed_ ? std::ios::app : std::ios::trunc;
+    if (!config.eval_csv.empty() && !eval_file_.is_open()) {
+      const bool fresh = !resumed_ || !std::filesystem::exists(config.eval_csv);
+      eval_file_.open(config.eval_csv, std::ios::out | mode);
+      require<IoError>(eval_file_.good(), "Trainer: cannot write ", config.eval_csv);
+      if (fresh) eval_file_ << "env_steps,updates,wall_seconds,mean_return,return_ci_low,return_ci_high,success_rate,episodes\n";
+    }
+    if (!config.loss_csv.empty() && !loss_file_.is_open()) {
+      const bool fresh = !resumed_ || !std::filesystem::exists(config.loss_csv);
+      loss_file_.open(config.loss_csv, std::ios::out | mode);
+      require<IoError>(loss_file_.good(), "Trainer: cannot write ", config.loss_csv);
+      if (fresh)
+        loss_file_ << "env_steps,updates,critic_loss,actor_loss,alpha_loss,alpha,aux_loss,q_mean,log_prob_mean,"
+                      "recent_return,recent_success,steps_per_second\n";
+    }
+  }
+
+  void accumulate(const UpdateInfo& u) {
+    sum_.critic_loss += u.critic_loss;
+    sum_.actor_loss += u.actor_loss;
+    sum_.alpha_loss += u.alpha_loss;
+    sum_.alpha += u.alpha;
+    sum_.aux_loss += u.aux_loss;
+    sum_.q_mean += u.q_mean;
+    sum_.log_prob_mean += u.log_prob_mean;
+    ++n_sum_;
+    last_ = u;
+  }
+  std::pair<double, double> recent() const {
+    if (recent_.empty()) return {std::nan(""), std::nan("")};
+    double r = 0, s = 0;
+    for (const auto& e : recent_) {
+      r += e.ret;
+      s += e.success ? 1.0 : 0.0;
+    }
+    return {r / static_cast<double>(recent_.size()), s / static_cast<double>(recent_.size())};
+  }
+  double steps_per_second() const {
+    const double t = elapsed();
+    return t > 0 ? static_cast<double>(env_steps - steps_at_start_) / t : 0.0;
+  }
+  void log_losses() {
+    const double n = n_sum_ > 0 ? static_cast<double>(n_sum_) : 1.0;
+    const auto [rr, rs] = recent();
+    if (loss_file_.is_open()) {
+      loss_file_ << env_steps << ',' << agent.updates << ',' << sum_.critic_loss / n << ',' << sum_.actor_loss / n
+                 << ',' << sum_.alpha_loss / n << ',' << sum_.alpha / n << ',' << sum_.aux_loss / n << ','
+                 << sum_.q_mean / n << ',' << sum_.log_prob_mean / n << ',' << rr << ',' << rs << ','
+                 << steps_per_second() << '\n';
+      loss_file_.flush();
+    }
+    if (config.progress && !tty_) {
+      std::printf("%s\n", status_line().c_str());
+      std::fflush(stdout);
+    }
+    sum_ = UpdateInfo{};
+    n_sum_ = 0;
+  }
+  std::string status_line() const {
+    const auto [rr, rs] = recent();
+    const double sps = steps_per_second();
+    const double eta = sps > 0 ? static_cast<double>(config.total_steps - env_steps) / sps : 0.0;
+    char buf[256];
+    std::snprintf(buf, sizeof buf,
+                  "step %lld/%lld  %.0f steps/s  ETA %dm%02ds  return %.1f  success %.2f  Lq %.3g  Lpi %.3g  "
+                  "alpha %.3g%s",
+                  static_cast<long long>(env_steps), static_cast<long long>(config.total_steps), sps,
+                  static_cast<int>(eta) / 60, static_cast<int>(eta) % 60, rr, rs, last_.critic_loss, last_.actor_loss,
+                  last_.alpha, SacT::Encoder::has_aux ? (" aux " + std::to_string(last_.aux_loss)).c_str() : "");
+    return buf;
+  }
+  void show_progress(bool force) {
+    if (!tty_) return;
+    const auto now = Clock::now();
+    if (!force && now - last_draw_ < std::chrono::milliseconds(250)) return;
+    last_draw_ = now;
+    std::printf("\r\x1b[K%s", status_line().c_str());
+    std::fflush(stdout);
+  }
+
+  Rng act_rng_;
+  ObsBatch<Obs::cloud_width, Obs::state_dim> obs_;
+  typename ReplayT::Batch batch_;
+  std::deque<typename VectorEnv<Env>::Episode> recent_;
+  std::int64_t episodes_ = 0, last_eval_step_ = -1, steps_at_start_ = 0;
+  double debt_ = 0.0;
+  bool started_ = false, resumed_ = false, tty_ = false;
+  UpdateInfo sum_, last_;
+  std::int64_t n_sum_ = 0;
+  std::ofstream eval_file_, loss_file_;
+  Clock::time_point start_{}, last_draw_{};
+};
+
+}  // namespace pprl::rl

@@ -1,0 +1,469 @@
+// SAC where a wrong sign hides: the squashed Gaussian's log-probability against a Monte-Carlo density, its
+// reparameterised gradient by finite differences in double, the TD target on a hand-made batch, the critic
+// and actor gradients by finite differences (the encoder learns from the critic loss only; the actor step
+// leaves the critics and the encoder untouched), the direction of the temperature update, Polyak averaging of
+// parameters and BatchNorm buffers, the policy file, bootstrap intervals, and that a short run learns.
+#include <doctest/doctest.h>
+
+#include "nn_testing.hpp"
+#include "pprl/rl/checkpoint.hpp"
+#include "pprl/rl/envs/pendulum.hpp"
+#include "pprl/rl/evaluation.hpp"
+#include "pprl/rl/sac.hpp"
+#include "pprl/rl/trainer.hpp"
+
+using namespace pprl;
+using namespace pprl::rl;
+using pprl::nn::Mat;
+
+namespace {
+
+using DHead = MlpHead<nn::Tanh, 5>;
+// State-only SAC in double with 2 state values and 2 actions.
+using DSac = Sac<StateEncoder<2, double>, 2, DHead, DHead>;
+// A small PointNet encoder in double with BatchNorm (buffers) and a state, over xyz clouds.
+using DPointNet = CloudEncoder<encoder::PointNetEncoder<3, 1, nn::WithBatchNorm, 6, 4>, 3>;
+
+// A double-precision cloud encoder for finite differences: the mean over each cloud of a per-point MLP, plus
+// the state added to the first feature.
+struct MeanCloudEncoder {
+  using T = double;
+  static constexpr int cloud_width = 3, state_dim = 1, output_width = 4;
+  static constexpr bool has_aux = false;
+  nn::Mlp<double, nn::NoNorm, nn::Tanh, 3, 5, 4> mlp;
+  struct Cache {
+    typename nn::Mlp<double, nn::NoNorm, nn::Tanh, 3, 5, 4>::Cache m;
+    Mat<double> pts;
+    std::vector<Index> offsets;
+  };
+  MeanCloudEncoder() = default;
+  explicit MeanCloudEncoder(Rng& r, std::uint64_t = 0) : mlp(r) {}
+  // mean over each cloud's points of the per-point MLP, plus the state added to the first feature
+  void forward(const ObsBatch<3, 1>& obs, nn::Out<double> out, nn::Mode mode, Cache* c) {
+    Cache local;
+    Cache& cc = c ? *c : local;
+    const auto& cl = obs.clouds;
+    cc.pts = Mat<double>(cl.total_points(), 3);
+    for (Index i = 0; i < cl.total_points(); ++i)
+      for (int k = 0; k < 3; ++k) cc.pts(i, k) = cl.data()[i * 3 + k];
+    Mat<double> f(cl.total_points(), 4);
+    mlp.forward(cc.pts, f, mode, &cc.m);
+    cc.offsets = cl.offsets();
+    for (Index b = 0; b < cl.size(); ++b) {
+      out.row(b) = f.middleRows(cl.offsets()[b], cl.cloud_size(b)).colwise().mean();
+      out(b, 0) += obs.states(b, 0);
+    }
+  }
+  void backward(nn::In<double> dout, Cache& c) {
+    Mat<double> df(c.pts.rows(), 4);
+    for (std::size_t b = 0; b + 1 < c.offsets.size(); ++b)
+      for (Index i = c.offsets[b]; i < c.offsets[b + 1]; ++i)
+        df.row(i) = dout.row(static_cast<Eigen::Index>(b)) / static_cast<double>(c.offsets[b + 1] - c.offsets[b]);
+    mlp.backward(c.pts, df, c.m, nullptr);
+  }
+  template <class F>
+  void for_each_param(F&& f, const std::string& prefix = "") {
+    mlp.for_each_param(f, prefix + "mlp.");
+  }
+  template <class F>
+  void for_each_buffer(F&&, const std::string& = "") {}
+  template <class F>
+  void for_each_rng(F&&, const std::string& = "") {}
+};
+
+SacConfig test_config() {
+  SacConfig c;
+  c.gamma = 0.9;
+  c.tau = 0.1;
+  c.initial_alpha = 0.3;
+  c.actor_lr = c.critic_lr = c.alpha_lr = 1e-2;
+  return c;
+}
+
+TransitionBatch<0, 2, 2> state_batch(Rng& rng, Eigen::Index B) {
+  TransitionBatch<0, 2, 2> b;
+  b.obs.states = Mat<float>(B, 2);
+  b.next_obs.states = Mat<float>(B, 2);
+  b.obs.batch = b.next_obs.batch = B;
+  b.actions.resize(B, 2);
+  b.rewards.resize(B, 1);
+  b.terminated = Mat<float>::Zero(B, 1);
+  b.truncated = Mat<float>::Zero(B, 1);
+  for (Eigen::Index i = 0; i < B; ++i) {
+    for (int k = 0; k < 2; ++k) {
+      b.obs.states(i, k) = static_cast<float>(rng.normal());
+      b.next_obs.states(i, k) = static_cast<float>(rng.normal());
+      b.actions(i, k) = static_cast<float>(rng.uniform(-0.9, 0.9));
+    }
+    b.rewards(i, 0) = static_cast<float>(rng.normal());
+  }
+  return b;
+}
+
+template <class M>
+std::vector<Mat<double>> snapshot(M& m) {
+  std::vector<Mat<double>> out;
+  m.for_each_param([&](const std::string&, auto& p) { out.push_back(p.value.template cast<double>()); });
+  m.for_each_buffer([&](const std::string&, auto& p) { out.push_back(p.value.template cast<double>()); });
+  return out;
+}
+
+}  // namespace
+
+TEST_CASE("tanh-Gaussian: log-probability matches a Monte-Carlo density of the squashed samples") {
+  // one action dimension, several means and stds (one near the clamp): histogram density vs exp(log pi)
+  const double cases[][2] = {{0.0, 0.0}, {0.8, -0.7}, {-1.5, 0.5}, {0.3, 1.2}};
+  for (const auto& c : cases) {
+    const int n = 200000, bins = 40;
+    Mat<double> params(n, 2);
+    params.col(0).setConstant(c[0]);
+    params.col(1).setConstant(c[1]);
+    Mat<double> a(n, 1), lp(n, 1);
+    Rng rng(11);
+    TanhGaussian<1, double>::sample(params, rng, a, lp);
+    std::vector<int> count(bins, 0);
+    std::vector<double> lp_sum(bins, 0.0);
+    for (int i = 0; i < n; ++i) {
+      const int bin = std::min(bins - 1, static_cast<int>((a(i, 0) + 1.0) / 2.0 * bins));
+      ++count[static_cast<std::size_t>(bin)];
+      lp_sum[static_cast<std::size_t>(bin)] += std::exp(lp(i, 0));
+    }
+    int compared = 0;
+    // interior bins only: at |a| -> 1 the density changes too fast within one bin for a bin average
+    for (int b = 1; b < bins - 1; ++b) {
+      if (count[static_cast<std::size_t>(b)] < 2000) continue;  // enough samples for a 5 % comparison
+      const double density_mc = count[static_cast<std::size_t>(b)] / (n * (2.0 / bins));
+      const double density_formula = lp_sum[static_cast<std::size_t>(b)] / count[static_cast<std::size_t>(b)];
+      INFO("mean ", c[0], " log_std ", c[1], " bin ", b);
+      CHECK(density_formula == doctest::Approx(density_mc).epsilon(0.06));
+      ++compared;
+    }
+    CHECK(compared >= 3);
+  }
+  // two dimensions: the log-probability is the sum over dimensions
+  Mat<double> p2(1, 4);
+  p2 << 0.2, -0.4, -1.0, 0.3;
+  Mat<double> a2(1, 2), l2(1, 1);
+  Rng r2(5);
+  TanhGaussian<2, double>::sample(p2, r2, a2, l2);
+  Rng r1(5);
+  double sum = 0;
+  for (int k = 0; k < 2; ++k) {
+    Mat<double> p1(1, 2), a1(1, 1), l1(1, 1);
+    p1 << p2(0, k), p2(0, 2 + k);
+    TanhGaussian<1, double>::sample(p1, r1, a1, l1);
+    CHECK(a1(0, 0) == doctest::Approx(a2(0, k)));
+    sum += l1(0, 0);
+  }
+  CHECK(l2(0, 0) == doctest::Approx(sum));
+  // the log-std is clamped to [-20, 2]: a raw 5 samples as 2
+  Mat<double> pc(1, 2), pc2(1, 2);
+  pc << 0.1, 5.0;
+  pc2 << 0.1, 2.0;
+  Mat<double> ac(1, 1), lc(1, 1), ac2(1, 1), lc2(1, 1);
+  Rng q1(3), q2(3);
+  TanhGaussian<1, double>::sample(pc, q1, ac, lc);
+  TanhGaussian<1, double>::sample(pc2, q2, ac2, lc2);
+  CHECK(ac(0, 0) == ac2(0, 0));
+  CHECK(lc(0, 0) == lc2(0, 0));
+}
+
+TEST_CASE("tanh-Gaussian: reparameterised gradient by finite differences (double)") {
+  const int B = 4;
+  Rng init(1);
+  Mat<double> params(B, 4);
+  for (Eigen::Index i = 0; i < params.size(); ++i) params.data()[i] = init.uniform(-1.2, 1.2);
+  params(0, 2) = -25.0;  // below the clamp: no gradient to that log-std
+  Mat<double> wa(B, 2), wl(B, 1);
+  for (Eigen::Index i = 0; i < wa.size(); ++i) wa.data()[i] = init.normal();
+  for (Eigen::Index i = 0; i < wl.size(); ++i) wl.data()[i] = init.normal();
+  auto loss = [&]() {
+    Rng noise(9);
+    Mat<double> a(B, 2), lp(B, 1);
+    TanhGaussian<2, double>::sample(params, noise, a, lp);
+    return (a.array() * wa.array()).sum() + (lp.array() * wl.array()).sum();
+  };
+  Rng noise(9);
+  Mat<double> a(B, 2), lp(B, 1), dp(B, 4);
+  TanhGaussian<2, double>::Cache c;
+  TanhGaussian<2, double>::sample(params, noise, a, lp, &c);
+  TanhGaussian<2, double>::backward(c, wa, wl, dp);
+  CHECK(dp(0, 2) == 0.0);
+  CHECK(test::fd_error(params, dp, loss) < 1e-6);
+}
+
+TEST_CASE("SAC: the TD target on a hand-made batch") {
+  Rng init(2);
+  SacConfig cfg = test_config();
+  cfg.initial_alpha = 0.5;
+  DSac sac(cfg, StateEncoder<2, double>{}, init, 4);
+  // target critics that output constants: Q1' = 3, Q2' = 5 (min 3)
+  for (auto* q : {&sac.q1_target, &sac.q2_target}) {
+    auto& last = boost::hana::at_c<1>(q->lins);
+    last.weight.value.setZero();
+    last.bias.value(0, 0) = q == &sac.q1_target ? 3.0 : 5.0;
+  }
+  Rng data(3);
+  auto b = state_batch(data, 3);
+  b.rewards << 1.0f, -2.0f, 0.5f;
+  b.terminated << 0, 1, 0;
+  b.truncated << 0, 0, 1;  // a time limit still bootstraps
+  // the log-probabilities of a' come from the actor on s' with the agent's generator: recompute them
+  Rng copy = sac.rng;
+  Mat<double> emb_next = b.next_obs.states.cast<double>(), params(3, 4), a_next(3, 2), lp_next(3, 1);
+  sac.actor.forward(emb_next, params, nn::Mode::train);
+  TanhGaussian<2, double>::sample(params, copy, a_next, lp_next);
+  Mat<double> y(3, 1);
+  sac.td_target(b, y);
+  CHECK(y(0, 0) == doctest::Approx(1.0 + 0.9 * (3.0 - 0.5 * lp_next(0, 0))));
+  CHECK(y(1, 0) == doctest::Approx(-2.0));  // terminal: the reward alone
+  CHECK(y(2, 0) == doctest::Approx(0.5 + 0.9 * (3.0 - 0.5 * lp_next(2, 0))));
+}
+
+TEST_CASE("SAC: critic and actor gradients by finite differences; the actor step freezes the critics") {
+  Rng init(5);
+  DSac sac(test_config(), StateEncoder<2, double>{}, init, 6);
+  Rng data(7);
+  const auto b = state_batch(data, 5);
+  Mat<double> y(5, 1);
+  sac.td_target(b, y);
+  // the critic loss in Q1's parameters (y held fixed, as under torch.no_grad)
+  sac.critic_forward(b);
+  sac.critic_backward(b, y);
+  auto critic_loss = [&]() {
+    sac.critic_forward(b);
+    return sac.critic_loss(y);
+  };
+  sac.q1.for_each_param([&](const std::string& name, auto& p) {
+    INFO(name);
+    const Mat<double> g = p.grad;
+    CHECK(test::fd_error(p.value, g, critic_loss) < 1e-6);
+  });
+  // the actor loss in the actor's parameters, the noise replayed from a copy of the generator
+  sac.critic_forward(b);
+  const Mat<double> emb = sac.embedding();
+  const Rng start = sac.rng;
+  const auto q_before = snapshot(sac.q1);
+  sac.actor_loss(emb, true);
+  // the critics' gradients are the critic step's, untouched by the actor's backward
+  std::vector<Mat<double>> critic_grads;
+  sac.q1.for_each_param([&](const std::string&, auto& p) { critic_grads.push_back(p.grad); });
+  sac.critic_forward(b);
+  sac.critic_backward(b, y);
+  std::size_t i = 0;
+  sac.q1.for_each_param([&](const std::string&, auto& p) { CHECK((p.grad - critic_grads[i++]).norm() == 0.0); });
+  sac.rng = start;
+  sac.actor_loss(emb, true);
+  auto actor_loss = [&]() {
+    sac.rng = start;
+    return sac.actor_loss(emb, false);
+  };
+  sac.actor.for_each_param([&](const std::string& name, auto& p) {
+    INFO(name);
+    const Mat<double> g = p.grad;
+    CHECK(test::fd_error(p.value, g, actor_loss) < 1e-6);
+  });
+  // an actor step moves the actor and nothing else
+  const auto actor_before = snapshot(sac.actor);
+  const auto q2_before = snapshot(sac.q2);
+  sac.rng = start;
+  sac.actor_step(emb);
+  CHECK(snapshot(sac.q1) == q_before);
+  CHECK(snapshot(sac.q2) == q2_before);
+  CHECK(snapshot(sac.actor) != actor_before);
+}
+
+TEST_CASE("SAC: the encoder learns from the critic loss only, by finite differences (double encoder)") {
+  // A double-precision cloud encoder with BatchNorm-free layers and a state: the critic loss's gradient in the
+  // encoder's parameters by finite differences; the actor step leaves the encoder untouched.
+  Rng init(8);
+  using S = Sac<MeanCloudEncoder, 2, DHead, DHead>;
+  S sac(test_config(), MeanCloudEncoder(init), init, 9);
+  Rng data(10);
+  TransitionBatch<3, 1, 2> b;
+  for (auto* ob : {&b.obs, &b.next_obs}) {
+    ob->states.resize(3, 1);
+    for (int i = 0; i < 3; ++i) {
+      PointCloud<3> c;
+      for (int p = 0; p < 4 + i; ++p) {
+        float q[3] = {static_cast<float>(data.normal()), static_cast<float>(data.normal()), static_cast<float>(data.normal())};
+        c.push_back(q);
+      }
+      ob->clouds.push_back(c.view());
+      ob->states(i, 0) = static_cast<float>(data.normal());
+    }
+    ob->batch = 3;
+  }
+  b.actions = Mat<float>::Random(3, 2) * 0.8f;
+  b.rewards = Mat<float>::Random(3, 1);
+  b.terminated = Mat<float>::Zero(3, 1);
+  b.truncated = Mat<float>::Zero(3, 1);
+  Mat<double> y(3, 1);
+  sac.td_target(b, y);
+  sac.critic_forward(b);
+  sac.critic_backward(b, y);
+  auto critic_loss = [&]() {
+    sac.critic_forward(b);
+    return sac.critic_loss(y);
+  };
+  sac.encoder.for_each_param([&](const std::string& name, auto& p) {
+    INFO(name);
+    const Mat<double> g = p.grad;
+    CHECK(g.norm() > 0);
+    CHECK(test::fd_error(p.value, g, critic_loss) < 1e-6);
+  });
+  const auto enc_before = snapshot(sac.encoder);
+  sac.critic_forward(b);
+  sac.actor_step(sac.embedding());
+  CHECK(snapshot(sac.encoder) == enc_before);
+}
+
+TEST_CASE("SAC: the temperature moves toward the target entropy") {
+  Rng data(12);
+  const auto b = state_batch(data, 16);
+  for (const double target : {+20.0, -20.0}) {
+    Rng init(11);
+    SacConfig cfg = test_config();
+    cfg.target_entropy = target;
+    DSac sac(cfg, StateEncoder<2, double>{}, init, 1);
+    const double before = sac.alpha();
+    sac.update(b);
+    // the policy's entropy (a few nats at most for 2 squashed dimensions) is below +20: alpha must grow to
+    // push it up; it is far above -20: alpha must shrink
+    if (target > 0)
+      CHECK(sac.alpha() > before);
+    else
+      CHECK(sac.alpha() < before);
+    cfg.learn_alpha = false;
+    Rng init2(11);
+    DSac fixed(cfg, StateEncoder<2, double>{}, init2, 1);
+    fixed.update(b);
+    CHECK(fixed.alpha() == doctest::Approx(0.3));
+  }
+}
+
+TEST_CASE("SAC: Polyak averaging of the target encoder's parameters and BatchNorm buffers, and the critics'") {
+  Rng init(13);
+  using S = Sac<DPointNet, 1, MlpHead<nn::ELU, 8>, MlpHead<nn::ELU, 8>>;
+  SacConfig cfg;
+  cfg.tau = 0.25;
+  S sac(cfg, DPointNet(init), init, 2);
+  // make the target differ from the online networks
+  sac.target_encoder.for_each_param([](const std::string&, auto& p) { p.value.setConstant(0.5f); });
+  sac.target_encoder.for_each_buffer([](const std::string&, auto& p) { p.value.setConstant(2.0f); });
+  sac.q1_target.for_each_param([](const std::string&, auto& p) { p.value.setConstant(-1.0f); });
+  Rng data(14);
+  TransitionBatch<3, 1, 1> b;
+  for (auto* ob : {&b.obs, &b.next_obs}) {
+    ob->states.resize(4, 1);
+    for (int i = 0; i < 4; ++i) {
+      PointCloud<3> c;
+      for (int p = 0; p < 10; ++p) {
+        float q[3] = {static_cast<float>(data.normal()), static_cast<float>(data.normal()), static_cast<float>(data.normal())};
+        c.push_back(q);
+      }
+      ob->clouds.push_back(c.view());
+      ob->states(i, 0) = 0.1f * static_cast<float>(i);
+    }
+    ob->batch = 4;
+  }
+  b.actions = Mat<float>::Zero(4, 1);
+  b.rewards = Mat<float>::Ones(4, 1);
+  b.terminated = b.truncated = Mat<float>::Zero(4, 1);
+  // the target encoder runs in train mode on s' (as the reference), so its BatchNorm statistics move first
+  auto target_after_forward = sac.target_encoder;
+  Mat<float> scratch(4, DPointNet::output_width);
+  target_after_forward.forward(b.next_obs, scratch, nn::Mode::train, nullptr);
+  std::vector<Mat<double>> target_buf;
+  target_after_forward.for_each_buffer([&](const std::string&, auto& p) { target_buf.push_back(p.value.template cast<double>()); });
+  sac.update(b);
+  std::vector<Mat<double>> online;
+  sac.encoder.for_each_param([&](const std::string&, auto& p) { online.push_back(p.value.template cast<double>()); });
+  std::size_t i = 0;
+  sac.target_encoder.for_each_param([&](const std::string& name, auto& p) {
+    INFO(name);
+    const Mat<double> expect = (0.75 * Mat<double>::Constant(p.value.rows(), p.value.cols(), 0.5) + 0.25 * online[i++]);
+    CHECK((p.value.template cast<double>() - expect).cwiseAbs().maxCoeff() < 1e-6);
+  });
+  std::vector<Mat<double>> online_buf;
+  sac.encoder.for_each_buffer([&](const std::string&, auto& p) { online_buf.push_back(p.value.template cast<double>()); });
+  REQUIRE(online_buf.size() == 2);  // the BatchNorm running mean and variance
+  i = 0;
+  sac.target_encoder.for_each_buffer([&](const std::string& name, auto& p) {
+    INFO(name);
+    const Mat<double> expect = 0.75 * target_buf[i] + 0.25 * online_buf[i];
+    ++i;
+    CHECK((p.value.template cast<double>() - expect).cwiseAbs().maxCoeff() < 1e-6);
+  });
+  std::vector<Mat<double>> q1v;
+  sac.q1.for_each_param([&](const std::string&, auto& p) { q1v.push_back(p.value.template cast<double>()); });
+  i = 0;
+  sac.q1_target.for_each_param([&](const std::string&, auto& p) {
+    const Mat<double> expect = 0.75 * Mat<double>::Constant(p.value.rows(), p.value.cols(), -1.0) + 0.25 * q1v[i++];
+    CHECK((p.value.template cast<double>() - expect).cwiseAbs().maxCoeff() < 1e-6);
+  });
+}
+
+TEST_CASE("SAC: the policy file reproduces the agent's deterministic actions; a wrong file is refused") {
+  Rng init(15);
+  using S = Sac<StateEncoder<3>, 1, MlpHead<nn::ReLU, 16>, MlpHead<nn::ReLU, 16>>;
+  S sac(SacConfig{}, StateEncoder<3>{}, init, 1);
+  const auto path = std::filesystem::temp_directory_path() / "pprl_test_policy.safetensors";
+  save_policy(sac, path);
+  InferencePolicy<StateEncoder<3>, 1, MlpHead<nn::ReLU, 16>> policy;
+  policy.load(path);
+  ObsBatch<0, 3> obs;
+  Rng r(1);
+  for (int i = 0; i < 5; ++i) obs.push_back({{}, {float(r.normal()), float(r.normal()), float(r.normal())}});
+  Mat<float> a1(5, 1), a2(5, 1);
+  Rng n1(0), n2(0);
+  sac.act(obs, a1, ActMode::deterministic, n1);
+  policy.act(obs, a2);
+  CHECK(a1 == a2);
+  CHECK((a1.array().abs() < 1.0f).all());
+  InferencePolicy<StateEncoder<3>, 1, MlpHead<nn::ReLU, 32>> wider;
+  CHECK_THROWS_WITH_AS(wider.load(path), doctest::Contains("actor.lins.0.weight"), ShapeError);
+  std::filesystem::remove(path);
+}
+
+TEST_CASE("bootstrap confidence interval of a mean") {
+  std::vector<double> v;
+  Rng r(3);
+  for (int i = 0; i < 400; ++i) v.push_back(r.normal(5.0, 2.0));
+  const auto e = bootstrap_mean(v);
+  // the normal-theory interval is mean +- 1.96 * 2 / sqrt(400) = +- 0.196
+  CHECK(e.low < e.mean);
+  CHECK(e.high > e.mean);
+  CHECK(e.high - e.low == doctest::Approx(2 * 0.196).epsilon(0.15));
+  CHECK(std::abs(e.mean - 5.0) < 0.4);
+  CHECK_THROWS_AS(bootstrap_mean({}), InvalidArgument);
+}
+
+TEST_CASE("SAC learns Pendulum-v1 from its state in a short run") {
+  // 4,000 steps with the zoo's settings at reduced widths: far from the -1,200 of a random policy
+  Rng init(1);
+  SacConfig sc;
+  sc.tau = 0.005;
+  sc.actor_lr = sc.critic_lr = sc.alpha_lr = 1e-3;
+  sc.initial_alpha = 1.0;
+  using S = Sac<StateEncoder<3>, 1, MlpHead<nn::ReLU, 64, 64>, MlpHead<nn::ReLU, 64, 64>>;
+  S sac(sc, StateEncoder<3>{}, init, 1);
+  std::vector<Pendulum> envs(1);
+  VectorEnv<Pendulum> venv(std::move(envs));
+  ReplayBuffer<0, 3, 1> replay(10000, 1, 1 << 24, 3);
+  TrainerConfig tc;
+  tc.total_steps = 4000;
+  tc.batch_size = 100;
+  tc.eval_episodes = 10;
+  tc.progress = false;
+  Trainer<S, Pendulum, ReplayBuffer<0, 3, 1>> trainer(tc, sac, venv, replay, [] { return Pendulum(); });
+  Rng noise(0);
+  auto random_policy = [&](const auto&, nn::Out<float> a) {
+    for (Eigen::Index i = 0; i < a.rows(); ++i) a(i, 0) = static_cast<float>(noise.uniform(-1, 1));
+  };
+  const auto random = evaluate<Pendulum>([] { return Pendulum(); }, 10, tc.eval_seed, random_policy);
+  trainer.run();
+  MESSAGE("random policy ", random.ret.mean, ", after 4,000 steps ", trainer.last_eval->ret.mean);
+  CHECK(random.ret.mean < -900);
+  CHECK(trainer.last_eval->ret.mean > -600);
+}
