@@ -305,6 +305,37 @@ TEST_CASE("load_state_dict reports every unmatched key on both sides and changes
   CHECK(snapshot(dst) == before);
 }
 
+TEST_CASE("a mismatch that a prefix rule would fix comes with the rule as a hint") {
+  Rng rng(9), rng2(10);
+  SmallMlp src(rng), dst(rng2);
+  // the reference's keys carry an extra module prefix on the linear layers only
+  const auto st = renamed_checkpoint(src, [](const std::string& n) {
+    return n.starts_with("lins.") ? "gpt_encoder.transformer_encoder." + n : n;
+  });
+  try {
+    load_state_dict(dst, st);
+    FAIL("no throw");
+  } catch (const IoError& e) {
+    const std::string msg = e.what();
+    INFO(msg);
+    CHECK(msg.find("(4 model tensors missing from the checkpoint, 4 checkpoint tensors not used by the model)") !=
+          std::string::npos);
+    CHECK(msg.find("hint: NameMap().prefix(\"gpt_encoder.transformer_encoder.\", \"\") would pair 4 of these keys") !=
+          std::string::npos);
+  }
+  NameMap map;
+  map.prefix("gpt_encoder.transformer_encoder.", "");
+  load_state_dict(dst, st, map);
+  CHECK(snapshot(dst) == snapshot(src));
+  // a shared last component alone ("weight") is no evidence: no hint
+  CHECK(!pprl::io::detail::prefix_rule_between("a.weight", "b.weight"));
+  CHECK(pprl::io::detail::prefix_rule_between("x.lin.weight", "lin.weight") ==
+        std::make_pair(std::string("x."), std::string("")));
+  CHECK(pprl::io::detail::prefix_rule_between("blocks.0.attn.w", "enc.blocks.0.attn.w") ==
+        std::make_pair(std::string(""), std::string("enc.")));
+  CHECK(!pprl::io::detail::prefix_rule_between("xlin.weight", "lin.weight"));  // "xlin" is not a prefix
+}
+
 TEST_CASE("load_state_dict lists several shape mismatches as one ShapeError, with the renamed key") {
   Rng rng(7), rng2(8);
   nn::Mlp<float, nn::WithBatchNorm, nn::ReLU, 4, 8, 3> small(rng);

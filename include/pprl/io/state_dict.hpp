@@ -7,9 +7,11 @@
 // (and each shape or dtype mismatch), one per line; nothing is changed in the module unless every check passes.
 // PyTorch's BatchNorm counters (*.num_batches_tracked) are accepted and ignored (pprl does not use them).
 // Checkpoints whose names differ from the module's (another model's prefixes) load through a NameMap.
+#include <algorithm>
 #include <cstddef>
 #include <filesystem>
 #include <map>
+#include <optional>
 #include <set>
 #include <string>
 #include <utility>
@@ -27,6 +29,20 @@ inline bool ignored_key(const std::string& name) {
 }
 inline bool starts_with(const std::string& s, const std::string& prefix) {
   return s.size() >= prefix.size() && s.compare(0, prefix.size(), prefix) == 0;
+}
+/// When checkpoint key c and model key m end in the same dotted suffix of two or more components but differ
+/// before it, the prefix rule (c's prefix -> m's prefix) that would match them; else nothing.
+inline std::optional<std::pair<std::string, std::string>> prefix_rule_between(const std::string& c,
+                                                                              const std::string& m) {
+  std::size_t k = 0;
+  while (k < c.size() && k < m.size() && c[c.size() - 1 - k] == m[m.size() - 1 - k]) ++k;
+  for (; k > 0; --k) {
+    const std::size_t pc = c.size() - k, pm = m.size() - k;
+    if ((pc == 0 || c[pc - 1] == '.') && (pm == 0 || m[pm - 1] == '.')) break;
+  }
+  if (k == 0 || (k == c.size() && k == m.size())) return std::nullopt;
+  if (c.find('.', c.size() - k) == std::string::npos) return std::nullopt;  // one component ("weight") is no evidence
+  return std::make_pair(c.substr(0, c.size() - k), m.substr(0, m.size() - k));
 }
 }  // namespace detail
 
@@ -136,9 +152,17 @@ void load_state_dict(Module& m, const SafeTensors& st, const NameMap& names, boo
   };
   m.for_each_param([&](const std::string& name, auto& p) { check(name, p); });
   m.for_each_buffer([&](const std::string& name, auto& b) { check(name, b); });
+  std::vector<std::string> missing_keys, unused_keys;  // for the prefix-rule hints
+  m.for_each_param([&](const std::string& name, auto&) {
+    if (!source_of.count(name)) missing_keys.push_back(name);
+  });
+  m.for_each_buffer([&](const std::string& name, auto&) {
+    if (!source_of.count(name)) missing_keys.push_back(name);
+  });
   if (strict)
     for (const auto& [model_key, key] : source_of)
       if (!used.count(model_key)) {
+        unused_keys.push_back(key);
         ++n_unused;
         problems.push_back(pprl::detail::cat("checkpoint tensor '", key, "' is not part of the model",
                                              key == model_key ? "" : pprl::detail::cat(" (renamed to '", model_key, "')"),
@@ -157,6 +181,17 @@ void load_state_dict(Module& m, const SafeTensors& st, const NameMap& names, boo
     count(n_other, "other problem", "other problems");
     std::string msg = pprl::detail::cat(st.source(), ": the checkpoint does not match the model (", counts, "):");
     for (const auto& p : problems) msg += "\n  " + p;
+    // Prefix rules that would pair a missing model key with an unused checkpoint key, most pairs first.
+    std::map<std::pair<std::string, std::string>, std::size_t> rules;
+    for (const auto& mk : missing_keys)
+      for (const auto& ck : unused_keys)
+        if (const auto rule = detail::prefix_rule_between(ck, mk)) ++rules[*rule];
+    std::vector<std::pair<std::size_t, std::pair<std::string, std::string>>> ranked;
+    for (const auto& [rule, n] : rules) ranked.emplace_back(n, rule);
+    std::stable_sort(ranked.begin(), ranked.end(), [](const auto& a, const auto& b) { return a.first > b.first; });
+    for (std::size_t i = 0; i < ranked.size() && i < 3; ++i)
+      msg += pprl::detail::cat("\n  hint: NameMap().prefix(\"", ranked[i].second.first, "\", \"",
+                               ranked[i].second.second, "\") would pair ", ranked[i].first, " of these keys");
     if (n_shape == problems.size()) throw ShapeError(msg);
     throw IoError(msg);
   }
