@@ -125,10 +125,16 @@ class Trainer {
 
   /// Evaluates the current policy (eval_episodes episodes) and logs the result.
   EvalResult run_evaluation() {
+    // evaluation must not perturb training: the agent's generators (the encoder's FPS starts are drawn in eval
+    // mode too) are restored afterwards, so a run with more or fewer evaluations trains identically
+    std::vector<std::array<std::uint64_t, 6>> saved;
+    agent.for_each_rng([&](const std::string&, Rng& r) { saved.push_back(r.state()); });
     Rng noise(config.eval_seed ^ 0x5EED);
     const ActMode mode = config.eval_deterministic ? ActMode::deterministic : ActMode::stochastic;
     auto res = evaluate<Env>(make_eval_env, config.eval_episodes, config.eval_seed,
                              [&](const auto& obs, nn::Out<float> a) { agent.act(obs, a, mode, noise); });
+    std::size_t k = 0;
+    agent.for_each_rng([&](const std::string&, Rng& r) { r.set_state(saved[k++]); });
     last_eval = res;
     last_eval_step_ = env_steps;
     if (eval_file_.is_open()) {
