@@ -13,3 +13,6 @@ target_link_libraries(bench_nn PRIVATE pprl::pprl pprl_build_flags benchmark::be
 
 add_executable(bench_encoder bench_encoder.cpp)
 target_link_libraries(bench_encoder PRIVATE pprl::pprl pprl_build_flags benchmark::benchmark)
+
+add_executable(bench_rl bench_rl.cpp)
+target_link_libraries(bench_rl PRIVATE pprl::pprl pprl_build_flags benchmark::benchmark)

@@ -199,20 +199,40 @@ void gemm(Eigen::Index M, Eigen::Index N, Eigen::Index K, Operand<T> A, Operand<
   if (M == 0 || N == 0) return;
 #if defined(__AVX512F__)
   if constexpr (std::is_same_v<T, float>) {
-    detail::gemm_avx512(M, N, K, A, B, C, ldc, accumulate);
-    return;
+    // the 14 x 32 micro-kernel pads a thin product to whole tiles (an N = 1 output layer would do 32 times its
+    // work): thin shapes go to Eigen's matrix-vector and small-matrix kernels
+    if (M >= 8 && N >= 16) {
+      detail::gemm_avx512(M, N, K, A, B, C, ldc, accumulate);
+      return;
+    }
   }
 #endif
-  using Stride = Eigen::Stride<Eigen::Dynamic, Eigen::Dynamic>;
-  using CMap = Eigen::Map<const Eigen::Matrix<T, Eigen::Dynamic, Eigen::Dynamic, Eigen::RowMajor>, 0, Stride>;
-  using RMap = Eigen::Map<Eigen::Matrix<T, Eigen::Dynamic, Eigen::Dynamic, Eigen::RowMajor>, 0, Stride>;
-  const CMap a(A.data, M, K, Stride(A.row_stride, A.col_stride));
-  const CMap b(B.data, K, N, Stride(B.row_stride, B.col_stride));
-  RMap c(C, M, N, Stride(ldc, 1));
-  if (accumulate)
-    c.noalias() += a * b;
+  // Eigen with each operand mapped in its own storage order (a transposed operand is a column-major map), so
+  // that its matrix-vector and small-matrix kernels read memory contiguously
+  using OS = Eigen::OuterStride<>;
+  using RMat = Eigen::Matrix<T, Eigen::Dynamic, Eigen::Dynamic, Eigen::RowMajor>;
+  using CMat = Eigen::Matrix<T, Eigen::Dynamic, Eigen::Dynamic, Eigen::ColMajor>;
+  Eigen::Map<RMat, 0, OS> c(C, M, N, OS(ldc));
+  auto product = [&](const auto& a, const auto& b) {
+    if (accumulate)
+      c.noalias() += a * b;
+    else
+      c.noalias() = a * b;
+  };
+  auto with_b = [&](const auto& a) {
+    if (B.col_stride == 1)
+      product(a, Eigen::Map<const RMat, 0, OS>(B.data, K, N, OS(B.row_stride)));
+    else if (B.row_stride == 1)
+      product(a, Eigen::Map<const CMat, 0, OS>(B.data, K, N, OS(B.col_stride)));
+    else
+      product(a, RMat::NullaryExpr(K, N, [&](Eigen::Index i, Eigen::Index j) { return B(i, j); }).eval());
+  };
+  if (A.col_stride == 1)
+    with_b(Eigen::Map<const RMat, 0, OS>(A.data, M, K, OS(A.row_stride)));
+  else if (A.row_stride == 1)
+    with_b(Eigen::Map<const CMat, 0, OS>(A.data, M, K, OS(A.col_stride)));
   else
-    c.noalias() = a * b;
+    with_b(RMat::NullaryExpr(M, K, [&](Eigen::Index i, Eigen::Index j) { return A(i, j); }).eval());
 }
 
 /// y (=|+=) x W^T for row-major x [M, K], W [N, K] (any Eigen expression with data() and outerStride()).

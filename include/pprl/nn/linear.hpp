@@ -59,11 +59,14 @@ struct Linear {
     if constexpr (Bias) y.rowwise() += bias.value.row(0);
   }
 
-  /// Accumulates dW += dy^T x and db += sum_rows(dy); writes dx = dy W when dx is given.
-  void backward(In<T> x, In<T> dy, Out<T>* dx = nullptr) {
+  /// Accumulates dW += dy^T x and db += sum_rows(dy) (unless param_grads is false: the input gradient only, for
+  /// a frozen layer); writes dx = dy W when dx is given.
+  void backward(In<T> x, In<T> dy, Out<T>* dx = nullptr, bool param_grads = true) {
     check_shape(dy, x.rows(), Out_, "Linear::backward output gradient");
-    matmul_tn<T>(dy, x, weight.grad, /*accumulate=*/true);
-    if constexpr (Bias) bias.grad.row(0) += dy.colwise().sum();
+    if (param_grads) {
+      matmul_tn<T>(dy, x, weight.grad, /*accumulate=*/true);
+      if constexpr (Bias) bias.grad.row(0) += dy.colwise().sum();
+    }
     if (dx) {
       check_shape(*dx, x.rows(), In_, "Linear::backward input gradient");
       matmul_nn<T>(dy, weight.value, *dx);

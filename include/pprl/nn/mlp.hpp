@@ -119,10 +119,13 @@ struct Mlp {
     });
   }
 
-  /// Accumulates every parameter gradient; writes dx when given. x is the forward input.
-  void backward(In<T> x, In<T> dy, Cache& c, Out<T>* dx = nullptr) {
+  /// Accumulates every parameter gradient (unless param_grads is false: a frozen MLP that only passes the
+  /// gradient to its input); writes dx when given. x is the forward input.
+  void backward(In<T> x, In<T> dy, Cache& c, Out<T>* dx = nullptr, bool param_grads = true) {
     const Eigen::Index R = c.rows;
     check_shape(dy, R, out_features, "Mlp::backward output gradient");
+    require(param_grads || std::is_same_v<Norm, NoNorm>,
+            "Mlp::backward: param_grads = false (a frozen MLP) is supported without norm layers only");
     // grad holds the gradient w.r.t. the current layer's output, walking backwards.
     boost::hana::for_each(boost::hana::reverse(boost::hana::to_tuple(layer_indices)), [&](auto i) {
       constexpr int I = decltype(i)::value;
@@ -142,11 +145,11 @@ struct Mlp {
       }
       const CMatMap<T> g_out(g_ptr, R, w_out);
       if constexpr (I == 0) {
-        boost::hana::at_c<I>(lins).backward(input, g_out, dx);
+        boost::hana::at_c<I>(lins).backward(input, g_out, dx, param_grads);
       } else {
         MatMap<T> gin = grad_[I - 1].view(R, w_in);
         Out<T> gin_out(gin);
-        boost::hana::at_c<I>(lins).backward(input, g_out, &gin_out);
+        boost::hana::at_c<I>(lins).backward(input, g_out, &gin_out, param_grads);
       }
     });
   }

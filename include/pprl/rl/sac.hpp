@@ -264,14 +264,11 @@ class Sac {
     if (log_prob_mean) *log_prob_mean = lpm / static_cast<double>(B);
     if (backward) {
       nn::zero_grad(actor);
-      // dQ/da through the critics: their parameter gradients are computed into a frozen copy's storage and
-      // then restored, so the critics' own gradients are untouched
-      save_critic_grads();
+      // dQ/da through the frozen critics: input gradients only, their parameter gradients are left as they were
       nn::MatMap<T> dx1 = w_dx1_.view(B, E + A), dx2 = w_dx2_.view(B, E + A);
       nn::Out<T> dx1o(dx1), dx2o(dx2);
-      q1.backward(xa, d1, qa1_cache_, &dx1o);
-      q2.backward(xa, d2, qa2_cache_, &dx2o);
-      restore_critic_grads();
+      q1.backward(xa, d1, qa1_cache_, &dx1o, /*param_grads=*/false);
+      q2.backward(xa, d2, qa2_cache_, &dx2o, /*param_grads=*/false);
       nn::MatMap<T> da = w_da_.view(B, A), dlp = w_dlp_.view(B, 1), dparams = w_dparams_.view(B, 2 * A);
       da = dx1.rightCols(A) + dx2.rightCols(A);
       dlp.setConstant(alpha_now / static_cast<T>(B));
@@ -364,21 +361,7 @@ class Sac {
 
   typename EncoderT::Cache enc_cache_;
   [[no_unique_address]] typename AuxCacheOf<EncoderT>::type aux_cache_{};
-  void save_critic_grads() {
-    saved_grads_.clear();
-    auto save = [&](const std::string&, auto& p) { saved_grads_.push_back(p.grad); };
-    q1.for_each_param(save);
-    q2.for_each_param(save);
-  }
-  void restore_critic_grads() {
-    std::size_t i = 0;
-    auto restore = [&](const std::string&, auto& p) { p.grad.swap(saved_grads_[i++]); };
-    q1.for_each_param(restore);
-    q2.for_each_param(restore);
-  }
-
   Eigen::Index rows_ = 0;
-  std::vector<nn::Mat<T>> saved_grads_;
   typename Critic::Cache q1_cache_, q2_cache_, qa1_cache_, qa2_cache_;
   typename Actor::Cache actor_cache_;
   typename Policy::Cache policy_cache_;

@@ -1,0 +1,160 @@
+// SAC updates per second and environment steps per second:
+//   state-only SAC on Pendulum-v1 with rl-baselines3-zoo's widths (2 x 256, batch 256) and rl-tools' (2 x 64,
+//   batch 100);
+//   the paper's PPRL agent (800-point xyz+rgb clouds, state 47, 12 actions, encoder d 384 x 3 blocks, heads
+//   3 x 1024 ELU) at batch 512 and 128, and PPRL+Aux at batch 128 (the update includes the online encoder on s
+//   with its backward, the online and target encoders on s', both critics, the actor, alpha, Polyak);
+//   acting: one environment step's policy evaluation at batch 1 (the encoder in eval mode and the actor), and
+//   the point-cloud pendulum's own step.
+// One thread unless --threads N is given (through OMP_NUM_THREADS).
+#include <benchmark/benchmark.h>
+
+#include "pprl/rl/envs/pendulum.hpp"
+#include "pprl/rl/sac.hpp"
+
+using namespace pprl;
+using namespace pprl::rl;
+using namespace pprl::encoder;
+
+namespace {
+
+template <class SacT>
+typename SacT::Batch state_batch(Eigen::Index B, std::uint64_t seed) {
+  Rng rng(seed);
+  typename SacT::Batch b;
+  for (auto* ob : {&b.obs, &b.next_obs}) {
+    ob->states.resize(B, SacT::state_dim);
+    for (Eigen::Index i = 0; i < ob->states.size(); ++i) ob->states.data()[i] = static_cast<float>(rng.normal());
+    ob->batch = B;
+  }
+  b.actions.resize(B, SacT::A);
+  for (Eigen::Index i = 0; i < b.actions.size(); ++i) b.actions.data()[i] = static_cast<float>(rng.uniform(-1, 1));
+  b.rewards = nn::Mat<float>::Random(B, 1);
+  b.terminated = b.truncated = nn::Mat<float>::Zero(B, 1);
+  return b;
+}
+
+template <class SacT>
+typename SacT::Batch cloud_batch(Eigen::Index B, std::uint64_t seed) {
+  auto b = state_batch<SacT>(B, seed);
+  Rng rng(seed + 1);
+  std::vector<float> v(800 * 6);
+  for (auto* ob : {&b.obs, &b.next_obs})
+    for (Eigen::Index c = 0; c < B; ++c) {
+      for (int i = 0; i < 800; ++i) {
+        for (int k = 0; k < 3; ++k) v[static_cast<std::size_t>(i * 6 + k)] = static_cast<float>(rng.uniform(-1, 1));
+        for (int k = 3; k < 6; ++k) v[static_cast<std::size_t>(i * 6 + k)] = static_cast<float>(rng.uniform());
+      }
+      ob->clouds.push_back({v.data(), 800});
+    }
+  return b;
+}
+
+template <class SacT>
+void run_updates(benchmark::State& state, SacT& sac, const typename SacT::Batch& batch) {
+  sac.update(batch);  // warm the workspaces
+  for (auto _ : state) {
+    auto info = sac.update(batch);
+    benchmark::DoNotOptimize(info);
+  }
+  state.counters["updates/s"] = benchmark::Counter(static_cast<double>(state.iterations()), benchmark::Counter::kIsRate);
+  state.counters["batch"] = static_cast<double>(batch.size());
+}
+
+using ZooSac = Sac<StateEncoder<3>, 1, MlpHead<nn::ReLU, 256, 256>, MlpHead<nn::ReLU, 256, 256>>;
+using RlToolsSac = Sac<StateEncoder<3>, 1, MlpHead<nn::ReLU, 64, 64>, MlpHead<nn::ReLU, 64, 64>>;
+
+void BM_SacUpdate_State_Zoo(benchmark::State& state) {
+  Rng init(1);
+  ZooSac sac(SacConfig{}, StateEncoder<3>{}, init, 1);
+  run_updates(state, sac, state_batch<ZooSac>(256, 2));
+}
+BENCHMARK(BM_SacUpdate_State_Zoo)->Unit(benchmark::kMicrosecond);
+
+void BM_SacUpdate_State_RlTools(benchmark::State& state) {
+  Rng init(1);
+  RlToolsSac sac(SacConfig{}, StateEncoder<3>{}, init, 1);
+  run_updates(state, sac, state_batch<RlToolsSac>(100, 2));
+}
+BENCHMARK(BM_SacUpdate_State_RlTools)->Unit(benchmark::kMicrosecond);
+
+using PaperNet = PointPatchEncoder<FarthestPointSampler<Ratio<1, 16>, RandomStart>, KnnGrouper<32>, MiniPointNet<6, 384>,
+                                   Transformer<384, 3, 6, 3>, nn::SequencePooling<384>, 47, MaskedPadding>;
+using PaperAuxNet = aux::AuxPointPatchEncoder<
+    PointPatchEncoder<FarthestPointSampler<Ratio<1, 16>, RandomStart>, KnnGrouper<32>, MiniPointNet<6, 384>,
+                      Transformer<384, 3, 6, 3>, nn::SequencePooling<384>, 47, ReferencePadding<-1>>>;
+using PprlSac = Sac<CloudEncoder<PaperNet, 6>, 12>;
+using AuxSac = Sac<AuxCloudEncoder<PaperAuxNet, 6>, 12>;
+
+void BM_SacUpdate_PPRL(benchmark::State& state) {
+  Rng init(1);
+  PprlSac sac(SacConfig{}, CloudEncoder<PaperNet, 6>(init, 2), init, 1);
+  run_updates(state, sac, cloud_batch<PprlSac>(state.range(0), 3));
+}
+BENCHMARK(BM_SacUpdate_PPRL)->Arg(128)->Arg(512)->Iterations(2)->Unit(benchmark::kSecond);
+
+void BM_SacUpdate_PPRLAux(benchmark::State& state) {
+  Rng init(1);
+  AuxSac sac(SacConfig{}, AuxCloudEncoder<PaperAuxNet, 6>(init, 2, 0.1), init, 1);
+  run_updates(state, sac, cloud_batch<AuxSac>(state.range(0), 3));
+}
+BENCHMARK(BM_SacUpdate_PPRLAux)->Arg(128)->Iterations(2)->Unit(benchmark::kSecond);
+
+// Acting: the policy on one observation (what each environment step costs the agent).
+void BM_Act_PPRL_Batch1(benchmark::State& state) {
+  Rng init(1);
+  PprlSac sac(SacConfig{}, CloudEncoder<PaperNet, 6>(init, 2), init, 1);
+  const auto b = cloud_batch<PprlSac>(1, 4);
+  nn::Mat<float> a(1, 12);
+  Rng noise(0);
+  for (auto _ : state) {
+    sac.act(b.obs, a, ActMode::stochastic, noise);
+    benchmark::DoNotOptimize(a.data());
+  }
+  state.counters["steps/s"] = benchmark::Counter(static_cast<double>(state.iterations()), benchmark::Counter::kIsRate);
+}
+BENCHMARK(BM_Act_PPRL_Batch1)->Unit(benchmark::kMillisecond);
+
+void BM_Act_State_Zoo(benchmark::State& state) {
+  Rng init(1);
+  ZooSac sac(SacConfig{}, StateEncoder<3>{}, init, 1);
+  const auto b = state_batch<ZooSac>(1, 4);
+  nn::Mat<float> a(1, 1);
+  Rng noise(0);
+  for (auto _ : state) {
+    sac.act(b.obs, a, ActMode::stochastic, noise);
+    benchmark::DoNotOptimize(a.data());
+  }
+  state.counters["steps/s"] = benchmark::Counter(static_cast<double>(state.iterations()), benchmark::Counter::kIsRate);
+}
+BENCHMARK(BM_Act_State_Zoo)->Unit(benchmark::kMicrosecond);
+
+void BM_EnvStep_Pendulum(benchmark::State& state) {
+  Pendulum env;
+  env.reset(0);
+  float a = 0.3f;
+  for (auto _ : state) {
+    auto r = env.step(std::span<const float>(&a, 1));
+    if (r.truncated) env.reset(1);
+    benchmark::DoNotOptimize(r);
+  }
+  state.counters["steps/s"] = benchmark::Counter(static_cast<double>(state.iterations()), benchmark::Counter::kIsRate);
+}
+BENCHMARK(BM_EnvStep_Pendulum);
+
+void BM_EnvStep_PointCloudPendulum(benchmark::State& state) {
+  PointCloudPendulum env;
+  env.reset(0);
+  float a = 0.3f;
+  for (auto _ : state) {
+    auto r = env.step(std::span<const float>(&a, 1));
+    if (r.truncated) env.reset(1);
+    benchmark::DoNotOptimize(r);
+  }
+  state.counters["steps/s"] = benchmark::Counter(static_cast<double>(state.iterations()), benchmark::Counter::kIsRate);
+}
+BENCHMARK(BM_EnvStep_PointCloudPendulum)->Unit(benchmark::kMicrosecond);
+
+}  // namespace
+
+BENCHMARK_MAIN();
