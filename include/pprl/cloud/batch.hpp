@@ -5,6 +5,7 @@
 #include <algorithm>
 #include <cmath>
 #include <cstdint>
+#include <limits>
 #include <span>
 #include <utility>
 #include <vector>
@@ -164,7 +165,8 @@ class CloudBatch {
   }
   /// Appends a cloud of n points and returns where to write its n * Width values.
   Scalar* append_cloud(Index n) {
-    require(n >= 0, "cloud batch: a cloud cannot have ", n, " points");
+    require(n >= 0 && n <= std::numeric_limits<Index>::max() / Width - offsets_.back(), "cloud batch: a cloud cannot have ",
+            n, " points");
     const std::size_t at = values_.size();
     values_.resize(at + static_cast<std::size_t>(n * Width));
     offsets_.push_back(offsets_.back() + n);

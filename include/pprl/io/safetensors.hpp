@@ -5,6 +5,9 @@
 // not match dtype x shape, overlapping or gapped tensors, unknown dtypes and malformed JSON are each a clear
 // pprl::IoError naming the file (and the tensor). The writer writes to a temporary file and renames it, so a
 // failed write never destroys the previous good file.
+#include <fcntl.h>
+#include <unistd.h>
+
 #include <algorithm>
 #include <bit>
 #include <cstdint>
@@ -358,6 +361,12 @@ inline void write_file_atomic(const std::filesystem::path& path, const std::vect
       std::filesystem::remove(tmp, ec);
       throw IoError(pprl::detail::cat("writing '", tmp.string(), "' failed; '", path.string(), "' is unchanged"));
     }
+  }
+  // flush the data to the disk before the rename makes it the checkpoint (a power loss then leaves the old
+  // file or the new one, never a renamed file with missing blocks)
+  if (const int fd = ::open(tmp.c_str(), O_RDONLY); fd >= 0) {
+    ::fsync(fd);
+    ::close(fd);
   }
   std::error_code ec;
   std::filesystem::rename(tmp, path, ec);

@@ -282,13 +282,14 @@ class Trainer {
     const auto [rr, rs] = recent();
     const double sps = steps_per_second();
     const double eta = sps > 0 ? static_cast<double>(config.total_steps - env_steps) / sps : 0.0;
-    char buf[256];
-    std::snprintf(buf, sizeof buf,
-                  "step %lld/%lld  %.0f steps/s  ETA %dm%02ds  return %.1f  success %.2f  Lq %.3g  Lpi %.3g  "
-                  "alpha %.3g%s",
+    char recent_buf[64] = "return -  success -";  // no episode has ended yet
+    if (!std::isnan(rr)) std::snprintf(recent_buf, sizeof recent_buf, "return %.1f  success %.2f", rr, rs);
+    char buf[320];
+    std::snprintf(buf, sizeof buf, "step %lld/%lld  %.0f steps/s  ETA %dm%02ds  %s  Lq %.3g  Lpi %.3g  alpha %.3g%s",
                   static_cast<long long>(env_steps), static_cast<long long>(config.total_steps), sps,
-                  static_cast<int>(eta) / 60, static_cast<int>(eta) % 60, rr, rs, last_.critic_loss, last_.actor_loss,
-                  last_.alpha, SacT::Encoder::has_aux ? (" aux " + std::to_string(last_.aux_loss)).c_str() : "");
+                  static_cast<int>(eta) / 60, static_cast<int>(eta) % 60, recent_buf, last_.critic_loss,
+                  last_.actor_loss, last_.alpha,
+                  SacT::Encoder::has_aux ? (" aux " + std::to_string(last_.aux_loss)).c_str() : "");
     return buf;
   }
   void show_progress(bool force) {
