@@ -76,6 +76,7 @@ int train(SacT& sac, const std::function<Env()>& make_env, TrainerConfig tc, con
   tc.loss_csv = a.out + "/losses.csv";
   tc.checkpoint_dir = a.out;
   tc.eval_episodes = a.eval_episodes;
+  tc.eval_deterministic = true;
   tc.progress = !a.quiet;
   if (a.steps >= 0) tc.total_steps = a.steps;
   if (a.eval_every >= 0) tc.eval_every = a.eval_every;
@@ -131,6 +132,7 @@ int main(int argc, char** argv) try {
     tc.batch_size = rltools ? 100 : 256;
     tc.updates_per_step = 1.0;
     tc.eval_every = 5000;
+    tc.checkpoint_every = 0;
     std::function<Pendulum()> make = [] { return Pendulum(); };
     if (rltools) {
       using S = Sac<StateEncoder<3>, 1, MlpHead<nn::ReLU, 64, 64>, MlpHead<nn::ReLU, 64, 64>>;

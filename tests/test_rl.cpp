@@ -453,6 +453,11 @@ TEST_CASE("SAC learns Pendulum-v1 from its state in a short run") {
   ReplayBuffer<0, 3, 1> replay(10000, 1, 1 << 24, 3);
   TrainerConfig tc;
   tc.total_steps = 4000;
+  tc.warmup_steps = 100;
+  tc.warmup_mode = ActMode::uniform;
+  tc.updates_per_step = 1.0;
+  tc.eval_every = 0;
+  tc.eval_deterministic = true;
   tc.batch_size = 100;
   tc.eval_episodes = 10;
   tc.progress = false;

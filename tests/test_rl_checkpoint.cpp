@@ -63,6 +63,7 @@ struct StateRun {
     tc.batch_size = 32;
     tc.updates_per_step = 0.75;  // fractional: the carried-over debt is part of the state
     tc.eval_episodes = 2;
+    tc.eval_every = 0;
     tc.progress = false;
     tc.seed = 17;
     return tc;
@@ -200,4 +201,57 @@ TEST_CASE("checkpoint: a child killed in the middle of a save leaves the previou
   MESSAGE(interrupted, " of 6 kills left the first checkpoint in place");
   for (const auto& e : fs::directory_iterator(path.parent_path()))
     if (e.path().filename().string().rfind(path.filename().string(), 0) == 0) fs::remove(e.path());
+}
+
+namespace {
+// A pendulum whose state cannot be saved: a resumed run restarts its episodes.
+class PlainPendulum {
+ public:
+  using Obs = Pendulum::Obs;
+  static constexpr int action_dim = 1;
+  Obs reset(std::uint64_t seed) { return p_.reset(seed); }
+  StepResult<Obs> step(std::span<const float> a) { return p_.step(a); }
+
+ private:
+  Pendulum p_;
+};
+static_assert(Environment<PlainPendulum> && !CheckpointableEnvironment<PlainPendulum>);
+}  // namespace
+
+TEST_CASE("checkpoint: environments that cannot be saved restart their episodes; the replay marks the cut") {
+  const auto path = temp_path("plain.safetensors");
+  using T = Trainer<StateSac, PlainPendulum, StateReplay>;
+  std::vector<Pendulum::Obs> before;
+  {
+    Rng init(3);
+    StateSac sac(SacConfig{}, StateEncoder<3>{}, init, 5);
+    VectorEnv<PlainPendulum> envs(std::vector<PlainPendulum>(2));
+    StateReplay replay(4000, 2, std::size_t(1) << 24, 9);
+    T t(StateRun::config(150), sac, envs, replay, [] { return PlainPendulum(); });
+    t.run();
+    before = replay.newest_observations();
+    t.save_state(path);
+  }
+  Rng init(3);
+  StateSac sac(SacConfig{}, StateEncoder<3>{}, init, 5);
+  VectorEnv<PlainPendulum> envs(std::vector<PlainPendulum>(2));
+  StateReplay replay(4000, 2, std::size_t(1) << 24, 9);
+  T t(StateRun::config(250), sac, envs, replay, [] { return PlainPendulum(); });
+  t.load_state(path);
+  CHECK(replay.size() == 150);  // 75 steps of 2 environments
+  t.run();
+  CHECK(replay.size() == 250);
+  // the last step before the cut is truncated, and its next observation is the observation the run stopped in
+  const std::int64_t idx[2] = {74 * 2 + 0, 74 * 2 + 1};
+  StateReplay::Batch b;
+  replay.gather(idx, b);
+  for (int e = 0; e < 2; ++e) {
+    CHECK(b.truncated(e, 0) == 1.0f);
+    for (int k = 0; k < 3; ++k) CHECK(b.next_obs.states(e, k) == before[static_cast<std::size_t>(e)].state[static_cast<std::size_t>(k)]);
+  }
+  // and the step after the cut starts from a new episode's first observation
+  const std::int64_t after[1] = {75 * 2};
+  replay.gather(after, b);
+  CHECK(b.obs.states(0, 2) != before[0].state[2]);
+  fs::remove(path);
 }

@@ -160,6 +160,39 @@ class ReplayBuffer {
     write_observations(t + 1, [&](int e) -> const Obs& { return results[static_cast<std::size_t>(e)].observation; });
   }
 
+  /// Restarts every environment's episode without an action (resuming a run whose environments cannot be
+  /// restored): the current observations become the final observations of the last stored step, which is marked
+  /// truncated where its episode had not ended, and the new first observations take their place.
+  void restart(std::span<const Obs> observations) {
+    require(newest_ >= 0, "ReplayBuffer::restart: the buffer has not started");
+    require<ShapeError>(static_cast<int>(observations.size()) == E_, "ReplayBuffer::restart: ", observations.size(),
+                        " observations for ", E_, " environments");
+    const std::int64_t t = newest_;
+    if (t > oldest_) {
+      const std::int64_t prev = slot(t - 1), cur = slot(t);
+      for (int e = 0; e < E_; ++e) {
+        const auto i = static_cast<std::size_t>(prev * E_ + e), j = static_cast<std::size_t>(cur * E_ + e);
+        if (flags_[i] & 3) continue;  // that episode ended at t - 1: the current observation starts a new one
+        flags_[i] |= 2;
+        for (int k = 0; k < S; ++k) final_states_[i * S + static_cast<std::size_t>(k)] = states_[j * S + static_cast<std::size_t>(k)];
+        final_start_[i] = obs_start_[j];  // the points stay where they are, now owned by slot t - 1
+        final_count_[i] = obs_count_[j];
+      }
+    }
+    const std::int64_t cur = slot(t);
+    for (int e = 0; e < E_; ++e) {
+      const auto j = static_cast<std::size_t>(cur * E_ + e);
+      obs_start_[j] = -1;
+      obs_count_[j] = 0;
+    }
+    write_observations(t, [&](int e) -> const Obs& { return observations[static_cast<std::size_t>(e)]; });
+  }
+  void restart(const std::vector<StepResult<Obs>>& results) {
+    std::vector<Obs> obs;
+    for (const auto& r : results) obs.push_back(r.observation);
+    restart(std::span<const Obs>(obs));
+  }
+
   /// Transitions stored (those whose action is known).
   std::int64_t size() const { return newest_ < 0 ? 0 : (newest_ - oldest_) * E_; }
   std::int64_t capacity() const { return (T_ - 1) * E_; }

@@ -22,25 +22,28 @@
 
 namespace pprl::rl {
 
-/// The loop's settings (environment steps count every environment's step).
+/// The loop's settings (environment steps count every environment's step). The defaults are the reference's
+/// PPRL run (spec reference.md section 6): 1 M steps, 10,000 warm-up steps acting with a fixed std of 0.75,
+/// batch 512 at a replay ratio of 64 (0.125 updates per step), 100 stochastic evaluation episodes every 20,000
+/// steps. Small tasks set their own (examples/train_pendulum.cpp uses the zoo's Pendulum settings).
 struct TrainerConfig {
-  std::int64_t total_steps = 20000;   ///< environment steps to train for
-  std::int64_t warmup_steps = 100;    ///< steps before the first update, acting with warmup_mode
-  ActMode warmup_mode = ActMode::uniform;
-  double warmup_std = 0.75;           ///< the std of ActMode::fixed_std
-  std::int64_t batch_size = 256;
-  double updates_per_step = 1.0;      ///< SAC updates per environment step after the warm-up
-  std::int64_t eval_every = 0;        ///< environment steps between evaluations (0: only at the end)
-  int eval_episodes = 10;
-  bool eval_deterministic = true;     ///< tanh(mean) (the reference evaluates stochastically)
-  std::uint64_t eval_seed = 1000000;  ///< evaluation episodes are seeded eval_seed, eval_seed + 1, ...
-  std::int64_t log_every = 1000;      ///< environment steps per loss-CSV row and plain progress line
-  std::string eval_csv, loss_csv;     ///< empty: no file
-  std::string checkpoint_dir;         ///< empty: no checkpoints
-  std::int64_t checkpoint_every = 0;  ///< environment steps between checkpoints (0: only at the end)
-  bool checkpoint_replay = true;      ///< include the replay buffer (needed for an exact resume)
-  bool progress = true;               ///< print progress (a one-line display on a terminal)
-  std::uint64_t seed = 0;             ///< environment episodes are seeded from it; acting noise too
+  std::int64_t total_steps = 1000000;  ///< environment steps to train for
+  std::int64_t warmup_steps = 10000;   ///< steps before the first update, acting with warmup_mode
+  ActMode warmup_mode = ActMode::fixed_std;
+  double warmup_std = 0.75;            ///< the std of ActMode::fixed_std
+  std::int64_t batch_size = 512;
+  double updates_per_step = 0.125;     ///< SAC updates per environment step after the warm-up
+  std::int64_t eval_every = 20000;     ///< environment steps between evaluations (0: only at the end)
+  int eval_episodes = 100;
+  bool eval_deterministic = false;     ///< false: sampled actions, as the reference; true: tanh(mean)
+  std::uint64_t eval_seed = 1000000;   ///< evaluation episodes are seeded eval_seed, eval_seed + 1, ...
+  std::int64_t log_every = 1000;       ///< environment steps per loss-CSV row and plain progress line
+  std::string eval_csv, loss_csv;      ///< empty: no file
+  std::string checkpoint_dir;          ///< empty: no checkpoints
+  std::int64_t checkpoint_every = 0;   ///< environment steps between checkpoints (0: only at the end)
+  bool checkpoint_replay = true;       ///< include the replay buffer (needed for an exact resume)
+  bool progress = true;                ///< print progress (a one-line display on a terminal)
+  std::uint64_t seed = 0;              ///< environment episodes are seeded from it; acting noise too
 
   void validate() const {
     require(total_steps >= 0 && warmup_steps >= 0, "TrainerConfig: step counts must be >= 0");
@@ -81,7 +84,13 @@ class Trainer {
     steps_at_start_ = env_steps;
     tty_ = config.progress && isatty(fileno(stdout));
     if (!started_) {
-      replay.start(envs.reset(config.seed));
+      // a fresh run, or a resumed one whose environments could not be restored: they start new episodes
+      // (seeded past the ones already run)
+      const auto& first = envs.reset(config.seed + static_cast<std::uint64_t>(env_steps));
+      if (replay.size() > 0 || replay_started_)
+        replay.restart(first);
+      else
+        replay.start(first);
       started_ = true;
     }
     open_logs();
@@ -192,6 +201,7 @@ class Trainer {
     act_rng_ = act;
     if (with_replay) {
       restore_replay(replay, st, false);
+      replay_started_ = c[2] != 0;
       started_ = c[2] != 0;
       if constexpr (CheckpointableEnvironment<Env>) {
         if (started_ && st.contains("envs.state")) {
@@ -307,7 +317,7 @@ class Trainer {
   std::deque<typename VectorEnv<Env>::Episode> recent_;
   std::int64_t episodes_ = 0, last_eval_step_ = -1, steps_at_start_ = 0;
   double debt_ = 0.0;
-  bool started_ = false, resumed_ = false, tty_ = false;
+  bool started_ = false, resumed_ = false, tty_ = false, replay_started_ = false;
   UpdateInfo sum_, last_;
   std::int64_t n_sum_ = 0;
   std::ofstream eval_file_, loss_file_;
