@@ -2,9 +2,15 @@
 // Spreads independent work items (the clouds of a batch) over threads. With OpenMP (PPRL_HAVE_OPENMP, set by
 // the CMake target when PPRL_OPENMP is on) it uses a dynamic schedule; without it, it runs serially. The first
 // exception thrown by any item is rethrown on the calling thread after the loop.
+//
+// Steady state without allocation: libgomp ends the pool threads that a smaller team leaves idle and starts new
+// ones (thread-local storage, stacks, every thread_local buffer grown again: heap allocations) when a larger
+// team follows. So every parallel region of the library has the same team size, default_threads(), or is not
+// opened at all (one work item, one thread): parallel_team() says which, and per-thread scratch is sized by it
+// before the region and indexed by thread_index() inside it.
+#include <atomic>
 #include <cstdint>
 #include <exception>
-#include <mutex>
 
 #if defined(PPRL_HAVE_OPENMP) && defined(_OPENMP)
 #include <omp.h>
@@ -21,29 +27,49 @@ inline int default_threads() {
 #endif
 }
 
-/// Calls f(i) for i in [0, n) on up to num_threads threads (0: default_threads()).
+/// The number of threads parallel_for(n, num_threads, f) runs on: 1 when it runs serially on the calling thread
+/// (n <= 1, one thread, or no OpenMP), else the team size. thread_index() is below it inside f.
+inline int parallel_team(std::int64_t n, int num_threads = 0) {
+  if (num_threads <= 0) num_threads = default_threads();
+#if defined(PPRL_HAVE_OPENMP) && defined(_OPENMP)
+  return n <= 1 ? 1 : num_threads;
+#else
+  (void)n;
+  return 1;
+#endif
+}
+
+/// Index of the calling thread in the current parallel team (0 outside a region, or without OpenMP).
+inline int thread_index() {
+#if defined(PPRL_HAVE_OPENMP) && defined(_OPENMP)
+  return omp_get_thread_num();
+#else
+  return 0;
+#endif
+}
+
+/// Calls f(i) for i in [0, n) on up to num_threads threads (0: default_threads()). A single item, or a single
+/// thread, runs on the calling thread without opening a parallel region; otherwise the team has exactly
+/// num_threads threads (see above), even when n is smaller.
 template <class F>
 void parallel_for(std::int64_t n, int num_threads, F&& f) {
-  if (num_threads <= 0) num_threads = default_threads();
-  if (n <= 1 || num_threads == 1) {
+  if (parallel_team(n, num_threads) == 1) {
     for (std::int64_t i = 0; i < n; ++i) f(i);
     return;
   }
 #if defined(PPRL_HAVE_OPENMP) && defined(_OPENMP)
+  if (num_threads <= 0) num_threads = default_threads();
   std::exception_ptr error;
-  std::mutex error_mutex;
+  std::atomic<bool> failed{false};
 #pragma omp parallel for schedule(dynamic, 1) num_threads(num_threads)
   for (std::int64_t i = 0; i < n; ++i) {
     try {
       f(i);
     } catch (...) {
-      std::lock_guard<std::mutex> lock(error_mutex);
-      if (!error) error = std::current_exception();
+      if (!failed.exchange(true)) error = std::current_exception();
     }
   }
   if (error) std::rethrow_exception(error);
-#else
-  for (std::int64_t i = 0; i < n; ++i) f(i);
 #endif
 }
 

@@ -230,8 +230,15 @@ class PointPatchEncoder {
                             Workspace<T>& points, bool validated = false) {
     static_assert(P == 3 || W == 6, "PointPatchEncoder: a tokenizer with colour (P = 6) needs xyz+rgb clouds");
     if (!validated) validate(batch);
-    centres = sampler.sample(batch, rng);
-    groups = grouper.group(batch, centres);
+    // into the caller's buffers (which keep their capacity) when the policies offer it
+    if constexpr (requires { sampler.sample(batch, rng, centres); })
+      sampler.sample(batch, rng, centres);
+    else
+      centres = sampler.sample(batch, rng);
+    if constexpr (requires { grouper.group(batch, centres, groups); })
+      grouper.group(batch, centres, groups);
+    else
+      groups = grouper.group(batch, centres);
     const Eigen::Index G = static_cast<Eigen::Index>(centres.values.size());
     MatMap<T> pts = points.view(G * K, P);
     for (Eigen::Index g = 0; g < G; ++g) {

@@ -4,6 +4,7 @@
 // and pooling.
 #include <concepts>
 #include <cstdint>
+#include <vector>
 
 #include "pprl/cloud/batch.hpp"
 #include "pprl/core/random.hpp"
@@ -44,6 +45,19 @@ struct FarthestPointSampler {
     opt.start_index = Start::index;
     return kernels::fps_batch(batch, opt, &rng);
   }
+  /// The same centres into `out`, whose vectors keep their capacity, with this sampler's scratch: repeated
+  /// calls do not allocate (the encoder uses this one).
+  template <int W, class S>
+  void sample(CloudBatchView<W, S> batch, Rng& rng, kernels::RaggedIndices& out) const {
+    kernels::FpsOptions opt;
+    opt.ratio = ratio;
+    opt.random_start = Start::random;
+    opt.start_index = Start::index;
+    kernels::fps_batch(batch, opt, &rng, out, workspace_);
+  }
+
+ private:
+  mutable kernels::FpsWorkspace<float> workspace_;  // scratch only: not part of the sampler's value
 };
 
 /// The K nearest neighbours of each centre (the centre included), with a policy for clouds under K points.
@@ -56,6 +70,15 @@ struct KnnGrouper {
   std::vector<Index> group(CloudBatchView<W, S> batch, const kernels::RaggedIndices& centres) const {
     return kernels::knn_batch<K>(batch, centres, Short);
   }
+  /// The same groups into `out`, which keeps its capacity, with this grouper's scratch: repeated calls do not
+  /// allocate (the encoder uses this one).
+  template <int W, class S>
+  void group(CloudBatchView<W, S> batch, const kernels::RaggedIndices& centres, std::vector<Index>& out) const {
+    kernels::knn_batch<K>(batch, centres, out, workspace_, Short);
+  }
+
+ private:
+  mutable kernels::KnnWorkspace<float> workspace_;  // scratch only: not part of the grouper's value
 };
 
 /// The reference: padding tokens (and their centres) hold a constant value and take part in attention and
@@ -72,7 +95,9 @@ struct MaskedPadding {
   static constexpr int value = 0;
 };
 
-/// What the encoder needs of a sampler.
+/// What the encoder needs of a sampler. A sampler may also offer sample(batch, rng, out) into a caller's
+/// RaggedIndices (and a grouper group(batch, centres, out) into a caller's vector): the encoder then uses those,
+/// so that its steady-state passes do not allocate.
 template <class S>
 concept Sampler = requires(const S& s, CloudBatchView<3, float> b, Rng& rng) {
   { s.sample(b, rng) } -> std::same_as<kernels::RaggedIndices>;

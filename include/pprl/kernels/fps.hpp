@@ -118,43 +118,79 @@ struct RaggedIndices {
   Index count(Index b) const { return offsets[b + 1] - offsets[b]; }
 };
 
-/// Farthest point sampling over a ragged batch, clouds spread over threads. The returned indices are global
-/// (into the batch's flat point buffer), as torch_cluster returns them. With random_start the starts are drawn
-/// from rng in cloud order before the parallel loop, so results do not depend on the thread count.
-template <class T = float, class A = DefaultArch, int Width, class S>
-RaggedIndices fps_batch(CloudBatchView<Width, S> batch, const FpsOptions& opt, Rng* rng = nullptr,
-                        int num_threads = 0) {
+/// Scratch of fps_batch, one slot per thread of the team (a SoA copy of the cloud and the running minimum
+/// distances), plus the start indices. Kept by the caller (the encoder keeps one), it grows to the largest
+/// cloud and team seen and is then reused: repeated calls with an output that kept its capacity do not allocate.
+template <class T = float, class A = DefaultArch>
+struct FpsWorkspace {
+  struct Slot {
+    SoaXyz<T, A> soa;
+    AlignedVector<T> min_dist;
+  };
+  std::vector<Slot> slots;
+  std::vector<Index> starts;
+  /// Room for `threads` threads and clouds of up to max_points points (grown here, on the calling thread).
+  void reserve(int threads, Index max_points) {
+    if (slots.size() < static_cast<std::size_t>(threads)) slots.resize(static_cast<std::size_t>(threads));
+    const auto padded = static_cast<std::size_t>((max_points + SoaXyz<T, A>::block - 1) / SoaXyz<T, A>::block *
+                                                 SoaXyz<T, A>::block);
+    for (auto& s : slots) {
+      s.soa.x.reserve(padded);
+      s.soa.y.reserve(padded);
+      s.soa.z.reserve(padded);
+      if (s.min_dist.size() < padded) s.min_dist.resize(padded);
+    }
+  }
+};
+
+/// Farthest point sampling over a ragged batch into `r` (whose vectors keep their capacity), clouds spread over
+/// threads, with the caller's scratch. The indices are global (into the batch's flat point buffer), as
+/// torch_cluster returns them. With random_start the starts are drawn from rng in cloud order before the
+/// parallel loop, so results do not depend on the thread count.
+template <class T, class A, int Width, class S>
+void fps_batch(CloudBatchView<Width, S> batch, const FpsOptions& opt, Rng* rng, RaggedIndices& r,
+               FpsWorkspace<T, A>& ws, int num_threads = 0) {
   validate_structure(batch);
   require(!opt.random_start || rng != nullptr, "fps_batch: random_start needs an Rng");
   require(opt.count >= 0, "fps_batch: count must be >= 0, got ", opt.count);
   const Index B_ = batch.size();
-  RaggedIndices r;
   r.offsets.resize(static_cast<std::size_t>(B_ + 1));
-  std::vector<Index> starts(static_cast<std::size_t>(B_));
+  ws.starts.resize(static_cast<std::size_t>(B_));
   r.offsets[0] = 0;
+  Index max_points = 0;
   for (Index b = 0; b < B_; ++b) {
     const Index n = batch.cloud_size(b);
+    max_points = std::max(max_points, n);
     const Index m = opt.count > 0 ? opt.count : fps_count_for_ratio(n, opt.ratio);
     require(m <= n, "fps_batch: cloud ", b, " has ", n, " points, fewer than the ", m, " centres asked for");
     r.offsets[b + 1] = r.offsets[b] + m;
     if (opt.random_start) {
-      starts[b] = static_cast<Index>(rng->below(static_cast<std::uint64_t>(n)));
+      ws.starts[b] = static_cast<Index>(rng->below(static_cast<std::uint64_t>(n)));
     } else {
       require(opt.start_index < n, "fps_batch: start index ", opt.start_index, " outside cloud ", b, " of ", n,
               " points");
-      starts[b] = opt.start_index;
+      ws.starts[b] = opt.start_index;
     }
   }
   r.values.resize(static_cast<std::size_t>(r.offsets.back()));
+  ws.reserve(parallel_team(B_, num_threads), max_points);
   parallel_for(B_, num_threads, [&](Index b) {
-    thread_local SoaXyz<T, A> soa;
-    thread_local AlignedVector<T> scratch;
-    soa.assign(batch.cloud(b));
-    if (scratch.size() < static_cast<std::size_t>(soa.padded)) scratch.resize(static_cast<std::size_t>(soa.padded));
+    auto& slot = ws.slots[static_cast<std::size_t>(thread_index())];
+    slot.soa.assign(batch.cloud(b));
     Index* out = r.values.data() + r.offsets[b];
-    fps_soa(soa, r.count(b), starts[b], out, scratch.data());
+    fps_soa(slot.soa, r.count(b), ws.starts[b], out, slot.min_dist.data());
     for (Index s = 0; s < r.count(b); ++s) out[s] += batch.offsets[b];
   });
+}
+
+/// Farthest point sampling over a ragged batch (as above), returning fresh indices; the scratch is the calling
+/// thread's.
+template <class T = float, class A = DefaultArch, int Width, class S>
+RaggedIndices fps_batch(CloudBatchView<Width, S> batch, const FpsOptions& opt, Rng* rng = nullptr,
+                        int num_threads = 0) {
+  thread_local FpsWorkspace<T, A> ws;
+  RaggedIndices r;
+  fps_batch(batch, opt, rng, r, ws, num_threads);
   return r;
 }
 

@@ -252,18 +252,51 @@ void knn_query(const SoaXyz<T, A>& soa, T qx, T qy, T qz, Index* out, T* dist, K
   knn_query_generic<K>(soa, qx, qy, qz, out, dist, scratch, short_cloud);
 }
 
-/// The K nearest neighbours of each centre, for a whole ragged batch. `centres` holds global indices into the
-/// batch (as fps_batch returns them); the result holds, per centre, K global point indices sorted by distance.
-/// `dist` (optional) receives the matching squared distances.
-template <int K, class T = float, class A = DefaultArch, int Width, class S>
-std::vector<Index> knn_batch(CloudBatchView<Width, S> batch, const RaggedIndices& centres,
-                             ShortCloud short_cloud = ShortCloud::error,
-                             std::type_identity_t<std::vector<T>>* dist = nullptr, int num_threads = 0) {
+/// Scratch of knn_batch, one slot per thread of the team (a SoA copy of the cloud and the query scratch). Kept
+/// by the caller (the encoder keeps one), it grows to the largest cloud and team seen and is then reused.
+template <class T = float, class A = DefaultArch>
+struct KnnWorkspace {
+  struct Slot {
+    SoaXyz<T, A> soa;
+    KnnScratch<T> scratch;
+  };
+  std::vector<Slot> slots;
+  /// Room for `threads` threads and clouds of up to max_points points (grown here, on the calling thread, to
+  /// what either query path asks for).
+  template <int K>
+  void reserve(int threads, Index max_points) {
+    if (slots.size() < static_cast<std::size_t>(threads)) slots.resize(static_cast<std::size_t>(threads));
+    const auto padded = static_cast<std::size_t>((max_points + SoaXyz<T, A>::block - 1) / SoaXyz<T, A>::block *
+                                                 SoaXyz<T, A>::block);
+    const auto generic_keys = static_cast<std::size_t>(4 * K + 4 * SoaXyz<T, A>::lanes);
+    const std::size_t cap = padded + 32;  // the AVX-512 path's candidate buffers
+    for (auto& s : slots) {
+      s.soa.x.reserve(padded);
+      s.soa.y.reserve(padded);
+      s.soa.z.reserve(padded);
+      if (s.scratch.dist.size() < cap) s.scratch.dist.resize(cap);
+      if (s.scratch.cand_d.size() < cap) s.scratch.cand_d.resize(cap);
+      if (s.scratch.cand_i.size() < cap) s.scratch.cand_i.resize(cap);
+      if (s.scratch.keys.size() < std::max(cap + 8, generic_keys)) s.scratch.keys.resize(std::max(cap + 8, generic_keys));
+    }
+  }
+};
+
+/// The K nearest neighbours of each centre, for a whole ragged batch, into `out` (which keeps its capacity),
+/// with the caller's scratch. `centres` holds global indices into the batch (as fps_batch returns them); `out`
+/// receives, per centre, K global point indices sorted by distance. `dist` (optional) receives the matching
+/// squared distances.
+template <int K, class T, class A, int Width, class S>
+void knn_batch(CloudBatchView<Width, S> batch, const RaggedIndices& centres, std::vector<Index>& out,
+               KnnWorkspace<T, A>& ws, ShortCloud short_cloud = ShortCloud::error,
+               std::type_identity_t<std::vector<T>>* dist = nullptr, int num_threads = 0) {
   validate_structure(batch);
   require(centres.size() == batch.size(), "knn_batch: ", centres.size(), " centre lists for ", batch.size(),
           " clouds");
+  Index max_points = 0;
   for (Index b = 0; b < batch.size(); ++b) {
     const Index n = batch.cloud_size(b);
+    max_points = std::max(max_points, n);
     require(n >= K || short_cloud == ShortCloud::repeat_nearest, "knn_batch: cloud ", b, " has ", n,
             " points, fewer than k = ", K);
     for (Index c = centres.offsets[b]; c < centres.offsets[b + 1]; ++c) {
@@ -272,21 +305,32 @@ std::vector<Index> knn_batch(CloudBatchView<Width, S> batch, const RaggedIndices
               " of cloud ", b, " (global index ", g, ") is not a point of that cloud");
     }
   }
-  std::vector<Index> out(static_cast<std::size_t>(centres.values.size() * K));
+  out.resize(static_cast<std::size_t>(centres.values.size() * K));
   if (dist) dist->resize(out.size());
+  ws.template reserve<K>(parallel_team(batch.size(), num_threads), max_points);
   parallel_for(batch.size(), num_threads, [&](Index b) {
-    thread_local SoaXyz<T, A> soa;
-    thread_local KnnScratch<T> scratch;
-    soa.assign(batch.cloud(b));
+    auto& slot = ws.slots[static_cast<std::size_t>(thread_index())];
+    slot.soa.assign(batch.cloud(b));
     const Index base = batch.offsets[b];
     for (Index c = centres.offsets[b]; c < centres.offsets[b + 1]; ++c) {
       const Index local = centres.values[c] - base;
       Index* o = out.data() + c * K;
-      knn_query<K>(soa, soa.x[local], soa.y[local], soa.z[local], o, dist ? dist->data() + c * K : nullptr, scratch,
-                   short_cloud);
+      knn_query<K>(slot.soa, slot.soa.x[local], slot.soa.y[local], slot.soa.z[local], o,
+                   dist ? dist->data() + c * K : nullptr, slot.scratch, short_cloud);
       for (Index s = 0; s < K; ++s) o[s] += base;
     }
   });
+}
+
+/// The K nearest neighbours of each centre (as above), returning fresh indices; the scratch is the calling
+/// thread's.
+template <int K, class T = float, class A = DefaultArch, int Width, class S>
+std::vector<Index> knn_batch(CloudBatchView<Width, S> batch, const RaggedIndices& centres,
+                             ShortCloud short_cloud = ShortCloud::error,
+                             std::type_identity_t<std::vector<T>>* dist = nullptr, int num_threads = 0) {
+  thread_local KnnWorkspace<T, A> ws;
+  std::vector<Index> out;
+  knn_batch<K>(batch, centres, out, ws, short_cloud, dist, num_threads);
   return out;
 }
 

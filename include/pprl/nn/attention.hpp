@@ -123,8 +123,12 @@ struct MultiheadAttention {
     const T* dropped = c.dropout_active ? c.dropped.data() : probs;
     const T scale = T(1) / std::sqrt(static_cast<T>(head_dim));
     const T keep_scale = c.dropout_active ? static_cast<T>(1.0 / (1.0 - dropout)) : T(1);
+    // one L x L score-gradient scratch per thread of the team, each 64-byte aligned (as a Workspace of its own:
+    // Eigen's reductions then peel the same way whichever thread runs an item)
+    constexpr Eigen::Index align = 64 / static_cast<Eigen::Index>(sizeof(T)) > 0 ? 64 / static_cast<Eigen::Index>(sizeof(T)) : 1;
+    const Eigen::Index dp_stride = (L * L + align - 1) / align * align;
+    T* dp_all = work_dp_.data(static_cast<std::size_t>(parallel_team(batch * Heads) * dp_stride));
     parallel_for(batch * Heads, 0, [&](std::int64_t bh) {
-      thread_local Workspace<T> ws;
       const Eigen::Index b = bh / Heads, h = bh % Heads;
       const auto q = qkv.block(b * L, h * head_dim, L, head_dim);
       const auto k = qkv.block(b * L, D + h * head_dim, L, head_dim);
@@ -132,7 +136,7 @@ struct MultiheadAttention {
       const auto dout = dheads.block(b * L, h * head_dim, L, head_dim);
       const CMatMap<T> p(probs + bh * L * L, L, L);
       const CMatMap<T> pd(dropped + bh * L * L, L, L);
-      MatMap<T> dp = ws.view(L, L);
+      MatMap<T> dp(dp_all + thread_index() * dp_stride, L, L);
       dqkv.block(b * L, 2 * D + h * head_dim, L, head_dim).noalias() = pd.transpose() * dout;
       dp.noalias() = dout * v.transpose();
       if (c.dropout_active) {  // d(dropped)/d(p) is the kept mask times 1/(1-p)
@@ -170,7 +174,7 @@ struct MultiheadAttention {
 
  private:
   Cache scratch_cache_;  // used by inference calls without a cache
-  Workspace<T> work_dheads_, work_dqkv_;
+  Workspace<T> work_dheads_, work_dqkv_, work_dp_;
 };
 
 }  // namespace pprl::nn

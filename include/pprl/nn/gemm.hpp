@@ -153,7 +153,9 @@ inline void gemm_avx512(Eigen::Index M, Eigen::Index N, Eigen::Index K, Operand<
   const Eigen::Index mblocks = (M + kMC - 1) / kMC;
   [[maybe_unused]] int threads = 1;
 #if defined(PPRL_HAVE_OPENMP) && defined(_OPENMP)
-  if (!omp_in_parallel()) threads = static_cast<int>(std::min<Eigen::Index>(omp_get_max_threads(), mblocks));
+  // one row block: no parallel region; more: a team of the default size even when there are fewer blocks
+  // (pprl/core/parallel.hpp: a team of another size makes libgomp end and restart pool threads, which allocates)
+  if (!omp_in_parallel() && mblocks > 1) threads = omp_get_max_threads();
 #endif
   for (Eigen::Index jc = 0; jc < N; jc += kNC) {
     const Eigen::Index nc = std::min(kNC, N - jc);
@@ -179,8 +181,15 @@ inline void gemm_avx512(Eigen::Index M, Eigen::Index N, Eigen::Index K, Operand<
       };
 #if defined(PPRL_HAVE_OPENMP) && defined(_OPENMP)
       if (threads > 1) {
-#pragma omp parallel for schedule(static) num_threads(threads)
-        for (Eigen::Index mb = 0; mb < mblocks; ++mb) do_block(mb);
+#pragma omp parallel num_threads(threads)
+        {
+          // every thread of the team grows its A panel buffer now, whether or not it gets a block this time,
+          // so that which thread gets which block later never decides whether a call allocates
+          std::vector<float>& apack = pack_buffer(0);
+          if (apack.size() < static_cast<std::size_t>(kMC * kKC)) apack.resize(static_cast<std::size_t>(kMC * kKC));
+#pragma omp for schedule(static)
+          for (Eigen::Index mb = 0; mb < mblocks; ++mb) do_block(mb);
+        }
         continue;
       }
 #endif
@@ -200,15 +209,31 @@ void gemm(Eigen::Index M, Eigen::Index N, Eigen::Index K, Operand<T> A, Operand<
 #if defined(__AVX512F__)
   if constexpr (std::is_same_v<T, float>) {
     // the 14 x 32 micro-kernel pads a thin product to whole tiles (an N = 1 output layer would do 32 times its
-    // work): thin shapes go to Eigen's matrix-vector and small-matrix kernels
-    if (M >= 8 && N >= 16) {
+    // work): thin shapes go to Eigen's matrix-vector and small-matrix kernels. A long reduction with few
+    // columns (the weight gradient of a narrow input layer, K = every point of the batch) stays here: Eigen's
+    // blocking buffers for it would come from the heap on every call, and the padding costs little beside K.
+    if (M >= 8 && (N >= 16 || (K >= 1024 && M * N * K >= (Eigen::Index(1) << 18)))) {
       detail::gemm_avx512(M, N, K, A, B, C, ldc, accumulate);
       return;
     }
   }
 #endif
   // Eigen with each operand mapped in its own storage order (a transposed operand is a column-major map), so
-  // that its matrix-vector and small-matrix kernels read memory contiguously
+  // that its matrix-vector and small-matrix kernels read memory contiguously. Serially: Eigen's own OpenMP GEMM
+  // allocates its blocking buffers on every call and opens teams whose size depends on the shape (see
+  // pprl/core/parallel.hpp), and the thin products that come here are small. Eigen reads the thread count from
+  // this thread's OpenMP setting, restored on return (unless the program fixed it with Eigen::setNbThreads).
+#if defined(PPRL_HAVE_OPENMP) && defined(_OPENMP)
+  struct SerialEigen {
+    int saved = omp_get_max_threads();
+    SerialEigen() {
+      if (saved != 1) omp_set_num_threads(1);
+    }
+    ~SerialEigen() {
+      if (saved != 1) omp_set_num_threads(saved);
+    }
+  } serial_eigen;
+#endif
   using OS = Eigen::OuterStride<>;
   using RMat = Eigen::Matrix<T, Eigen::Dynamic, Eigen::Dynamic, Eigen::RowMajor>;
   using CMat = Eigen::Matrix<T, Eigen::Dynamic, Eigen::Dynamic, Eigen::ColMajor>;
