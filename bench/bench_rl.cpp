@@ -100,37 +100,35 @@ void BM_SacUpdate_PPRLAux(benchmark::State& state) {
 }
 BENCHMARK(BM_SacUpdate_PPRLAux)->Arg(128)->Iterations(2)->Unit(benchmark::kSecond);
 
-// Acting: the policy on one observation (what each environment step costs the agent).
-void BM_Act_PPRL_Batch1(benchmark::State& state) {
-  Rng init(1);
-  PprlSac sac(SacConfig{}, CloudEncoder<PaperNet, 6>(init, 2), init, 1);
-  const auto b = cloud_batch<PprlSac>(1, 4);
-  nn::Mat<float> a(1, 12);
+template <class SacT>
+void run_acting(benchmark::State& state, SacT& sac, const typename SacT::Batch& b) {
+  nn::Mat<float> a(1, SacT::A);
   Rng noise(0);
   for (auto _ : state) {
     sac.act(b.obs, a, ActMode::stochastic, noise);
     benchmark::DoNotOptimize(a.data());
   }
   state.counters["steps/s"] = benchmark::Counter(static_cast<double>(state.iterations()), benchmark::Counter::kIsRate);
+}
+
+// Acting: the policy on one observation (what each environment step costs the agent).
+void BM_Act_PPRL_Batch1(benchmark::State& state) {
+  Rng init(1);
+  PprlSac sac(SacConfig{}, CloudEncoder<PaperNet, 6>(init, 2), init, 1);
+  run_acting(state, sac, cloud_batch<PprlSac>(1, 4));
 }
 BENCHMARK(BM_Act_PPRL_Batch1)->Unit(benchmark::kMillisecond);
 
 void BM_Act_State_Zoo(benchmark::State& state) {
   Rng init(1);
   ZooSac sac(SacConfig{}, StateEncoder<3>{}, init, 1);
-  const auto b = state_batch<ZooSac>(1, 4);
-  nn::Mat<float> a(1, 1);
-  Rng noise(0);
-  for (auto _ : state) {
-    sac.act(b.obs, a, ActMode::stochastic, noise);
-    benchmark::DoNotOptimize(a.data());
-  }
-  state.counters["steps/s"] = benchmark::Counter(static_cast<double>(state.iterations()), benchmark::Counter::kIsRate);
+  run_acting(state, sac, state_batch<ZooSac>(1, 4));
 }
 BENCHMARK(BM_Act_State_Zoo)->Unit(benchmark::kMicrosecond);
 
-void BM_EnvStep_Pendulum(benchmark::State& state) {
-  Pendulum env;
+template <class Env>
+void run_env(benchmark::State& state) {
+  Env env;
   env.reset(0);
   float a = 0.3f;
   for (auto _ : state) {
@@ -140,19 +138,9 @@ void BM_EnvStep_Pendulum(benchmark::State& state) {
   }
   state.counters["steps/s"] = benchmark::Counter(static_cast<double>(state.iterations()), benchmark::Counter::kIsRate);
 }
+void BM_EnvStep_Pendulum(benchmark::State& state) { run_env<Pendulum>(state); }
 BENCHMARK(BM_EnvStep_Pendulum);
-
-void BM_EnvStep_PointCloudPendulum(benchmark::State& state) {
-  PointCloudPendulum env;
-  env.reset(0);
-  float a = 0.3f;
-  for (auto _ : state) {
-    auto r = env.step(std::span<const float>(&a, 1));
-    if (r.truncated) env.reset(1);
-    benchmark::DoNotOptimize(r);
-  }
-  state.counters["steps/s"] = benchmark::Counter(static_cast<double>(state.iterations()), benchmark::Counter::kIsRate);
-}
+void BM_EnvStep_PointCloudPendulum(benchmark::State& state) { run_env<PointCloudPendulum>(state); }
 BENCHMARK(BM_EnvStep_PointCloudPendulum)->Unit(benchmark::kMicrosecond);
 
 }  // namespace

@@ -71,6 +71,26 @@ struct MeanCloudEncoder {
   void for_each_rng(F&&, const std::string& = "") {}
 };
 
+// The critic loss's gradient in one module's parameters (q1, or the encoder) against central differences, the
+// TD target held fixed as under torch.no_grad.
+template <class S, class BatchT, class Module>
+void check_critic_gradient(S& sac, const BatchT& b, Module& module) {
+  Mat<double> y(b.size(), 1);
+  sac.td_target(b, y);
+  sac.critic_forward(b);
+  sac.critic_backward(b, y);
+  auto critic_loss = [&]() {
+    sac.critic_forward(b);
+    return sac.critic_loss(y);
+  };
+  module.for_each_param([&](const std::string& name, auto& p) {
+    INFO(name);
+    const Mat<double> g = p.grad;
+    CHECK(g.norm() > 0);
+    CHECK(test::fd_error(p.value, g, critic_loss) < 1e-6);
+  });
+}
+
 SacConfig test_config() {
   SacConfig c;
   c.gamma = 0.9;
@@ -225,22 +245,12 @@ TEST_CASE("SAC: critic and actor gradients by finite differences; the actor step
   DSac sac(test_config(), StateEncoder<2, double>{}, init, 6);
   Rng data(7);
   const auto b = state_batch(data, 5);
+  check_critic_gradient(sac, b, sac.q1);
   Mat<double> y(5, 1);
   sac.td_target(b, y);
-  // the critic loss in Q1's parameters (y held fixed, as under torch.no_grad)
   sac.critic_forward(b);
-  sac.critic_backward(b, y);
-  auto critic_loss = [&]() {
-    sac.critic_forward(b);
-    return sac.critic_loss(y);
-  };
-  sac.q1.for_each_param([&](const std::string& name, auto& p) {
-    INFO(name);
-    const Mat<double> g = p.grad;
-    CHECK(test::fd_error(p.value, g, critic_loss) < 1e-6);
-  });
+  sac.critic_backward(b, y);  // the critics' gradients of this target, which the actor's backward must keep
   // the actor loss in the actor's parameters, the noise replayed from a copy of the generator
-  sac.critic_forward(b);
   const Mat<double> emb = sac.embedding();
   const Rng start = sac.rng;
   const auto q_before = snapshot(sac.q1);
@@ -298,20 +308,7 @@ TEST_CASE("SAC: the encoder learns from the critic loss only, by finite differen
   b.rewards = Mat<float>::Random(3, 1);
   b.terminated = Mat<float>::Zero(3, 1);
   b.truncated = Mat<float>::Zero(3, 1);
-  Mat<double> y(3, 1);
-  sac.td_target(b, y);
-  sac.critic_forward(b);
-  sac.critic_backward(b, y);
-  auto critic_loss = [&]() {
-    sac.critic_forward(b);
-    return sac.critic_loss(y);
-  };
-  sac.encoder.for_each_param([&](const std::string& name, auto& p) {
-    INFO(name);
-    const Mat<double> g = p.grad;
-    CHECK(g.norm() > 0);
-    CHECK(test::fd_error(p.value, g, critic_loss) < 1e-6);
-  });
+  check_critic_gradient(sac, b, sac.encoder);
   const auto enc_before = snapshot(sac.encoder);
   sac.critic_forward(b);
   sac.actor_step(sac.embedding());

@@ -8,6 +8,7 @@
 // generators (for the optimiser, Polyak averaging and checkpoints).
 #include <concepts>
 #include <string>
+#include <utility>
 
 #include "pprl/aux/reconstruction.hpp"
 #include "pprl/encoder/encoder.hpp"
@@ -60,21 +61,13 @@ struct StateEncoder {
   void for_each_rng(F&&, const std::string& = "") {}
 };
 
-/// A point-cloud encoder over observations of CloudWidth values per point.
-template <class Net, int CloudWidth>
-struct CloudEncoder {
-  using T = typename Net::T;
-  static constexpr int cloud_width = CloudWidth, state_dim = Net::state_dim, output_width = Net::output_width;
-  static constexpr bool has_aux = false;
-  using Cache = typename Net::Cache;
-  Net net;
-
-  CloudEncoder() = default;
-  explicit CloudEncoder(Rng& init, std::uint64_t seed = 0) : net(init, seed) {}
-  void forward(const ObsBatch<CloudWidth, state_dim>& obs, nn::Out<T> out, nn::Mode mode, Cache* cache = nullptr) {
-    net.forward(obs.clouds.view(), obs.state_rows(), out, mode, cache);
-  }
-  void backward(nn::In<T> dout, Cache& cache) { net.backward(dout, cache); }
+/// Holds a network and forwards the visitors of its parameters, buffers and generators to it.
+template <class NetT>
+struct WrapsNet {
+  NetT net;
+  WrapsNet() = default;
+  template <class... Args>
+  explicit WrapsNet(Args&&... args) : net(std::forward<Args>(args)...) {}
   template <class F>
   void for_each_param(F&& f, const std::string& prefix = "") {
     net.for_each_param(f, prefix);
@@ -89,20 +82,38 @@ struct CloudEncoder {
   }
 };
 
+/// A point-cloud encoder over observations of CloudWidth values per point.
+template <class Net, int CloudWidth>
+struct CloudEncoder : WrapsNet<Net> {
+  using WrapsNet<Net>::net;
+  using T = typename Net::T;
+  static constexpr int cloud_width = CloudWidth, state_dim = Net::state_dim, output_width = Net::output_width;
+  static constexpr bool has_aux = false;
+  using Cache = typename Net::Cache;
+
+  CloudEncoder() = default;
+  explicit CloudEncoder(Rng& init, std::uint64_t seed = 0) : WrapsNet<Net>(init, seed) {}
+  void forward(const ObsBatch<CloudWidth, state_dim>& obs, nn::Out<T> out, nn::Mode mode, Cache* cache = nullptr) {
+    net.forward(obs.clouds.view(), obs.state_rows(), out, mode, cache);
+  }
+  void backward(nn::In<T> dout, Cache& cache) { net.backward(dout, cache); }
+};
+
 /// The PPRL+Aux encoder: the embedding as CloudEncoder, plus aux_forward / aux_backward for the reconstruction
 /// loss (the reference's 0.5 Chamfer + 0.1 colour), which SAC adds to the critic loss.
 template <class AuxNet, int CloudWidth>
-struct AuxCloudEncoder {
+struct AuxCloudEncoder : WrapsNet<AuxNet> {
+  using WrapsNet<AuxNet>::net;
   using Net = typename AuxNet::Encoder;
   using T = typename Net::T;
   static constexpr int cloud_width = CloudWidth, state_dim = Net::state_dim, output_width = Net::output_width;
   static constexpr bool has_aux = true;
   using Cache = typename Net::Cache;
   using AuxCache = typename AuxNet::Reconstruction::Cache;
-  AuxNet net;
 
   AuxCloudEncoder() = default;
-  explicit AuxCloudEncoder(Rng& init, std::uint64_t seed = 0, double dropout = 0.1) : net(init, seed, dropout) {}
+  explicit AuxCloudEncoder(Rng& init, std::uint64_t seed = 0, double dropout = 0.1)
+      : WrapsNet<AuxNet>(init, seed, dropout) {}
   void forward(const ObsBatch<CloudWidth, state_dim>& obs, nn::Out<T> out, nn::Mode mode, Cache* cache = nullptr) {
     net.encoder.forward(obs.clouds.view(), obs.state_rows(), out, mode, cache);
   }
@@ -112,18 +123,6 @@ struct AuxCloudEncoder {
     return static_cast<double>(net.aux.forward(net.encoder, obs.clouds.view(), mode, cache).total);
   }
   void aux_backward(AuxCache& cache, T scale = T(1)) { net.aux.backward(net.encoder, cache, scale); }
-  template <class F>
-  void for_each_param(F&& f, const std::string& prefix = "") {
-    net.for_each_param(f, prefix);
-  }
-  template <class F>
-  void for_each_buffer(F&& f, const std::string& prefix = "") {
-    net.for_each_buffer(f, prefix);
-  }
-  template <class F>
-  void for_each_rng(F&& f, const std::string& prefix = "") {
-    net.for_each_rng(f, prefix);
-  }
 };
 
 }  // namespace pprl::rl
