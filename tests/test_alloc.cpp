@@ -1,0 +1,236 @@
+// Steady-state passes do not allocate (README, "Conventions"): this executable replaces the global operator new
+// and delete (every variant) and, on glibc, malloc, calloc, realloc and the aligned allocators (Eigen and xsimd
+// allocate with those directly), counts every allocation in a window on any thread (OpenMP workers included),
+// and checks that the paper's encoder allocates nothing once warmed up: a batch-1 eval forward (acting) and a
+// batch-8 train forward + backward with a cache (learning), with the default OpenMP team and, where that team
+// is small, a team of 4 as well.
+//
+// Under AddressSanitizer (scripts/test.sh builds the tests with -fsanitize=address,undefined) the sanitizer owns
+// malloc and operator new: nothing is replaced there and the counting checks are skipped (the passes still run).
+#include <doctest/doctest.h>
+
+#include <atomic>
+#include <cerrno>
+#include <cstddef>
+#include <cstdlib>
+#include <new>
+#include <vector>
+
+#include "cloud_gen.hpp"
+#include "pprl/encoder/encoder.hpp"
+
+#if defined(__SANITIZE_ADDRESS__)
+#define PPRL_TEST_ASAN 1
+#elif defined(__has_feature)
+#if __has_feature(address_sanitizer)
+#define PPRL_TEST_ASAN 1
+#endif
+#endif
+
+#if defined(PPRL_HAVE_OPENMP) && defined(_OPENMP)
+#include <omp.h>
+#endif
+
+namespace {
+
+std::atomic<long> g_allocations{0};
+std::atomic<bool> g_counting{false};
+
+inline void count_one() {
+  if (g_counting.load(std::memory_order_relaxed)) g_allocations.fetch_add(1, std::memory_order_relaxed);
+}
+
+/// Allocations made (on any thread) while f runs.
+template <class F>
+long allocations_in(F&& f) {
+  g_allocations.store(0);
+  g_counting.store(true);
+  f();
+  g_counting.store(false);
+  return g_allocations.load();
+}
+
+}  // namespace
+
+#if !defined(PPRL_TEST_ASAN)
+constexpr bool kCounting = true;
+#if defined(__GNUC__) && !defined(__clang__)
+// the replacement operator delete frees what the replacement operator new took from malloc
+#pragma GCC diagnostic ignored "-Wmismatched-new-delete"
+#endif
+
+#if defined(__GLIBC__)
+// glibc's own entry points: the replacements below count and forward to them.
+extern "C" {
+void* __libc_malloc(std::size_t);
+void* __libc_calloc(std::size_t, std::size_t);
+void* __libc_realloc(void*, std::size_t);
+void* __libc_memalign(std::size_t, std::size_t);
+void* malloc(std::size_t n) noexcept {
+  count_one();
+  return __libc_malloc(n);
+}
+void* calloc(std::size_t n, std::size_t size) noexcept {
+  count_one();
+  return __libc_calloc(n, size);
+}
+void* realloc(void* p, std::size_t n) noexcept {
+  count_one();
+  return __libc_realloc(p, n);
+}
+void* aligned_alloc(std::size_t alignment, std::size_t n) noexcept {
+  count_one();
+  return __libc_memalign(alignment, n);
+}
+int posix_memalign(void** out, std::size_t alignment, std::size_t n) noexcept {
+  count_one();
+  void* p = __libc_memalign(alignment, n);
+  if (!p) return ENOMEM;
+  *out = p;
+  return 0;
+}
+}
+namespace {
+void* raw_malloc(std::size_t n) { return __libc_malloc(n); }  // uncounted: operator new counts itself
+void* raw_aligned(std::size_t a, std::size_t n) { return __libc_memalign(a, n); }
+}  // namespace
+#else
+namespace {
+void* raw_malloc(std::size_t n) { return std::malloc(n); }
+void* raw_aligned(std::size_t a, std::size_t n) { return std::aligned_alloc(a, (n + a - 1) / a * a); }
+}  // namespace
+#endif
+
+namespace {
+void* counted_new(std::size_t n) {
+  count_one();
+  return raw_malloc(n ? n : 1);
+}
+void* counted_new_aligned(std::size_t n, std::align_val_t al) {
+  count_one();
+  return raw_aligned(static_cast<std::size_t>(al), n ? n : 1);
+}
+}  // namespace
+
+void* operator new(std::size_t n) {
+  if (void* p = counted_new(n)) return p;
+  throw std::bad_alloc();
+}
+void* operator new[](std::size_t n) {
+  if (void* p = counted_new(n)) return p;
+  throw std::bad_alloc();
+}
+void* operator new(std::size_t n, const std::nothrow_t&) noexcept { return counted_new(n); }
+void* operator new[](std::size_t n, const std::nothrow_t&) noexcept { return counted_new(n); }
+void* operator new(std::size_t n, std::align_val_t a) {
+  if (void* p = counted_new_aligned(n, a)) return p;
+  throw std::bad_alloc();
+}
+void* operator new[](std::size_t n, std::align_val_t a) {
+  if (void* p = counted_new_aligned(n, a)) return p;
+  throw std::bad_alloc();
+}
+void* operator new(std::size_t n, std::align_val_t a, const std::nothrow_t&) noexcept {
+  return counted_new_aligned(n, a);
+}
+void* operator new[](std::size_t n, std::align_val_t a, const std::nothrow_t&) noexcept {
+  return counted_new_aligned(n, a);
+}
+void operator delete(void* p) noexcept { std::free(p); }
+void operator delete[](void* p) noexcept { std::free(p); }
+void operator delete(void* p, std::size_t) noexcept { std::free(p); }
+void operator delete[](void* p, std::size_t) noexcept { std::free(p); }
+void operator delete(void* p, const std::nothrow_t&) noexcept { std::free(p); }
+void operator delete[](void* p, const std::nothrow_t&) noexcept { std::free(p); }
+void operator delete(void* p, std::align_val_t) noexcept { std::free(p); }
+void operator delete[](void* p, std::align_val_t) noexcept { std::free(p); }
+void operator delete(void* p, std::size_t, std::align_val_t) noexcept { std::free(p); }
+void operator delete[](void* p, std::size_t, std::align_val_t) noexcept { std::free(p); }
+void operator delete(void* p, std::align_val_t, const std::nothrow_t&) noexcept { std::free(p); }
+void operator delete[](void* p, std::align_val_t, const std::nothrow_t&) noexcept { std::free(p); }
+#else
+constexpr bool kCounting = false;
+#endif
+
+using namespace pprl;
+using namespace pprl::encoder;
+
+namespace {
+
+// The paper's encoder, as in the README ("The encoder"): the one robots run.
+using PaperEncoder = PointPatchEncoder<FarthestPointSampler<Ratio<1, 16>, RandomStart>, KnnGrouper<32>,
+                                       MiniPointNet<6, 384>, Transformer<384, 3, 6, 3>, nn::SequencePooling<384>, 47,
+                                       MaskedPadding>;
+
+void check_zero(long n, const char* what) {
+  INFO(what);
+  if (kCounting)
+    CHECK(n == 0);
+  else
+    MESSAGE("AddressSanitizer build: allocation counting skipped (", what, ": ", n, ")");
+}
+
+/// Runs the checks with the current OpenMP team.
+void check_encoder_steady_state(PaperEncoder& enc, const char* team) {
+  INFO("OpenMP team: ", team);
+  // acting: one cloud of 800 points (50 patches), eval mode, no cache
+  const auto one = test::make_uniform_batch<6>({800}, 3);
+  nn::Mat<float> state1 = nn::Mat<float>::Constant(1, 47, 0.25f), out1(1, 768);
+  for (int i = 0; i < 3; ++i) enc.forward(one.view(), state1, out1, nn::Mode::eval);
+  const long acting = allocations_in([&] {
+    for (int i = 0; i < 5; ++i) enc.forward(one.view(), state1, out1, nn::Mode::eval);
+  });
+  check_zero(acting, "batch-1 eval forward");
+  CHECK(out1.allFinite());
+
+  // learning: a ragged batch of 8 (padding in attention and pooling), train mode with a cache, then backward;
+  // measured on the warm-up batch and on another batch of the same sizes in another order
+  const auto a = test::make_uniform_batch<6>({800, 700, 640, 800, 752, 600, 800, 720}, 5);
+  const auto b = test::make_uniform_batch<6>({720, 800, 600, 752, 800, 640, 700, 800}, 50);
+  nn::Mat<float> state8 = nn::Mat<float>::Constant(8, 47, -0.5f), out8(8, 768);
+  const nn::Mat<float> dout = nn::Mat<float>::Constant(8, 768, 1e-3f);
+  PaperEncoder::Cache cache;
+  auto step = [&](const CloudBatch<6>& batch) {
+    enc.forward(batch.view(), state8, out8, nn::Mode::train, &cache);
+    enc.backward(dout, cache);
+  };
+  for (int i = 0; i < 2; ++i) step(a);
+  const long learning = allocations_in([&] {
+    for (int i = 0; i < 2; ++i) step(a);
+    step(b);
+    step(a);
+  });
+  check_zero(learning, "batch-8 train forward + backward");
+  CHECK(out8.allFinite());
+}
+
+}  // namespace
+
+TEST_CASE("the paper's encoder allocates nothing in steady state (acting and training)") {
+  Rng init(0);
+  PaperEncoder enc(init, /*sampling seed*/ 1);
+  check_encoder_steady_state(enc, "default");
+#if defined(PPRL_HAVE_OPENMP) && defined(_OPENMP)
+  // a machine with one or two cores opens few or no parallel regions: exercise a team of 4 as well
+  const int saved = omp_get_max_threads();
+  if (saved < 4) {
+    omp_set_num_threads(4);
+    check_encoder_steady_state(enc, "4 threads");
+    omp_set_num_threads(saved);
+  }
+#endif
+}
+
+TEST_CASE("the counter sees an allocation") {
+  // the replacement is in effect (otherwise the zero checks above would prove nothing)
+  static std::vector<int>* volatile sink = nullptr;  // volatile: the new/delete pair cannot be elided
+  const long n = allocations_in([] {
+    sink = new std::vector<int>(100);
+    delete sink;
+    sink = nullptr;
+  });
+  if (kCounting)
+    CHECK(n >= 2);
+  else
+    MESSAGE("AddressSanitizer build: allocation counting skipped");
+}
