@@ -14,5 +14,9 @@ target_link_libraries(bench_nn PRIVATE pprl::pprl pprl_build_flags benchmark::be
 add_executable(bench_encoder bench_encoder.cpp)
 target_link_libraries(bench_encoder PRIVATE pprl::pprl pprl_build_flags benchmark::benchmark)
 
+# Single-core FP32 FMA, bf16 dot-product and memory bandwidth peaks (the yardstick of the "% of peak" figures).
+add_executable(bench_peak bench_peak.cpp)
+target_link_libraries(bench_peak PRIVATE pprl::pprl pprl_build_flags benchmark::benchmark)
+
 add_executable(bench_rl bench_rl.cpp)
 target_link_libraries(bench_rl PRIVATE pprl::pprl pprl_build_flags benchmark::benchmark)

@@ -9,6 +9,7 @@
 #include <benchmark/benchmark.h>
 
 #include "pprl/aux/reconstruction.hpp"
+#include "cpu_info.hpp"  // the CPU model and ISA extensions in the run's context
 
 #if defined(_OPENMP)
 #include <omp.h>

@@ -10,6 +10,7 @@
 #include "pprl/kernels/fps.hpp"
 #include "pprl/kernels/knn.hpp"
 #include "pprl/kernels/reference.hpp"
+#include "cpu_info.hpp"  // the CPU model and ISA extensions in the run's context
 
 #ifdef PPRL_BENCH_NANOFLANN
 #include <nanoflann.hpp>

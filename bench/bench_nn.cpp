@@ -5,6 +5,7 @@
 #include <benchmark/benchmark.h>
 
 #include "pprl/nn.hpp"
+#include "cpu_info.hpp"  // the CPU model and ISA extensions in the run's context
 
 #if defined(_OPENMP)
 #include <omp.h>
