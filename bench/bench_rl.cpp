@@ -9,6 +9,7 @@
 // One thread unless --threads N is given (through OMP_NUM_THREADS).
 #include <benchmark/benchmark.h>
 
+#include "cpu_info.hpp"  // the CPU model and ISA extensions in the run's context
 #include "pprl/rl/envs/pendulum.hpp"
 #include "pprl/rl/sac.hpp"
 
