@@ -4,6 +4,7 @@
 // 0), the Environment concept, batches of observations for the networks, and a vector of environments of one
 // type that step together (optionally on threads) with automatic reset.
 #include <array>
+#include <bit>
 #include <concepts>
 #include <cstdint>
 #include <span>
@@ -182,7 +183,8 @@ class VectorEnv {
   std::vector<double> save_state() const
     requires CheckpointableEnvironment<E>
   {
-    std::vector<double> out{static_cast<double>(envs_.size()), static_cast<double>(next_seed_)};
+    // the seed counter as its bit pattern: a 64-bit seed does not fit a double's 53-bit mantissa
+    std::vector<double> out{static_cast<double>(envs_.size()), std::bit_cast<double>(next_seed_)};
     for (std::size_t i = 0; i < envs_.size(); ++i) {
       const auto s = envs_[i].save_state();
       out.push_back(returns_[i]);
@@ -201,7 +203,7 @@ class VectorEnv {
                      " environments, this vector has ", envs_.size());
     require<IoError>(observations.size() == envs_.size(), "VectorEnv::load_state: ", observations.size(),
                      " observations for ", envs_.size(), " environments");
-    next_seed_ = static_cast<std::uint64_t>(s[1]);
+    next_seed_ = std::bit_cast<std::uint64_t>(s[1]);
     std::size_t p = 2;
     for (std::size_t i = 0; i < envs_.size(); ++i) {
       require<IoError>(p + 3 <= s.size(), "VectorEnv::load_state: the saved state is truncated at environment ", i);
