@@ -167,11 +167,13 @@ class Sac {
     const T alpha_now = static_cast<T>(alpha());
     nn::MatMap<T> emb_next = w_emb_next_.view(B, E), params = w_params_next_.view(B, 2 * A);
     nn::MatMap<T> a_next = w_a_next_.view(B, A), lp_next = w_lp_next_.view(B, 1);
-    encoder.forward(batch.next_obs, emb_next, nn::Mode::train, nullptr);
+    // the two forwards on s' keep nothing for a backward: they share one cache (at the paper's batch of 512 an
+    // encoder's activations take several GB, and a third set would not fit a 24 GB machine)
+    encoder.forward(batch.next_obs, emb_next, nn::Mode::train, &next_cache_);
     actor.forward(emb_next, params, nn::Mode::train);
     Policy::sample(params, rng, a_next, lp_next, nullptr);
     nn::MatMap<T> temb_next = w_temb_next_.view(B, E);
-    target_encoder.forward(batch.next_obs, temb_next, nn::Mode::train, nullptr);
+    target_encoder.forward(batch.next_obs, temb_next, nn::Mode::train, &next_cache_);
     nn::MatMap<T> xt = w_xt_.view(B, E + A);
     xt.leftCols(E) = temb_next;
     xt.rightCols(A) = a_next;
@@ -359,7 +361,7 @@ class Sac {
     if (config.max_grad_norm > 0.0 && std::isfinite(config.max_grad_norm)) nn::clip_grad_norm(config.max_grad_norm, m);
   }
 
-  typename EncoderT::Cache enc_cache_;
+  typename EncoderT::Cache enc_cache_, next_cache_;
   [[no_unique_address]] typename AuxCacheOf<EncoderT>::type aux_cache_{};
   Eigen::Index rows_ = 0;
   typename Critic::Cache q1_cache_, q2_cache_, qa1_cache_, qa2_cache_;
