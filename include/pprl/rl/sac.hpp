@@ -2,10 +2,10 @@
 // Soft Actor-Critic (Haarnoja et al. 2018) as the PointPatchRL reference runs it (parllel's SAC, spec
 // reference.md section 6), composed by policies: the observation encoder (RlEncoder), the actor head and the
 // critic head (MLPs with compile-time hidden widths). One update on a sampled batch:
-//   critic step   e = enc(s) (train mode, with gradient); Q1, Q2 on [e ; a];
-//                 no gradient: a', log pi(a'|s') from the actor on enc(s') (the online encoder), Q1', Q2' on
+//   critic step   no gradient: a', log pi(a'|s') from the actor on enc(s') (the online encoder), Q1', Q2' on
 //                 [enc'(s') ; a'] (the target encoder and target critics, train mode as the reference);
 //                 y = r + gamma (1 - terminated) (min(Q1', Q2') - alpha log pi(a'|s'));
+//                 then e = enc(s) (train mode, with gradient); Q1, Q2 on [e ; a];
 //                 L_Q = 0.5 mean((y - Q1)^2 + (y - Q2)^2) (+ the reconstruction loss with PPRL+Aux), one Adam
 //                 over {Q1, Q2, encoder}; gradient norms clipped per module (q1, q2, encoder).
 //   actor step    on the detached e: a~, log pi(a~|s) reparameterised; L_pi = mean(alpha log pi - min(Q1, Q2))
@@ -144,9 +144,10 @@ class Sac {
     UpdateInfo info;
     info.alpha = alpha();
     nn::MatMap<T> y = w_y_.view(B, 1);
-    // the critic pass first (its encoder forward, in train mode, comes before the target's), then the target
-    critic_forward(batch, &info.q_mean);
+    // the target first: its two forwards on s' use the cache that the critic pass then fills (one set of
+    // encoder activations instead of three: at the paper's batch of 512 three do not fit in 24 GB)
     td_target(batch, y);
+    critic_forward(batch, &info.q_mean);
     info.critic_loss = critic_loss(y);
     info.aux_loss = critic_backward(batch, y);
     clip(q1);
@@ -167,13 +168,13 @@ class Sac {
     const T alpha_now = static_cast<T>(alpha());
     nn::MatMap<T> emb_next = w_emb_next_.view(B, E), params = w_params_next_.view(B, 2 * A);
     nn::MatMap<T> a_next = w_a_next_.view(B, A), lp_next = w_lp_next_.view(B, 1);
-    // the two forwards on s' keep nothing for a backward: they share one cache (at the paper's batch of 512 an
-    // encoder's activations take several GB, and a third set would not fit a 24 GB machine)
-    encoder.forward(batch.next_obs, emb_next, nn::Mode::train, &next_cache_);
+    // the forwards on s' keep nothing for a backward: they borrow the critic pass's cache (call before
+    // critic_forward), as an encoder's activations take several GB at the paper's batch of 512
+    encoder.forward(batch.next_obs, emb_next, nn::Mode::train, &enc_cache_);
     actor.forward(emb_next, params, nn::Mode::train);
     Policy::sample(params, rng, a_next, lp_next, nullptr);
     nn::MatMap<T> temb_next = w_temb_next_.view(B, E);
-    target_encoder.forward(batch.next_obs, temb_next, nn::Mode::train, &next_cache_);
+    target_encoder.forward(batch.next_obs, temb_next, nn::Mode::train, &enc_cache_);
     nn::MatMap<T> xt = w_xt_.view(B, E + A);
     xt.leftCols(E) = temb_next;
     xt.rightCols(A) = a_next;
@@ -361,7 +362,7 @@ class Sac {
     if (config.max_grad_norm > 0.0 && std::isfinite(config.max_grad_norm)) nn::clip_grad_norm(config.max_grad_norm, m);
   }
 
-  typename EncoderT::Cache enc_cache_, next_cache_;
+  typename EncoderT::Cache enc_cache_;
   [[no_unique_address]] typename AuxCacheOf<EncoderT>::type aux_cache_{};
   Eigen::Index rows_ = 0;
   typename Critic::Cache q1_cache_, q2_cache_, qa1_cache_, qa2_cache_;
