@@ -97,13 +97,15 @@ int train(SacT& sac, const std::function<Env()>& make_env, TrainerConfig tc, con
                 static_cast<long long>(trainer.env_steps), static_cast<long long>(sac.updates));
   }
   const auto t0 = std::chrono::steady_clock::now();
+  const std::int64_t steps0 = trainer.env_steps, updates0 = sac.updates;  // nonzero after --resume
   trainer.run();
   const double secs = std::chrono::duration<double>(std::chrono::steady_clock::now() - t0).count();
   const auto& e = *trainer.last_eval;
   std::printf("final: %lld steps, %lld updates, %.1f s (%.0f steps/s, %.0f updates/s); mean return %.1f, 95%% CI "
               "[%.1f, %.1f] over %zu deterministic episodes; replay %.1f MiB\n",
               static_cast<long long>(trainer.env_steps), static_cast<long long>(sac.updates), secs,
-              static_cast<double>(trainer.env_steps) / secs, static_cast<double>(sac.updates) / secs, e.ret.mean,
+              static_cast<double>(trainer.env_steps - steps0) / secs, static_cast<double>(sac.updates - updates0) / secs,
+              e.ret.mean,
               e.ret.low, e.ret.high, e.returns.size(), static_cast<double>(replay.memory_bytes()) / (1 << 20));
   return 0;
 }
