@@ -1,0 +1,27 @@
+# The DART adapter (virtual depth cameras, manipulation tasks) and the example agents that learn them.
+# Code that includes DART's headers is compiled without -march=native: DART's Eigen types were compiled with the
+# default (16-byte) alignment, and AVX-512 code would lay out the same fixed-size members at 64 bytes (an ABI
+# mismatch that corrupts joint properties). The programs that only include tasks.hpp keep the native flags.
+add_library(pprl_dart_flags INTERFACE)
+target_compile_options(pprl_dart_flags INTERFACE -Wall -Wextra)
+if(PPRL_SANITIZE)
+  target_compile_options(pprl_dart_flags INTERFACE -fsanitize=${_pprl_san} -fno-omit-frame-pointer)
+  target_link_options(pprl_dart_flags INTERFACE -fsanitize=${_pprl_san})
+endif()
+
+add_library(pprl_dart STATIC camera.cpp tasks.cpp)
+target_include_directories(pprl_dart PUBLIC ${CMAKE_CURRENT_SOURCE_DIR})
+target_link_libraries(pprl_dart PUBLIC pprl::pprl PRIVATE dart dart-collision-bullet pprl_dart_flags)
+target_compile_features(pprl_dart PUBLIC cxx_std_20)
+
+foreach(prog train evaluate look)
+  add_executable(${prog} ../${prog}.cpp)
+  target_link_libraries(${prog} PRIVATE pprl_dart pprl_build_flags)
+endforeach()
+
+if(PPRL_BUILD_TESTS)
+  find_package(doctest REQUIRED)
+  add_executable(test_dart test_dart.cpp)
+  target_link_libraries(test_dart PRIVATE pprl_dart dart dart-collision-bullet doctest::doctest pprl_dart_flags)
+  add_test(NAME test_dart COMMAND test_dart)
+endif()

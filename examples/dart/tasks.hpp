@@ -1,0 +1,100 @@
+#pragma once
+// Manipulation tasks in DART seen as point clouds: a pprl Environment over a DART world with a 4-joint arm
+// under joint-velocity control, virtual depth cameras (ray cast with Bullet, per-episode jitter), and the
+// paper's post-processing (crop, voxel grid, subsample to a maximum, static normalisation, target points
+// appended with their own colour). This header does not include DART (the implementation lives in
+// tasks.cpp), so programs that only train agents compile quickly.
+//
+// Tasks (see the README for their observation, action, reward, success, time limit and discount):
+//   reach        move the fingertip to a target shown only by the appended target points; success within 3 cm
+//   push         push a box (size and mass vary per episode) into a goal region on the floor
+//   open_drawer  pull a drawer of a procedurally generated cabinet open by half its travel; a camera rides on
+//                the arm's turret
+#include <cstdint>
+#include <memory>
+#include <span>
+#include <stdexcept>
+#include <string>
+#include <string_view>
+#include <vector>
+
+#include "pprl/rl/environment.hpp"
+
+namespace pprl::dart_env {
+
+/// The physics diverged (a non-finite joint state).
+class SimulationError : public std::runtime_error, public Error {
+ public:
+  using std::runtime_error::runtime_error;
+  const char* what() const noexcept override { return std::runtime_error::what(); }
+};
+
+enum class Task { reach, push, open_drawer };
+/// "reach", "push", "open_drawer" (also "drawer"); throws InvalidArgument naming the known tasks.
+Task parse_task(std::string_view name);
+const char* task_name(Task t);
+
+/// Which procedurally generated objects episodes draw: the training set, or instances never trained on.
+enum class Geometry { train, held_out };
+Geometry parse_geometry(std::string_view name);
+/// The frame the points are given in: the world, the robot base, or the first camera.
+enum class Frame { world, base, camera };
+
+inline constexpr int kJoints = 4;
+/// joint positions / pi, joint velocities / max speed, fingertip position in the base frame (m)
+inline constexpr int kStateDim = 2 * kJoints + 3;
+
+struct EnvOptions {
+  Task task = Task::reach;
+  Geometry geometry = Geometry::train;
+  int camera_width = 48, camera_height = 48;  ///< per camera
+  double camera_jitter = 0.02;                ///< per-episode camera translation, uniform +-m per axis
+  double camera_jitter_angle = 0.0;           ///< per-episode camera rotation, uniform +-rad per axis
+  double voxel = 0.02;                        ///< voxel grid size (m); 0 disables
+  int max_points = 128;                       ///< subsample the scene points to at most this many
+  int target_points = 16;                     ///< appended target points (reach, push); 0 disables
+  Frame frame = Frame::base;
+  int ray_threads = 1;                        ///< threads that cast a frame's rays (0: default)
+  int time_limit = 0;                         ///< control steps per episode; 0: the task's own
+  double control_dt = 0.1;                    ///< seconds per action
+  double physics_dt = 0.002;
+  int geometries = 50;                        ///< distinct objects in the training set (push, open_drawer)
+  void validate() const;
+};
+
+/// The task's own constants.
+struct TaskSpec {
+  int time_limit;
+  double discount;
+  double success_threshold;  ///< reach: m; push: m; open_drawer: fraction of the drawer's travel
+};
+TaskSpec task_spec(Task t);
+
+class DartEnv {
+ public:
+  using Obs = rl::Observation<6, kStateDim>;
+  static constexpr int action_dim = kJoints;
+
+  explicit DartEnv(EnvOptions options = {});
+  DartEnv(DartEnv&&) noexcept;
+  DartEnv& operator=(DartEnv&&) noexcept;
+  ~DartEnv();
+
+  Obs reset(std::uint64_t seed);
+  /// Actions in [-1, 1]: joint velocities as a fraction of the maximum speed, held for control_dt.
+  rl::StepResult<Obs> step(std::span<const float> action);
+
+  const EnvOptions& options() const;
+  /// The merged camera points of the last observation before post-processing (world frame, xyz rgb).
+  const std::vector<float>& raw_points() const;
+  /// The task's progress measure now: reach, the fingertip-target distance; push, the box-goal distance;
+  /// open_drawer, the drawer's opening as a fraction of its travel.
+  double progress() const;
+  int steps() const;
+
+ private:
+  struct Impl;
+  std::unique_ptr<Impl> impl_;
+};
+
+}  // namespace pprl::dart_env

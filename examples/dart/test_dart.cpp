@@ -1,0 +1,268 @@
+// The DART adapter: ray-cast cameras against geometry known in closed form, and the tasks' environments.
+#define DOCTEST_CONFIG_IMPLEMENT_WITH_MAIN
+#include <doctest/doctest.h>
+
+#include <cmath>
+
+#include <dart/dynamics/BoxShape.hpp>
+#include <dart/dynamics/FreeJoint.hpp>
+#include <dart/dynamics/ShapeNode.hpp>
+#include <dart/dynamics/SphereShape.hpp>
+#include <dart/dynamics/WeldJoint.hpp>
+
+#include "camera.hpp"
+#include "tasks.hpp"
+
+using namespace pprl::dart_env;
+using dart::dynamics::BodyNode;
+using Eigen::Isometry3d;
+using Eigen::Vector3d;
+
+namespace {
+
+// A skeleton of one body on a free joint (so tests can move it) carrying one shape with a colour.
+struct Thing {
+  dart::dynamics::SkeletonPtr skel;
+  BodyNode* body;
+  Thing(const dart::dynamics::ShapePtr& shape, const Isometry3d& pose, const Vector3d& rgb) {
+    skel = dart::dynamics::Skeleton::create("thing");
+    body = skel->createJointAndBodyNodePair<dart::dynamics::FreeJoint>(nullptr).second;
+    auto* node = body->createShapeNodeWith<dart::dynamics::VisualAspect, dart::dynamics::CollisionAspect>(shape);
+    node->getVisualAspect()->setColor(rgb);
+    move(pose);
+  }
+  void move(const Isometry3d& pose) { static_cast<dart::dynamics::FreeJoint*>(body->getParentJoint())->setTransform(pose); }
+};
+
+Isometry3d at(double x, double y, double z) {
+  Isometry3d t = Isometry3d::Identity();
+  t.translation() = Vector3d(x, y, z);
+  return t;
+}
+
+Intrinsics small(int w = 32, int h = 24, double fov = 0.9) {
+  Intrinsics k;
+  k.width = w;
+  k.height = h;
+  k.fov_y = fov;
+  k.max_depth = 5.0;
+  return k;
+}
+
+std::vector<Vector3d> points_of(const std::vector<float>& cloud) {
+  std::vector<Vector3d> out;
+  for (std::size_t i = 0; i + 5 < cloud.size(); i += 6) out.emplace_back(cloud[i], cloud[i + 1], cloud[i + 2]);
+  return out;
+}
+
+}  // namespace
+
+TEST_CASE("a plane at a known distance gives its depth in every pixel") {
+  for (const double d : {0.4, 1.0, 2.7}) {
+    CAPTURE(d);
+    // a wall whose face toward the camera is the plane x = d; the camera at the origin looks along +x
+    Thing wall(std::make_shared<dart::dynamics::BoxShape>(Vector3d(0.2, 40, 40)), at(d + 0.1, 0, 0), {1, 1, 1});
+    SensingScene scene;
+    scene.add(wall.skel);
+    scene.sync();
+    RayCastCamera cam(small(), look_at({0, 0, 0}, {1, 0, 0}));
+    const auto depth = cam.depth(scene);
+    REQUIRE(depth.size() == 32u * 24u);
+    double worst = 0;
+    for (double z : depth) worst = std::max(worst, std::abs(z - d));
+    CHECK(worst < 1e-6);
+    std::vector<float> cloud;
+    CHECK(cam.capture(scene, cloud) == 32u * 24u);
+    for (const auto& p : points_of(cloud)) CHECK(std::abs(p.x() - d) < 1e-6);
+  }
+}
+
+TEST_CASE("beyond max_depth nothing is seen") {
+  Thing wall(std::make_shared<dart::dynamics::BoxShape>(Vector3d(0.2, 40, 40)), at(6.1, 0, 0), {1, 1, 1});
+  SensingScene scene;
+  scene.add(wall.skel);
+  scene.sync();
+  RayCastCamera cam(small(), look_at({0, 0, 0}, {1, 0, 0}));
+  std::vector<float> cloud;
+  CHECK(cam.capture(scene, cloud) == 0u);
+}
+
+TEST_CASE("a sphere gives points on its surface, in exactly the pixels whose rays meet it") {
+  const Vector3d c(1.5, 0.1, -0.05);
+  const double r = 0.3;
+  Thing ball(std::make_shared<dart::dynamics::SphereShape>(r), at(c.x(), c.y(), c.z()), {0.9, 0.1, 0.1});
+  SensingScene scene;
+  scene.add(ball.skel);
+  scene.sync();
+  const Intrinsics k = small(40, 40, 0.8);
+  const Isometry3d pose = look_at({0, 0, 0}, {1, 0, 0});
+  RayCastCamera cam(k, pose);
+  std::vector<float> cloud;
+  const auto n = cam.capture(scene, cloud);
+  double worst = 0;
+  for (const auto& p : points_of(cloud)) worst = std::max(worst, std::abs((p - c).norm() - r));
+  CHECK(worst < 1e-5);
+  // the pixels whose ray passes within r of the centre (away from grazing rays) must all be hit
+  const auto depth = cam.depth(scene);
+  int expected = 0, mismatched = 0;
+  for (int v = 0; v < k.height; ++v)
+    for (int u = 0; u < k.width; ++u) {
+      const Vector3d dir =
+          (pose.linear() * Vector3d((u + 0.5 - 0.5 * k.width) / k.focal(), (v + 0.5 - 0.5 * k.height) / k.focal(), 1))
+              .normalized();
+      const double miss = (c - c.dot(dir) * dir).norm();  // distance of the ray's line from the centre
+      const bool hit = depth[static_cast<std::size_t>(v * k.width + u)] > 0;
+      if (miss < r) ++expected;
+      if (std::abs(miss - r) > 1e-3 && hit != (miss < r)) ++mismatched;
+    }
+  CHECK(expected > 50);
+  CHECK(mismatched == 0);
+  CHECK(std::abs(static_cast<int>(n) - expected) <= 2);
+}
+
+TEST_CASE("each point carries the colour of the shape it hit") {
+  const Vector3d blue(0.2, 0.6, 0.9), red(0.9, 0.1, 0.1);
+  // a blue box face at x = 1 on the left half of the view, a red one at x = 1.5 on the right half
+  Thing left(std::make_shared<dart::dynamics::BoxShape>(Vector3d(0.2, 2, 4)), at(1.1, 1.0, 0), blue);
+  Thing right(std::make_shared<dart::dynamics::BoxShape>(Vector3d(0.2, 2, 4)), at(1.6, -1.0, 0), red);
+  SensingScene scene;
+  scene.add(left.skel);
+  scene.add(right.skel);
+  scene.sync();
+  RayCastCamera cam(small(), look_at({0, 0, 0}, {1, 0, 0}));
+  std::vector<float> cloud;
+  const auto n = cam.capture(scene, cloud);
+  REQUIRE(n == 32u * 24u);
+  int blues = 0, reds = 0;
+  for (std::size_t i = 0; i < n; ++i) {
+    const float* p = cloud.data() + 6 * i;
+    const Eigen::Vector3f rgb(p[3], p[4], p[5]);
+    if (p[1] > 0) {  // world y > 0: the left box, its face at x = 1
+      CHECK(std::abs(p[0] - 1.0f) < 1e-5f);
+      CHECK((rgb - blue.cast<float>()).norm() < 1e-6f);
+      ++blues;
+    } else {
+      CHECK(std::abs(p[0] - 1.5f) < 1e-5f);
+      CHECK((rgb - red.cast<float>()).norm() < 1e-6f);
+      ++reds;
+    }
+  }
+  CHECK(blues == reds);  // the split is the image's middle column
+}
+
+TEST_CASE("moving the camera and the scene together transforms the cloud") {
+  Thing ball(std::make_shared<dart::dynamics::SphereShape>(0.25), at(1.2, 0.1, 0.0), {0.5, 0.5, 0.5});
+  Thing slab(std::make_shared<dart::dynamics::BoxShape>(Vector3d(0.3, 0.6, 0.1)), at(1.6, -0.2, 0.1), {0.1, 0.7, 0.2});
+  SensingScene scene;
+  scene.add(ball.skel);
+  scene.add(slab.skel);
+  scene.sync();
+  const Isometry3d pose = look_at({0, 0, 0.05}, {1, 0, 0});
+  RayCastCamera cam(small(), pose);
+  std::vector<float> a, b;
+  cam.capture(scene, a);
+  Isometry3d g = Isometry3d::Identity();
+  g.linear() = Eigen::AngleAxisd(0.7, Vector3d(0.2, 0.3, 1).normalized()).toRotationMatrix();
+  g.translation() = Vector3d(0.4, -1.1, 0.3);
+  ball.move(g * at(1.2, 0.1, 0.0));
+  slab.move(g * at(1.6, -0.2, 0.1));
+  scene.sync();
+  cam.set_pose(g * pose);
+  cam.capture(scene, b);
+  REQUIRE(a.size() == b.size());
+  REQUIRE(a.size() > 6 * 50);
+  const auto pa = points_of(a), pb = points_of(b);
+  double worst = 0;
+  for (std::size_t i = 0; i < pa.size(); ++i) worst = std::max(worst, (g * pa[i] - pb[i]).norm());
+  CHECK(worst < 1e-5);
+}
+
+TEST_CASE("a camera mounted on a body moves with it; threads do not change the frame") {
+  Thing wall(std::make_shared<dart::dynamics::BoxShape>(Vector3d(0.2, 40, 40)), at(2.1, 0, 0), {1, 1, 1});
+  Thing carrier(std::make_shared<dart::dynamics::SphereShape>(0.01), at(0, 0, 0), {0, 0, 0});
+  SensingScene scene;
+  scene.add(wall.skel);
+  scene.sync();
+  RayCastCamera cam(small(), look_at({0, 0, 0}, {1, 0, 0}), carrier.body);
+  carrier.move(at(0.5, 0.2, -0.1));
+  CHECK((cam.world_pose().translation() - Vector3d(0.5, 0.2, -0.1)).norm() < 1e-12);
+  const auto depth = cam.depth(scene);
+  for (double z : depth) CHECK(std::abs(z - 1.5) < 1e-6);
+  std::vector<float> one, two;
+  cam.capture(scene, one, 1);
+  cam.capture(scene, two, 2);
+  CHECK(one == two);
+}
+
+TEST_CASE("bad camera settings are refused") {
+  Intrinsics k = small();
+  k.width = 0;
+  CHECK_THROWS_AS(RayCastCamera(k, Isometry3d::Identity()), pprl::InvalidArgument);
+  k = small();
+  k.fov_y = 3.5;
+  CHECK_THROWS_AS(RayCastCamera(k, Isometry3d::Identity()), pprl::InvalidArgument);
+  CHECK_THROWS_AS(look_at({0, 0, 0}, {0, 0, 1}), pprl::InvalidArgument);  // looking along up
+}
+
+TEST_CASE("the tasks: observations, determinism, time limits and bad input") {
+  for (Task t : {Task::reach, Task::push, Task::open_drawer}) {
+    CAPTURE(task_name(t));
+    EnvOptions o;
+    o.task = t;
+    o.camera_width = o.camera_height = 32;
+    DartEnv env(o), twin(o);
+    const auto a = env.reset(11), b = twin.reset(11);
+    CHECK(a.cloud.values() == b.cloud.values());
+    CHECK(a.state == b.state);
+    const auto n = a.cloud.size();
+    CHECK(n > 8);
+    CHECK(n <= o.max_points + (t == Task::open_drawer ? 0 : o.target_points));
+    for (float v : a.cloud.values()) CHECK(std::isfinite(v));
+    for (float v : a.state) CHECK(std::isfinite(v));
+    if (t != Task::open_drawer) {  // the target points come last, in their own green
+      for (int i = 0; i < o.target_points; ++i) {
+        const float* p = a.cloud.point(n - 1 - i);
+        CHECK(p[3] == doctest::Approx(0.1f));
+        CHECK(p[4] == doctest::Approx(1.0f));
+      }
+    }
+    const std::array<float, kJoints> act{0.5f, -0.3f, 0.2f, 0.8f};
+    const int limit = task_spec(t).time_limit;
+    pprl::rl::StepResult<DartEnv::Obs> r, s;
+    for (int i = 0; i < limit; ++i) {
+      r = env.step(act);
+      s = twin.step(act);
+      CHECK(r.reward == s.reward);
+      if (r.terminated) break;
+      CHECK(r.truncated == (i + 1 == limit));
+    }
+    CHECK(r.observation.cloud.values() == s.observation.cloud.values());
+    CHECK(env.steps() > 0);
+    if (t == Task::reach) CHECK(r.reward == doctest::Approx(-env.progress() / 0.1));
+    const std::array<float, 2> bad{0, 0};
+    CHECK_THROWS_AS(env.step(bad), pprl::ShapeError);
+    const std::array<float, kJoints> nan{0, std::nanf(""), 0, 0};
+    CHECK_THROWS_AS(env.step(nan), pprl::InvalidArgument);
+  }
+  EnvOptions o;
+  o.max_points = 2;
+  CHECK_THROWS_AS(DartEnv{o}, pprl::InvalidArgument);
+  CHECK_THROWS_AS(parse_task("fly"), pprl::InvalidArgument);
+}
+
+TEST_CASE("the arm moves as commanded and held-out geometry differs from training geometry") {
+  EnvOptions o;
+  o.task = Task::open_drawer;
+  o.camera_width = o.camera_height = 24;
+  DartEnv env(o);
+  auto first = env.reset(3);
+  const std::array<float, kJoints> turn{1, 0, 0, 0};
+  const auto r = env.step(turn);
+  // one control step of 0.1 s at full speed turns the turret by 0.15 rad (state is q / pi)
+  CHECK(r.observation.state[0] - first.state[0] == doctest::Approx(0.15 / M_PI).epsilon(0.02));
+  CHECK(env.progress() == doctest::Approx(0.0).epsilon(1e-6));  // the drawer starts closed
+  o.geometry = Geometry::held_out;
+  DartEnv other(o);
+  const auto h = other.reset(3);
+  CHECK(h.cloud.values() != first.cloud.values());
+}
