@@ -1,12 +1,14 @@
 #!/usr/bin/env bash
-# The main job: builds the examples (Release, -march=native) and trains SAC with a small PPRL encoder on the
-# point-cloud pendulum (the pendulum seen only as a 3-D point cloud plus its angular velocity) on a short default
-# budget of 10,000 environment steps (a few minutes on one core), then prints the final evaluation: the mean
-# return of 10 deterministic episodes with its 95 % bootstrap confidence interval (a random policy scores about
-# -1,200, a good one -100 to -200). Extra arguments go to the program, e.g. --steps 20000 --seed 3,
-# --encoder aux|pprl-ref|pointnet|state, --out DIR, --resume. Run scripts/setup.sh first.
+# The main job: builds the examples (Release, -march=native; DART from scripts/setup.sh --with-dart) and trains
+# SAC with a small PPRL encoder on the DART Reach task (a 4-joint arm moves its fingertip to a target it sees
+# only as green points in its point cloud) on a short default budget of 10,000 environment steps (about ten
+# minutes on one core), then prints the final evaluation: the success rate (fingertip within 3 cm) and the mean
+# return of 20 deterministic episodes with 95 % bootstrap confidence intervals, and writes the learning curve
+# to runs/main/curve.svg. Extra arguments go to the program, e.g. --steps 30000 --seed 3, --task push|open_drawer,
+# --encoder aux|pointnet, --out DIR, --resume. Run scripts/setup.sh --with-dart first.
 set -euo pipefail
 cd "$(dirname "$0")/.."
-cmake -S . -B build/run -DCMAKE_BUILD_TYPE=Release -DPPRL_BUILD_TESTS=OFF -DPPRL_BUILD_BENCHMARKS=OFF
-cmake --build build/run -j"${PPRL_JOBS:-2}" --target train_pendulum
-OMP_NUM_THREADS=${OMP_NUM_THREADS:-1} ./build/run/examples/train_pendulum --encoder pprl --steps 10000 --out runs/main "$@"
+cmake -S . -B build/run -DCMAKE_BUILD_TYPE=Release -DPPRL_BUILD_TESTS=OFF -DPPRL_BUILD_BENCHMARKS=OFF -DPPRL_DART=ON
+cmake --build build/run -j"${PPRL_JOBS:-2}" --target train
+OMP_NUM_THREADS=${OMP_NUM_THREADS:-1} ./build/run/examples/dart/train --task reach --encoder pprl --steps 10000 \
+  --out runs/main "$@"

@@ -1,16 +1,20 @@
 #!/usr/bin/env bash
-# Builds and runs the whole test suite: the Release build (tests, benchmarks and examples compile, CTest runs
-# the tests), the same tests under AddressSanitizer + UndefinedBehaviorSanitizer, a downstream project
-# built against the installed package, and the libFuzzer targets for a bounded time (scripts/fuzz.sh). Run
-# scripts/setup.sh first.
+# Builds and runs the whole test suite: the Release build (tests, benchmarks and examples compile, the DART
+# examples included; CTest runs the tests, the camera and task tests among them), a smoke run of each DART
+# task, the same tests under AddressSanitizer + UndefinedBehaviorSanitizer, a downstream project built against
+# the installed package, and the libFuzzer targets for a bounded time (scripts/fuzz.sh). Run
+# scripts/setup.sh --with-dart first.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 jobs=${PPRL_JOBS:-2}
 
 echo "== Release build and tests"
-cmake -S . -B build/release -DCMAKE_BUILD_TYPE=Release
+cmake -S . -B build/release -DCMAKE_BUILD_TYPE=Release -DPPRL_DART=ON
 cmake --build build/release -j"$jobs"
 ctest --test-dir build/release --output-on-failure -j"$jobs"
+
+echo "== DART examples: a short smoke run of each task, resume, evaluate, look"
+bash scripts/smoke_dart.sh build/release
 
 echo "== AddressSanitizer + UndefinedBehaviorSanitizer"
 cmake -S . -B build/asan -DCMAKE_BUILD_TYPE=RelWithDebInfo -DPPRL_SANITIZE="address;undefined" \

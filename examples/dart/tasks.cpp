@@ -271,6 +271,8 @@ struct DartEnv::Impl {
   }
 
   void build(std::uint64_t geometry_id) {
+    scene.clear();  // before the shapes it refers to go away with the old world
+    cameras.clear();
     world = dart::simulation::World::create("pprl");
     world->setGravity(Vector3d(0, 0, -9.81));
     world->setTimeStep(opt.physics_dt);
@@ -333,7 +335,6 @@ struct DartEnv::Impl {
       pj->setDampingCoefficient(0, 2.0);
       world->addSkeleton(skel);
     }
-    scene.clear();
     for (std::size_t i = 0; i < world->getNumSkeletons(); ++i) scene.add(world->getSkeleton(i));
     // cameras: one fixed in the world in front of the arm, and for open_drawer one on the turret
     Intrinsics k;
@@ -341,8 +342,10 @@ struct DartEnv::Impl {
     k.height = opt.camera_height;
     k.fov_y = 55.0 * M_PI / 180.0;
     k.max_depth = 2.5;
-    cameras.clear();
-    cameras.emplace_back(k, look_at({1.15, 0.45, 0.85}, {0.3, 0.0, 0.15}));
+    if (opt.task == Task::open_drawer)  // from the side, so that the drawer's front and handle are in view
+      cameras.emplace_back(k, look_at({0.15, 0.95, 0.8}, {0.4, 0.0, 0.15}));
+    else
+      cameras.emplace_back(k, look_at({1.15, 0.45, 0.85}, {0.3, 0.0, 0.15}));
     if (opt.task == Task::open_drawer) {
       Intrinsics km = k;
       km.fov_y = 70.0 * M_PI / 180.0;

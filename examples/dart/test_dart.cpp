@@ -239,6 +239,10 @@ TEST_CASE("the tasks: observations, determinism, time limits and bad input") {
     CHECK(r.observation.cloud.values() == s.observation.cloud.values());
     CHECK(env.steps() > 0);
     if (t == Task::reach) CHECK(r.reward == doctest::Approx(-env.progress() / 0.1));
+    // a second episode in the same environment rebuilds the world (the old shapes leave the sensing scene first)
+    const auto again = env.reset(11);
+    CHECK(again.cloud.values() == a.cloud.values());
+    CHECK(env.step(act).observation.cloud.size() > 8);
     const std::array<float, 2> bad{0, 0};
     CHECK_THROWS_AS(env.step(bad), pprl::ShapeError);
     const std::array<float, kJoints> nan{0, std::nanf(""), 0, 0};

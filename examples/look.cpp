@@ -1,0 +1,66 @@
+// Writes what an agent sees: the observation cloud of a DART task (after cropping, the voxel grid, subsampling,
+// normalisation and the target points) and the cameras' raw points (world frame), each as a PLY file and as a
+// PNG picture, after a given number of random steps.
+//
+//   look [--task reach|push|open_drawer] [--seed S] [--steps N] [--camera PIXELS] [--geometry train|held_out]
+//        [--out PREFIX]     writes PREFIX_obs.ply, PREFIX_obs.png, PREFIX_raw.ply, PREFIX_raw.png
+#include <cstdio>
+#include <string>
+
+#include "pictures.hpp"
+#include "pprl/core/random.hpp"
+#include "tasks.hpp"
+
+using namespace pprl;
+using namespace pprl::dart_env;
+
+int main(int argc, char** argv) try {
+  EnvOptions opt;
+  std::uint64_t seed = 0;
+  int steps = 0, camera = 48;
+  std::string out = "look";
+  for (int i = 1; i < argc; ++i) {
+    const std::string k = argv[i];
+    if (i + 1 >= argc) {
+      std::fprintf(stderr, "usage: look [--task T] [--seed S] [--steps N] [--camera PIXELS] [--geometry G] [--out PREFIX]\n");
+      return 2;
+    }
+    const std::string v = argv[++i];
+    if (k == "--task") opt.task = parse_task(v);
+    else if (k == "--seed") seed = std::stoull(v);
+    else if (k == "--steps") steps = std::stoi(v);
+    else if (k == "--camera") camera = std::stoi(v);
+    else if (k == "--geometry") opt.geometry = parse_geometry(v);
+    else if (k == "--out") out = v;
+    else {
+      std::fprintf(stderr, "look: unknown option '%s'\n", k.c_str());
+      return 2;
+    }
+  }
+  opt.camera_width = opt.camera_height = camera;
+  DartEnv env(opt);
+  auto obs = env.reset(seed);
+  Rng rng(seed + 99);
+  for (int s = 0; s < steps; ++s) {
+    std::array<float, kJoints> a{};
+    for (auto& x : a) x = static_cast<float>(rng.uniform(-1, 1));
+    auto r = env.step(a);
+    obs = std::move(r.observation);
+    if (r.terminated || r.truncated) break;
+  }
+  const auto& raw = env.raw_points();
+  write_ply(out + "_obs.ply", obs.cloud.data(), static_cast<std::size_t>(obs.cloud.size()));
+  write_png(out + "_obs.png", 320, 320, render_cloud(obs.cloud.data(), static_cast<std::size_t>(obs.cloud.size()), 320));
+  write_ply(out + "_raw.ply", raw.data(), raw.size() / 6);
+  write_png(out + "_raw.png", 320, 320, render_cloud(raw.data(), raw.size() / 6, 320));
+  std::printf("%s, seed %llu, after %d steps: %zu camera points -> %lld observed points; state:", task_name(opt.task),
+              static_cast<unsigned long long>(seed), env.steps(), raw.size() / 6,
+              static_cast<long long>(obs.cloud.size()));
+  for (float s : obs.state) std::printf(" %.3f", s);
+  std::printf("\nwrote %s_obs.ply, %s_obs.png, %s_raw.ply, %s_raw.png\n", out.c_str(), out.c_str(), out.c_str(),
+              out.c_str());
+  return 0;
+} catch (const std::exception& e) {
+  std::fprintf(stderr, "look: %s\n", e.what());
+  return 1;
+}

@@ -1,0 +1,53 @@
+#!/usr/bin/env bash
+# The learning runs behind bench/RESULTS.md's DART figures: SAC with a point-cloud encoder on a DART task,
+# over seeds, one core per run, PPRL_PARALLEL runs at a time (default 2). A run whose eval.csv already reaches
+# its budget is skipped, so the script can be restarted. Results go to runs/<task>/<encoder>_s<seed>/ (eval.csv,
+# losses.csv, curve.svg, checkpoints, log.txt); then each run's policy is evaluated on the held-out geometries
+# (examples/evaluate) and tools/summarize_runs.py can tabulate the runs.
+# Usage: scripts/learn_dart.sh TASK [ENCODER...] (default encoders: pprl), with SEEDS="0 1 2" and STEPS=N (default:
+# the task's budget) in the environment. Needs scripts/setup.sh --with-dart.
+set -euo pipefail
+cd "$(dirname "$0")/.."
+task=${1:?usage: scripts/learn_dart.sh TASK [ENCODER...]}
+shift
+encoders=("$@")
+[ ${#encoders[@]} -gt 0 ] || encoders=(pprl)
+build=${PPRL_BUILD_DIR:-build/run}
+cmake -S . -B "$build" -DCMAKE_BUILD_TYPE=Release -DPPRL_DART=ON > /dev/null
+cmake --build "$build" -j"${PPRL_JOBS:-2}" --target train evaluate
+bin=$build/examples/dart
+seeds=${SEEDS:-0 1 2}
+steps_arg=()
+[ -z "${STEPS:-}" ] || steps_arg=(--steps "$STEPS")
+jobs=()
+for enc in "${encoders[@]}"; do
+  for seed in $seeds; do
+    jobs+=("$enc:$seed")
+  done
+done
+run_one() {
+  local enc=${1%%:*} seed=${1##*:}
+  local out=runs/$task/${enc}_s${seed}
+  if [ -f "$out/log.txt" ] && grep -q "^final:" "$out/log.txt"; then
+    echo "== $out: done"
+    return
+  fi
+  rm -rf "$out"
+  mkdir -p "$out"
+  echo "== $out: started $(date +%T)"
+  OMP_NUM_THREADS=1 "$bin/train" --task "$task" --encoder "$enc" --seed "$seed" "${steps_arg[@]}" --out "$out" \
+    --quiet > "$out/log.txt" 2>&1 || { echo "== $out: FAILED (see $out/log.txt)"; return 1; }
+  echo "== $out: $(grep '^final:' "$out/log.txt")"
+}
+export -f run_one
+export task bin
+export STEPS_ARG="${steps_arg[*]:-}"
+printf '%s\n' "${jobs[@]}" | xargs -P "${PPRL_PARALLEL:-2}" -I{} bash -c 'steps_arg=($STEPS_ARG); run_one "$@"' _ {}
+echo "== evaluation of every run's final policy, training and held-out geometries"
+for enc in "${encoders[@]}"; do
+  runs=()
+  for seed in $seeds; do runs+=("runs/$task/${enc}_s${seed}"); done
+  for geo in train held_out; do
+    OMP_NUM_THREADS=1 "$bin/evaluate" --geometry "$geo" --episodes "${EVAL_EPISODES:-50}" "${runs[@]}" | tee "runs/$task/${enc}_eval_${geo}.txt"
+  done
+done

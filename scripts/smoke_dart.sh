@@ -1,0 +1,23 @@
+#!/usr/bin/env bash
+# A short smoke run of each DART task (no learning claim): a few hundred steps with updates, a checkpoint, a
+# resume, evaluate on the held-out geometries and look. Usage: scripts/smoke_dart.sh BUILD_DIR.
+set -euo pipefail
+cd "$(dirname "$0")/.."
+bin=${1:?usage: scripts/smoke_dart.sh BUILD_DIR}/examples/dart
+out=build/smoke
+rm -rf "$out"
+mkdir -p "$out"
+for task in reach push open_drawer; do
+  echo "-- $task"
+  OMP_NUM_THREADS=1 "$bin/train" --task "$task" --steps 240 --warmup 120 --eval-every 0 --eval-episodes 2 \
+    --camera 24 --checkpoint-every 120 --out "$out/$task" --quiet
+  test -s "$out/$task/policy.safetensors" && test -s "$out/$task/training_state.safetensors" && test -s "$out/$task/curve.svg"
+  OMP_NUM_THREADS=1 "$bin/evaluate" --geometry held_out --episodes 2 "$out/$task"
+  "$bin/look" --task "$task" --steps 3 --camera 24 --out "$out/$task/look"
+  test -s "$out/$task/look_obs.ply" && test -s "$out/$task/look_obs.png"
+done
+echo "-- resume"
+OMP_NUM_THREADS=1 "$bin/train" --task reach --steps 300 --warmup 120 --eval-every 0 --eval-episodes 2 --camera 24 \
+  --out "$out/reach" --resume --quiet | tee "$out/resume.log"
+grep -q "resumed from" "$out/resume.log"
+grep -q "^final: 300 steps" "$out/resume.log"
