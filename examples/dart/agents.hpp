@@ -58,11 +58,11 @@ inline rl::SacConfig sac_config(Task t) {
   return sc;
 }
 
-/// The loop's settings: 30,000 steps for reach, 20,000 for push and open_drawer; 1,000 uniform warm-up steps, batch 128, 0.5 updates per step, 20 deterministic evaluation
+/// The loop's settings: 15,000 steps; 1,000 uniform warm-up steps, batch 128, 0.5 updates per step, 20 deterministic evaluation
 /// episodes every 5,000 steps.
 inline rl::TrainerConfig trainer_config(Task t) {
   rl::TrainerConfig tc;
-  tc.total_steps = t == Task::reach ? 30000 : 20000;
+  tc.total_steps = 15000;
   tc.warmup_steps = 1000;
   tc.warmup_mode = rl::ActMode::uniform;
   tc.batch_size = 128;

@@ -117,7 +117,7 @@ std::pair<J*, BodyNode*> add_link(const SkeletonPtr& skel, BodyNode* parent, con
 }
 
 // The 4-joint arm: a fixed base, a turret about z, then shoulder, elbow and wrist pitch joints (about y), links
-// of boxes and cylinders, a spherical fingertip. Joint-velocity actuators with torque limits.
+// of boxes and cylinders, a spherical fingertip. Joint-velocity servos with torque limits.
 struct Arm {
   SkeletonPtr skel;
   BodyNode* turret = nullptr;
@@ -166,7 +166,9 @@ struct Arm {
     dart::dynamics::Joint* joints[kJoints] = {j0, j1, j2, j3};
     for (int k = 0; k < kJoints; ++k) {
       auto* j = joints[k];
-      j->setActuatorType(dart::dynamics::Joint::VELOCITY);
+      // SERVO: the constraint solver tracks the commanded velocity within the torque limits, with contacts and
+      // joint limits in force (VELOCITY would be kinematic: it ignores both and drives links through the floor)
+      j->setActuatorType(dart::dynamics::Joint::SERVO);
       j->setPositionLowerLimit(0, lo[static_cast<std::size_t>(k)]);
       j->setPositionUpperLimit(0, hi[static_cast<std::size_t>(k)]);
       j->setLimitEnforcement(true);
