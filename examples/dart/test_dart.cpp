@@ -11,6 +11,7 @@
 #include <dart/dynamics/WeldJoint.hpp>
 
 #include "camera.hpp"
+#include "pprl/core/random.hpp"
 #include "tasks.hpp"
 
 using namespace pprl::dart_env;
@@ -269,4 +270,35 @@ TEST_CASE("the arm moves as commanded and held-out geometry differs from trainin
   DartEnv other(o);
   const auto h = other.reset(3);
   CHECK(h.cloud.values() != first.cloud.values());
+}
+
+TEST_CASE("contacts and joint limits hold: the fingertip stays above the floor, the drawer within its travel") {
+  for (Task t : {Task::push, Task::open_drawer}) {
+    CAPTURE(task_name(t));
+    EnvOptions o;
+    o.task = t;
+    o.geometry = Geometry::held_out;
+    o.camera_width = o.camera_height = 16;
+    DartEnv env(o);
+    pprl::Rng rng(5);
+    for (int episode = 0; episode < 3; ++episode) {
+      env.reset(5000000 + static_cast<std::uint64_t>(episode));
+      for (int i = 0; i < 100; ++i) {
+        std::array<float, kJoints> a{};
+        for (auto& x : a) x = static_cast<float>(rng.uniform(-1, 1));
+        // pressing down and forward half the time drives the arm into the floor and the cabinet
+        if (i % 2) a = {static_cast<float>(rng.uniform(-1, 1)), 1.0f, 1.0f, 1.0f};
+        const auto r = env.step(a);
+        CHECK(r.observation.state[2 * kJoints + 2] > -0.01f);  // fingertip centre height above the base (m)
+        CHECK(std::isfinite(r.reward));
+        if (t == Task::open_drawer) {
+          CHECK(env.progress() >= -1e-3);
+          CHECK(env.progress() <= 1.0 + 1e-3);
+        } else {
+          CHECK(env.progress() < 2.0);  // the box stays on the floor near the arm
+        }
+        if (r.terminated || r.truncated) break;
+      }
+    }
+  }
 }
