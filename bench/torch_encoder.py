@@ -25,7 +25,8 @@ def make_inputs(B, seed):
     pts = np.concatenate([np.concatenate([rs.uniform(-1, 1, (800, 3)), rs.uniform(0, 1, (800, 3))], 1)
                           for _ in range(B)]).astype(np.float32)
     offsets = np.arange(B + 1, dtype=np.int64) * 800
-    centres, centre_offsets, groups, _ = ref.patching(pts, offsets)
+    # a timing peer needs a valid patching, not the fixtures' float32/float64 agreement (near-ties occur at B 512)
+    centres, centre_offsets, groups, _ = ref.patching(pts, offsets, cross_check=False)
     return (torch.from_numpy(pts), torch.from_numpy(centres), torch.from_numpy(centre_offsets),
             torch.from_numpy(groups), torch.randn(B, 47))
 

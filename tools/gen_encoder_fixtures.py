@@ -177,8 +177,12 @@ def knn(xyz, centres, k, dtype=np.float64):
     return out, gap
 
 
-def patching(points, offsets):
-    """Global indices of the centres and groups, per cloud, and a float32 robustness check."""
+def patching(points, offsets, cross_check=True):
+    """Global indices of the centres and groups, per cloud, and a float32 robustness check.
+
+    cross_check=False skips the check that float32 distances select the same centres and neighbours: a fixture
+    must not hinge on a near-tie, but a timing peer (bench/torch_encoder.py) only needs a valid patching, and
+    random clouds at batch 512 do contain near-ties (cloud 250 of its batch-512 input)."""
     centres, groups, centre_offsets = [], [], [0]
     min_gap = np.inf
     for b in range(len(offsets) - 1):
@@ -189,10 +193,11 @@ def patching(points, offsets):
         grp, gap = knn(xyz, c, GROUP_SIZE)
         # The same selection must come out when the distances are computed in float32,
         # so the fixture does not hinge on the C++ side's choice of precision.
-        c32 = fps(points[lo:hi, :3], g, np.float32)
-        grp32, _ = knn(points[lo:hi, :3], c32, GROUP_SIZE, np.float32)
-        assert np.array_equal(c, c32), f"cloud {b}: FPS differs between float64 and float32"
-        assert np.array_equal(grp, grp32), f"cloud {b}: kNN differs between float64 and float32"
+        if cross_check:
+            c32 = fps(points[lo:hi, :3], g, np.float32)
+            grp32, _ = knn(points[lo:hi, :3], c32, GROUP_SIZE, np.float32)
+            assert np.array_equal(c, c32), f"cloud {b}: FPS differs between float64 and float32"
+            assert np.array_equal(grp, grp32), f"cloud {b}: kNN differs between float64 and float32"
         assert len(np.unique(c)) == g
         min_gap = min(min_gap, gap)
         centres.append(c + lo)
