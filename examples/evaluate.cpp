@@ -69,6 +69,7 @@ int main(int argc, char** argv) try {
     opt.geometry = geometry;
     opt.camera_width = opt.camera_height = std::stoi(conf.at("camera"));
     opt.max_points = std::stoi(conf.at("max_points"));
+    if (conf.count("frame")) opt.frame = parse_frame(conf.at("frame"));
     const auto result = with_encoder(conf.at("encoder"), [&](auto type, auto) {
       using Enc = typename decltype(type)::type;
       InferencePolicy<Enc, kJoints, Head> policy;

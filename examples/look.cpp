@@ -3,7 +3,7 @@
 // PNG picture, after a given number of random steps.
 //
 //   look [--task reach|push|open_drawer] [--seed S] [--steps N] [--camera PIXELS] [--geometry train|held_out]
-//        [--out PREFIX]     writes PREFIX_obs.ply, PREFIX_obs.png, PREFIX_raw.ply, PREFIX_raw.png
+//        [--frame world|base|camera] [--out PREFIX]     writes PREFIX_obs.ply, PREFIX_obs.png, PREFIX_raw.ply, PREFIX_raw.png
 #include <cstdio>
 #include <string>
 
@@ -22,7 +22,7 @@ int main(int argc, char** argv) try {
   for (int i = 1; i < argc; ++i) {
     const std::string k = argv[i];
     if (i + 1 >= argc) {
-      std::fprintf(stderr, "usage: look [--task T] [--seed S] [--steps N] [--camera PIXELS] [--geometry G] [--out PREFIX]\n");
+      std::fprintf(stderr, "usage: look [--task T] [--seed S] [--steps N] [--camera PIXELS] [--geometry G] [--frame F] [--out PREFIX]\n");
       return 2;
     }
     const std::string v = argv[++i];
@@ -31,6 +31,7 @@ int main(int argc, char** argv) try {
     else if (k == "--steps") steps = std::stoi(v);
     else if (k == "--camera") camera = std::stoi(v);
     else if (k == "--geometry") opt.geometry = parse_geometry(v);
+    else if (k == "--frame") opt.frame = parse_frame(v);
     else if (k == "--out") out = v;
     else {
       std::fprintf(stderr, "look: unknown option '%s'\n", k.c_str());

@@ -5,8 +5,8 @@
 // confidence intervals over deterministic episodes.
 //
 //   train [--task reach|push|open_drawer] [--encoder pprl|aux|pointnet] [--steps N] [--seed S] [--out DIR]
-//         [--resume] [--envs N] [--camera PIXELS] [--max-points N] [--warmup N] [--eval-episodes N]
-//         [--eval-every N] [--checkpoint-every N] [--quiet]
+//         [--resume] [--envs N] [--camera PIXELS] [--max-points N] [--frame world|base|camera] [--warmup N]
+//         [--eval-episodes N] [--eval-every N] [--checkpoint-every N] [--quiet]
 #include <chrono>
 #include <cstdio>
 #include <cstdlib>
@@ -24,7 +24,7 @@ using namespace pprl::dart_env;
 namespace {
 
 struct Args {
-  std::string task = "reach", encoder = "pprl", out;
+  std::string task = "reach", encoder = "pprl", frame = "base", out;
   std::int64_t steps = -1, eval_every = -1, checkpoint_every = 10000;
   std::uint64_t seed = 0;
   bool resume = false, quiet = false;
@@ -35,8 +35,8 @@ struct Args {
 [[noreturn]] void usage(int code) {
   std::fprintf(code ? stderr : stdout,
                "usage: train [--task reach|push|open_drawer] [--encoder pprl|aux|pointnet] [--steps N] [--seed S]\n"
-               "             [--out DIR] [--resume] [--envs N] [--camera PIXELS] [--max-points N] [--warmup N]\n"
-               "             [--eval-episodes N] [--eval-every N] [--checkpoint-every N] [--quiet]\n");
+               "             [--out DIR] [--resume] [--envs N] [--camera PIXELS] [--max-points N] [--frame world|base|camera]\n"
+               "             [--warmup N] [--eval-episodes N] [--eval-every N] [--checkpoint-every N] [--quiet]\n");
   std::exit(code);
 }
 
@@ -61,6 +61,7 @@ Args parse(int argc, char** argv) {
     else if (k == "--envs") a.envs = std::stoi(value());
     else if (k == "--camera") a.camera = std::stoi(value());
     else if (k == "--max-points") a.max_points = std::stoi(value());
+    else if (k == "--frame") a.frame = value();
     else if (k == "--warmup") a.warmup = std::stoll(value());
     else if (k == "--eval-episodes") a.eval_episodes = std::stoi(value());
     else if (k == "--eval-every") a.eval_every = std::stoll(value());
@@ -82,7 +83,7 @@ void write_run_conf(const Args& a, const EnvOptions& o) {
   std::ofstream f(path);
   require<IoError>(f.good(), "train: cannot write ", path.string());
   f << "task=" << task_name(o.task) << "\nencoder=" << a.encoder << "\ncamera=" << o.camera_width
-    << "\nmax_points=" << o.max_points << "\nseed=" << a.seed << "\n";
+    << "\nmax_points=" << o.max_points << "\nframe=" << frame_name(o.frame) << "\nseed=" << a.seed << "\n";
 }
 
 template <class Enc, class MakeEnc>
@@ -144,6 +145,7 @@ int main(int argc, char** argv) try {
   EnvOptions opt;
   opt.task = parse_task(a.task);
   opt.camera_width = opt.camera_height = a.camera;
+  opt.frame = parse_frame(a.frame);
   opt.max_points = a.max_points > 0 ? a.max_points : default_max_points(opt.task);
   opt.validate();
   return with_encoder(a.encoder, [&](auto type, auto make) { return run<typename decltype(type)::type>(a, opt, make); });

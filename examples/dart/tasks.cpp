@@ -53,6 +53,22 @@ Geometry parse_geometry(std::string_view name) {
   throw InvalidArgument(detail::cat("unknown geometry set '", name, "' (known: train, held_out)"));
 }
 
+Frame parse_frame(std::string_view name) {
+  if (name == "world") return Frame::world;
+  if (name == "base") return Frame::base;
+  if (name == "camera") return Frame::camera;
+  throw InvalidArgument(detail::cat("unknown frame '", name, "' (known: world, base, camera)"));
+}
+
+const char* frame_name(Frame f) {
+  switch (f) {
+    case Frame::world: return "world";
+    case Frame::base: return "base";
+    case Frame::camera: return "camera";
+  }
+  return "?";
+}
+
 TaskSpec task_spec(Task t) {
   switch (t) {
     case Task::reach: return {50, 0.95, 0.03};

@@ -39,6 +39,9 @@ enum class Geometry { train, held_out };
 Geometry parse_geometry(std::string_view name);
 /// The frame the points are given in: the world, the robot base, or the first camera.
 enum class Frame { world, base, camera };
+/// "world", "base", "camera"; throws InvalidArgument naming the known frames.
+Frame parse_frame(std::string_view name);
+const char* frame_name(Frame f);
 
 inline constexpr int kJoints = 4;
 /// joint positions / pi, joint velocities / max speed, fingertip position in the base frame (m)

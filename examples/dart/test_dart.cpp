@@ -376,3 +376,26 @@ TEST_CASE("the PNG writer: checksums, chunks and the stored pixels; PLY: header 
   CHECK(text.find("element vertex 2\n") != std::string::npos);
   CHECK(text.find("end_header\n0.5 -1 2 255 0 128\n0 0 0 51 102 153\n") != std::string::npos);
 }
+
+TEST_CASE("the output frame: the camera frame's cloud is the base frame's, rotated about the workspace centre") {
+  EnvOptions o;
+  o.camera_width = o.camera_height = 24;
+  o.camera_jitter_angle = 0.05;
+  DartEnv base(o);
+  o.frame = Frame::camera;
+  DartEnv cam(o);
+  const auto a = base.reset(7), b = cam.reset(7);
+  REQUIRE(a.cloud.size() == b.cloud.size());
+  double worst = 0;
+  bool moved = false;
+  for (pprl::Index i = 0; i < a.cloud.size(); ++i) {
+    const Eigen::Map<const Eigen::Vector3f> pa(a.cloud.point(i)), pb(b.cloud.point(i));
+    worst = std::max(worst, static_cast<double>(std::abs(pa.norm() - pb.norm())));  // rigid about the centre
+    moved = moved || (pa - pb).norm() > 1e-2f;
+    CHECK(a.cloud(i, 3) == b.cloud(i, 3));
+  }
+  CHECK(worst < 1e-5);
+  CHECK(moved);
+  CHECK(a.state == b.state);
+  CHECK_THROWS_AS(parse_frame("table"), pprl::InvalidArgument);
+}
