@@ -170,7 +170,7 @@ bool SensingScene::cast(const Eigen::Vector3d& from, const Eigen::Vector3d& to, 
         case Kind::other: break;
       }
     }
-    if (t < best_t || (t <= best_t && best < 0 && t <= 1.0)) {
+    if (t <= best_t && (t < best_t || best < 0)) {  // best_t <= 1: a hit within the segment
       best_t = t;
       best = static_cast<int>(i);
     }
