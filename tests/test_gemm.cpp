@@ -5,6 +5,12 @@
 #include "pprl/core/random.hpp"
 #include "pprl/nn/gemm.hpp"
 
+#include <cmath>
+#include <cstdlib>
+#include <limits>
+#include <string>
+#include <tuple>
+
 using namespace pprl;
 using namespace pprl::nn;
 
@@ -60,4 +66,172 @@ TEST_CASE("matmul helpers: x W^T, x W, a^T b on row-major matrices with an outpu
   Mat<float> y3 = Mat<float>::Ones(20, 20);
   matmul_tn<float>(a, a, y3, true);
   CHECK((y3 - (Mat<float>::Ones(20, 20) + a.transpose() * a)).cwiseAbs().maxCoeff() < 1e-4f);
+}
+
+namespace {
+// Fills a matrix with standard normal values.
+template <class M>
+void fill_normal(M& m, Rng& rng) {
+  for (Eigen::Index i = 0; i < m.size(); ++i) m.data()[i] = static_cast<float>(rng.normal());
+}
+// Restores the process-wide GEMM settings a test changes.
+struct SettingsGuard {
+  GemmBackend backend = gemm_backend();
+  MatmulPrecision precision = matmul_precision();
+  GemmBlocking blocking = gemm_blocking();
+  ~SettingsGuard() {
+    set_gemm_backend(backend);
+    set_matmul_precision(precision);
+    set_gemm_blocking(blocking);
+  }
+};
+// Runs gemm<float> on every layout of A and B (plain and transposed in memory, and C with a row stride wider
+// than N), overwrite and accumulate, and checks each against the triple loop on `ra`, `rb` (the operands the
+// precision mode is expected to multiply: the inputs themselves, or their bf16 roundings).
+void check_all_layouts(Eigen::Index M, Eigen::Index N, Eigen::Index K, Rng& rng, bool bf16) {
+  Mat<float> a(M, K), b(K, N);
+  fill_normal(a, rng);
+  fill_normal(b, rng);
+  Mat<float> ra = a, rb = b;
+  if (bf16) {
+    ra = a.unaryExpr([](float x) { return round_to_bf16(x); });
+    rb = b.unaryExpr([](float x) { return round_to_bf16(x); });
+  }
+  const Mat<float> at = a.transpose(), bt = b.transpose();
+  const Eigen::Index ldc = N + 3;
+  Mat<float> start(M, ldc);
+  fill_normal(start, rng);
+  Mat<float> ref = start;
+  gemm_reference<float>(M, N, K, {ra.data(), K, 1}, {rb.data(), N, 1}, ref.data(), ldc, true);
+  const double tol = 2e-6 * std::sqrt(static_cast<double>(K)) * 4 * (1 + ref.cwiseAbs().maxCoeff());
+  for (int layout = 0; layout < 4; ++layout) {
+    CAPTURE(layout);
+    const Operand<float> A = layout & 1 ? Operand<float>{at.data(), 1, M} : Operand<float>{a.data(), K, 1};
+    const Operand<float> B = layout & 2 ? Operand<float>{bt.data(), 1, K} : Operand<float>{b.data(), N, 1};
+    Mat<float> c = start;
+    gemm<float>(M, N, K, A, B, c.data(), ldc, true);
+    REQUIRE((c.leftCols(N) - ref.leftCols(N)).cwiseAbs().maxCoeff() <= tol);
+    REQUIRE(c.rightCols(3) == start.rightCols(3));  // nothing written past N
+    Mat<float> c2 = Mat<float>::Constant(M, ldc, 7.0f);
+    gemm<float>(M, N, K, A, B, c2.data(), ldc, false);
+    REQUIRE((c2.leftCols(N) - (ref - start).leftCols(N)).cwiseAbs().maxCoeff() <= tol);
+  }
+}
+}  // namespace
+
+TEST_CASE("gemm blocking: derived from the cache sizes, validated, and every edge of small blockings is exact") {
+  SettingsGuard guard;
+  // the analytical model's properties on several CPUs' caches (Zen 5, Sapphire Rapids, an older 32 KiB L1 part,
+  // and a CPU that reports nothing)
+  for (const cpu::CacheSizes caches : {cpu::CacheSizes{48 << 10, 1 << 20, 32 << 20}, cpu::CacheSizes{48 << 10, 2 << 20, 105 << 20},
+                                       cpu::CacheSizes{32 << 10, 1 << 20, 16 << 20}, cpu::CacheSizes{0, 0, 0}}) {
+    const GemmBlocking b = gemm_blocking_for(caches);
+    const Eigen::Index l1 = caches.l1d ? static_cast<Eigen::Index>(caches.l1d) : 32 << 10;
+    const Eigen::Index l2 = caches.l2 ? static_cast<Eigen::Index>(caches.l2) : 512 << 10;
+    CAPTURE(l1);
+    CAPTURE(l2);
+    CHECK(b.kc % 16 == 0);
+    CHECK(b.mc % 14 == 0);
+    CHECK(b.nc % 32 == 0);
+    CHECK(b.kc * 32 * 4 <= l1 * 2 / 3);           // the B micro-panel fits in 2/3 of L1
+    CHECK((b.kc + 16) * 32 * 4 > l1 * 2 / 3);     // ... and is as long as that allows
+    CHECK(b.mc * b.kc * 4 <= l2 / 3);             // the A block in a third of L2
+    CHECK((b.mc + 14) * b.kc * 4 > l2 / 3);
+    CHECK_NOTHROW(set_gemm_blocking(b));
+  }
+  CHECK(gemm_blocking_for({48 << 10, 1 << 20, 32 << 20}) == GemmBlocking{336, 256, 8192});
+  CHECK(gemm_blocking_for({48 << 10, 2 << 20, 105 << 20}) == GemmBlocking{672, 256, 8192});
+  CHECK_THROWS_AS(set_gemm_blocking({15, 256, 4096}), std::invalid_argument);
+  CHECK_THROWS_AS(set_gemm_blocking({14, 24, 4096}), std::invalid_argument);
+  CHECK_THROWS_AS(set_gemm_blocking({14, 256, 40}), std::invalid_argument);
+  CHECK_THROWS_AS(set_gemm_blocking({0, 0, 0}), std::invalid_argument);
+
+  Rng rng(7);
+  for (const GemmBlocking blk : {GemmBlocking{14, 16, 32}, GemmBlocking{28, 32, 64}, gemm_blocking_for(cpu::cache_sizes())}) {
+    set_gemm_blocking(blk);
+    CAPTURE(blk.mc);
+    CAPTURE(blk.kc);
+    for (const bool bf16 : {false, true}) {
+      set_matmul_precision(bf16 ? MatmulPrecision::bf16 : MatmulPrecision::fp32);
+      CAPTURE(bf16);
+      for (Eigen::Index M : {8, 13, 14, 15, 29, 43})
+        for (Eigen::Index N : {16, 31, 32, 33, 65})
+          for (Eigen::Index K : {1, 15, 16, 17, 33, 47}) {
+            CAPTURE(M);
+            CAPTURE(N);
+            CAPTURE(K);
+            check_all_layouts(M, N, K, rng, bf16);
+          }
+      // big enough to be cut among threads (rows, columns, or both), with partial tiles at every cut
+      for (const auto& [M, N, K] : {std::tuple<Eigen::Index, Eigen::Index, Eigen::Index>{337, 97, 601},
+                                   {29, 700, 300}, {1000, 33, 130}}) {
+        CAPTURE(M);
+        CAPTURE(N);
+        CAPTURE(K);
+        check_all_layouts(M, N, K, rng, bf16);
+      }
+    }
+  }
+}
+
+TEST_CASE("bf16 matmul precision: operands rounded to nearest even bf16, float accumulation") {
+  SettingsGuard guard;
+  // rounding: ties to even, NaN and infinities kept
+  CHECK(round_to_bf16(1.0f) == 1.0f);
+  CHECK(round_to_bf16(1.0f + std::ldexp(1.0f, -8)) == 1.0f);                                   // tie, to even
+  CHECK(round_to_bf16(1.0f + 3 * std::ldexp(1.0f, -8)) == 1.0f + std::ldexp(1.0f, -6));        // tie, to even
+  CHECK(round_to_bf16(1.0f + std::ldexp(1.0f, -8) + std::ldexp(1.0f, -20)) == 1.0f + std::ldexp(1.0f, -7));
+  CHECK(round_to_bf16(-3.0f) == -3.0f);
+  CHECK(std::isnan(round_to_bf16(std::numeric_limits<float>::quiet_NaN())));
+  CHECK(round_to_bf16(std::numeric_limits<float>::infinity()) == std::numeric_limits<float>::infinity());
+
+  // the product really is of rounded operands: bf16 agrees with the rounded reference far better than with FP32
+  Rng rng(3);
+  const Eigen::Index M = 64, N = 96, K = 301;
+  Mat<float> a(M, K), b(K, N);
+  fill_normal(a, rng);
+  fill_normal(b, rng);
+  Mat<float> fp32(M, N), low(M, N);
+  {
+    MatmulPrecisionScope scope(MatmulPrecision::fp32);
+    gemm<float>(M, N, K, {a.data(), K, 1}, {b.data(), N, 1}, fp32.data(), N, false);
+  }
+  {
+    MatmulPrecisionScope scope(MatmulPrecision::bf16);
+    CHECK(matmul_precision() == MatmulPrecision::bf16);
+    gemm<float>(M, N, K, {a.data(), K, 1}, {b.data(), N, 1}, low.data(), N, false);
+  }
+  CHECK(matmul_precision() == guard.precision);  // the scope restored it
+  const double diff = (low - fp32).cwiseAbs().maxCoeff() / fp32.cwiseAbs().maxCoeff();
+  CHECK(diff > 1e-4);  // bf16 has 8 significant bits: the products differ visibly
+  CHECK(diff < 2e-2);
+  // double-precision products stay double whatever the setting
+  Mat<double> ad = a.cast<double>(), bd = b.cast<double>(), cd(M, N), cref(M, N);
+  MatmulPrecisionScope scope(MatmulPrecision::bf16);
+  gemm<double>(M, N, K, {ad.data(), K, 1}, {bd.data(), N, 1}, cd.data(), N, false);
+  gemm_reference<double>(M, N, K, {ad.data(), K, 1}, {bd.data(), N, 1}, cref.data(), N, false);
+  CHECK((cd - cref).cwiseAbs().maxCoeff() < 1e-10);
+}
+
+TEST_CASE("gemm backends: the environment's choice, refusals, and oneDNN against the triple loop") {
+  SettingsGuard guard;
+  const char* env = std::getenv("PPRL_GEMM_BACKEND");
+  CHECK(gemm_backend() == (env && std::string(env) == "onednn" ? GemmBackend::onednn : GemmBackend::builtin));
+  if (!have_onednn()) {
+    CHECK_THROWS_AS(set_gemm_backend(GemmBackend::onednn), std::invalid_argument);
+    return;
+  }
+  set_gemm_backend(GemmBackend::onednn);
+  Rng rng(11);
+  for (const bool bf16 : {false, true}) {
+    set_matmul_precision(bf16 ? MatmulPrecision::bf16 : MatmulPrecision::fp32);
+    CAPTURE(bf16);
+    for (const auto& [M, N, K] : {std::tuple<Eigen::Index, Eigen::Index, Eigen::Index>{1, 1, 1},
+                                 {50, 384, 384}, {13, 17, 300}, {337, 97, 601}, {3, 200, 2}}) {
+      CAPTURE(M);
+      CAPTURE(N);
+      CAPTURE(K);
+      check_all_layouts(M, N, K, rng, bf16);
+    }
+  }
 }

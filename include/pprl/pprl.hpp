@@ -1,5 +1,6 @@
 #pragma once
 // pprl: PointPatchRL (Gyenes et al., CoRL 2024) as a header-only C++20 library. The umbrella header.
+#include "pprl/core/cpu.hpp"
 #include "pprl/core/error.hpp"
 #include "pprl/core/parallel.hpp"
 #include "pprl/core/random.hpp"

@@ -1,14 +1,36 @@
 #pragma once
 // Matrix products of the layers: C (row-major) = A B or C += A B, with A and B given by pointer and strides
-// (so transposed operands need no copy). For float on AVX-512 a BLIS-style kernel is used: A and B are packed
-// into cache blocks (KC x MC of A in panels of MR = 14 rows, KC x NC of B in panels of NR = 32 columns) and a
-// 14 x 32 register-blocked micro-kernel (28 accumulators, one broadcast and two loads per k) does the FMAs; the
-// row blocks of C are spread over OpenMP threads. Everything else goes through Eigen. Both are checked against a
-// plain triple loop in tests/test_gemm.cpp.
+// (so transposed operands need no copy). Every layer's product goes through gemm<T>() below, which takes three
+// process-wide settings (read once from the environment, then set by the program):
+//
+// - The backend. `builtin` (the default, header-only): for float on AVX-512 a BLIS-style kernel. A and B are
+//   packed into cache blocks (KC x MC of A in panels of MR = 14 rows, KC x NC of B in panels of NR = 32
+//   columns) and a 14 x 32 register-blocked micro-kernel (28 accumulators, one broadcast and two loads per k)
+//   does the FMAs. C is cut into one region per thread (rows or columns, whichever keeps the regions squarer),
+//   each region computed independently. Thin products and everything else go through Eigen. `onednn` (only when
+//   compiled with PPRL_HAVE_ONEDNN, CMake option PPRL_WITH_ONEDNN): oneDNN's sgemm and bf16 matmul, the library
+//   PyTorch uses on CPU (pprl/nn/gemm_onednn.hpp).
+// - The blocking (MC, KC, NC): chosen at run time from the CPU's cache sizes (gemm_blocking_for), in the way of
+//   BLIS's analytical model: a KC x NR panel of B in 2/3 of L1, an MC x KC block of A in 1/3 of L2.
+// - The matmul precision (set_matmul_precision, PyTorch's torch.set_float32_matmul_precision): `fp32`, or
+//   `bf16`: float operands rounded to bfloat16 (round to nearest even) as they are packed, products accumulated
+//   in float. Everything outside the products (master weights, optimiser, norms, softmax, losses) stays float.
+//   Built-in: AVX512-BF16 dot products (vdpbf16ps) when compiled for them, else the same rounding with float
+//   FMAs (same numbers, no speed-up); without AVX-512, and for thin products, bf16 computes in float. oneDNN:
+//   its bf16 matmul, which uses AMX tiles where the CPU and the OS allow (pprl::cpu::request_amx asks Linux for
+//   the permission first) and AVX512-BF16 otherwise.
+//
+// All are checked against a plain triple loop in tests/test_gemm.cpp.
 #include <Eigen/Core>
 
 #include <algorithm>
+#include <atomic>
 #include <cstdint>
+#include <cstdlib>
+#include <cstring>
+#include <new>
+#include <stdexcept>
+#include <string>
 #include <vector>
 
 #if defined(__AVX512F__)
@@ -18,6 +40,7 @@
 #include <omp.h>
 #endif
 
+#include "pprl/core/cpu.hpp"
 #include "pprl/nn/tensor.hpp"
 
 namespace pprl::nn {
@@ -42,22 +65,257 @@ void gemm_reference(Eigen::Index M, Eigen::Index N, Eigen::Index K, Operand<T> A
     }
 }
 
+/// float rounded to the nearest bfloat16 (ties to even), as the 16 high bits of a float; NaN stays NaN.
+inline std::uint16_t to_bf16_bits(float x) {
+  std::uint32_t u;
+  std::memcpy(&u, &x, 4);
+  if ((u & 0x7fffffffu) > 0x7f800000u) return static_cast<std::uint16_t>((u >> 16) | 0x40u);  // quiet NaN
+  u += 0x7fffu + ((u >> 16) & 1u);
+  return static_cast<std::uint16_t>(u >> 16);
+}
+/// float rounded to bfloat16 precision, as a float.
+inline float round_to_bf16(float x) {
+  const std::uint32_t u = static_cast<std::uint32_t>(to_bf16_bits(x)) << 16;
+  float y;
+  std::memcpy(&y, &u, 4);
+  return y;
+}
+
+/// Which code computes the products.
+enum class GemmBackend { builtin, onednn };
+/// Operand precision of the float products: fp32 (PyTorch parity) or bf16 operands with float accumulation.
+enum class MatmulPrecision { fp32, bf16 };
+
+inline const char* to_string(GemmBackend b) { return b == GemmBackend::builtin ? "builtin" : "onednn"; }
+inline const char* to_string(MatmulPrecision p) { return p == MatmulPrecision::fp32 ? "fp32" : "bf16"; }
+
+/// Whether this build can use oneDNN (compiled with PPRL_HAVE_ONEDNN).
+constexpr bool have_onednn() {
+#if defined(PPRL_HAVE_ONEDNN)
+  return true;
+#else
+  return false;
+#endif
+}
+
+/// Cache blocking of the built-in kernel, in elements: MC rows of A, KC of the reduction, NC columns of B.
+struct GemmBlocking {
+  Eigen::Index mc = 0, kc = 0, nc = 0;
+  bool operator==(const GemmBlocking&) const = default;
+};
+
+namespace detail {
+constexpr int kMR = 14, kNR = 32;
+inline std::invalid_argument gemm_error(const std::string& what) {
+  return std::invalid_argument("pprl::nn gemm settings: " + what);
+}
+inline void check_blocking(const GemmBlocking& b) {
+  if (b.mc < kMR || b.mc % kMR != 0 || b.mc > 16384)
+    throw gemm_error("MC must be a multiple of " + std::to_string(kMR) + " in [14, 16384], got " +
+                     std::to_string(b.mc));
+  if (b.kc < 16 || b.kc % 16 != 0 || b.kc > 4096)
+    throw gemm_error("KC must be a multiple of 16 in [16, 4096], got " + std::to_string(b.kc));
+  if (b.nc < kNR || b.nc % kNR != 0 || b.nc > 65536)
+    throw gemm_error("NC must be a multiple of " + std::to_string(kNR) + " in [32, 65536], got " +
+                     std::to_string(b.nc));
+}
+}  // namespace detail
+
+/// The blocking for a CPU with these per-core cache sizes (0: unknown, a common size is assumed): a KC x NR
+/// panel of B takes two thirds of L1 (it is reused by every MR panel of A and must stay there, and a long KC
+/// amortises the C tile's loads and stores), an MC x KC block of A a third of L2, and a KC x NC block of B at most a quarter of L3 (capped at 8 MiB).
+inline GemmBlocking gemm_blocking_for(const cpu::CacheSizes& caches) {
+  const Eigen::Index l1 = caches.l1d ? static_cast<Eigen::Index>(caches.l1d) : 32 * 1024;
+  const Eigen::Index l2 = caches.l2 ? static_cast<Eigen::Index>(caches.l2) : 512 * 1024;
+  const Eigen::Index l3 = caches.l3 ? static_cast<Eigen::Index>(caches.l3) : 8 * 1024 * 1024;
+  GemmBlocking b;
+  b.kc = std::clamp<Eigen::Index>(l1 * 2 / 3 / (detail::kNR * 4) / 16 * 16, 64, 512);
+  b.mc = std::clamp<Eigen::Index>(l2 / 3 / (b.kc * 4) / detail::kMR * detail::kMR, 4 * detail::kMR, 2016);
+  const Eigen::Index l3_budget = std::min<Eigen::Index>(l3 / 4, Eigen::Index(8) << 20);
+  b.nc = std::clamp<Eigen::Index>(l3_budget / (b.kc * 4) / detail::kNR * detail::kNR, 8 * detail::kNR, 8192);
+  detail::check_blocking(b);
+  return b;
+}
+
 namespace detail {
 
+struct GemmSettings {
+  std::atomic<int> backend{0}, precision{0};
+  std::atomic<Eigen::Index> mc{0}, kc{0}, nc{0};
+};
+
+inline GemmBackend parse_backend(const std::string& s) {
+  if (s == "builtin") return GemmBackend::builtin;
+  if (s == "onednn") {
+    if (!have_onednn()) throw gemm_error("backend 'onednn' asked for, but this build has no oneDNN (PPRL_WITH_ONEDNN)");
+    return GemmBackend::onednn;
+  }
+  throw gemm_error("unknown backend '" + s + "' (builtin or onednn)");
+}
+
+// First use: the CPU's blocking, then the environment: PPRL_GEMM_BACKEND=builtin|onednn,
+// PPRL_GEMM_BLOCKING=MC,KC,NC (a bad value throws std::invalid_argument, on every use until it is fixed).
+inline GemmSettings& settings() {
+  static GemmSettings* s = [] {
+    GemmBlocking b = gemm_blocking_for(cpu::cache_sizes());
+    GemmBackend backend = GemmBackend::builtin;
+    if (const char* env = std::getenv("PPRL_GEMM_BACKEND"); env && *env) backend = parse_backend(env);
+    if (const char* env = std::getenv("PPRL_GEMM_BLOCKING"); env && *env) {
+      long long mc = 0, kc = 0, nc = 0;
+      char tail = 0;
+      if (std::sscanf(env, "%lld,%lld,%lld%c", &mc, &kc, &nc, &tail) != 3)
+        throw gemm_error(std::string("PPRL_GEMM_BLOCKING must be MC,KC,NC, got '") + env + "'");
+      b = {mc, kc, nc};
+      check_blocking(b);
+    }
+    auto* p = new GemmSettings;  // never destroyed: gemm may run in other static destructors
+    p->backend = static_cast<int>(backend);
+    p->mc = b.mc;
+    p->kc = b.kc;
+    p->nc = b.nc;
+    return p;
+  }();
+  return *s;
+}
+
+}  // namespace detail
+
+inline GemmBackend gemm_backend() { return static_cast<GemmBackend>(detail::settings().backend.load()); }
+/// Chooses the backend for all later products (throws std::invalid_argument for oneDNN in a build without it).
+inline void set_gemm_backend(GemmBackend b) {
+  if (b == GemmBackend::onednn && !have_onednn())
+    throw detail::gemm_error("backend 'onednn' asked for, but this build has no oneDNN (PPRL_WITH_ONEDNN)");
+  detail::settings().backend = static_cast<int>(b);
+}
+inline MatmulPrecision matmul_precision() {
+  return static_cast<MatmulPrecision>(detail::settings().precision.load());
+}
+inline void set_matmul_precision(MatmulPrecision p) { detail::settings().precision = static_cast<int>(p); }
+inline GemmBlocking gemm_blocking() {
+  auto& s = detail::settings();
+  return {s.mc.load(), s.kc.load(), s.nc.load()};
+}
+/// Sets the built-in kernel's blocking (validated: MC a multiple of 14, KC of 16, NC of 32).
+inline void set_gemm_blocking(const GemmBlocking& b) {
+  detail::check_blocking(b);
+  auto& s = detail::settings();
+  s.mc = b.mc;
+  s.kc = b.kc;
+  s.nc = b.nc;
+}
+
+/// Sets the matmul precision for a scope and restores the previous one on exit.
+class MatmulPrecisionScope {
+ public:
+  explicit MatmulPrecisionScope(MatmulPrecision p) : saved_(matmul_precision()) { set_matmul_precision(p); }
+  ~MatmulPrecisionScope() { set_matmul_precision(saved_); }
+  MatmulPrecisionScope(const MatmulPrecisionScope&) = delete;
+  MatmulPrecisionScope& operator=(const MatmulPrecisionScope&) = delete;
+
+ private:
+  MatmulPrecision saved_;
+};
+
+namespace detail {
+
+/// A growable buffer of 64-byte-aligned 32-bit words (packed panels must not split cache lines on their loads).
+class AlignedBuffer {
+ public:
+  AlignedBuffer() = default;
+  AlignedBuffer(const AlignedBuffer&) = delete;
+  AlignedBuffer& operator=(const AlignedBuffer&) = delete;
+  ~AlignedBuffer() { ::operator delete(data_, std::align_val_t{64}); }
+  void reserve(std::size_t words) {
+    if (words <= size_) return;
+    ::operator delete(data_, std::align_val_t{64});
+    data_ = nullptr;
+    size_ = 0;
+    data_ = static_cast<std::uint32_t*>(::operator new(words * 4, std::align_val_t{64}));
+    size_ = words;
+  }
+  float* floats() { return reinterpret_cast<float*>(data_); }
+  std::uint32_t* words() { return data_; }
+
+ private:
+  std::uint32_t* data_ = nullptr;
+  std::size_t size_ = 0;
+};
+
+// Per-thread packing buffers: [0] for A, [1] for B.
+inline AlignedBuffer& pack_buffer(int which) {
+  thread_local AlignedBuffer buffers[2];
+  return buffers[which];
+}
+
 #if defined(__AVX512F__)
-constexpr int kMR = 14, kNR = 32;
-constexpr Eigen::Index kKC = 256, kMC = 14 * 12, kNC = 32 * 96;
+
+// In-register transpose of a 16 x 16 float block: r[i][j] becomes r[j][i].
+inline void transpose16(__m512 (&r)[16]) {
+  __m512 t[16];
+  for (int i = 0; i < 16; i += 2) {
+    t[i] = _mm512_unpacklo_ps(r[i], r[i + 1]);
+    t[i + 1] = _mm512_unpackhi_ps(r[i], r[i + 1]);
+  }
+  for (int i = 0; i < 16; i += 4) {
+    const __m512d a = _mm512_castps_pd(t[i]), b = _mm512_castps_pd(t[i + 1]);
+    const __m512d c = _mm512_castps_pd(t[i + 2]), d = _mm512_castps_pd(t[i + 3]);
+    r[i] = _mm512_castpd_ps(_mm512_unpacklo_pd(a, c));
+    r[i + 1] = _mm512_castpd_ps(_mm512_unpackhi_pd(a, c));
+    r[i + 2] = _mm512_castpd_ps(_mm512_unpacklo_pd(b, d));
+    r[i + 3] = _mm512_castpd_ps(_mm512_unpackhi_pd(b, d));
+  }
+  for (int h = 0; h < 16; h += 8)
+    for (int i = 0; i < 4; ++i) {
+      t[h + i] = _mm512_shuffle_f32x4(r[h + i], r[h + i + 4], 0x88);
+      t[h + i + 4] = _mm512_shuffle_f32x4(r[h + i], r[h + i + 4], 0xdd);
+    }
+  for (int i = 0; i < 8; ++i) {
+    r[i] = _mm512_shuffle_f32x4(t[i], t[i + 8], 0x88);
+    r[i + 8] = _mm512_shuffle_f32x4(t[i], t[i + 8], 0xdd);
+  }
+}
+
+// Gathers up to 16 strided runs (run c starts at src + c * run_stride, is contiguous, and `lines` of them are
+// real, the rest zero) and writes, for each of the kk <= 16 positions along the runs, the `width` values across
+// the runs to dst + k * dst_stride (aligned when dst_stride is a multiple of 16).
+inline void transpose_runs(const float* src, Eigen::Index run_stride, int lines, int kk, float* dst,
+                           Eigen::Index dst_stride, int width) {
+  __m512 r[16];
+  const __mmask16 mk = static_cast<__mmask16>(kk >= 16 ? 0xFFFF : (1u << kk) - 1);
+  for (int c = 0; c < 16; ++c)
+    r[c] = c < lines ? _mm512_maskz_loadu_ps(mk, src + c * run_stride) : _mm512_setzero_ps();
+  transpose16(r);
+  if (width == 16) {
+    for (int k = 0; k < kk; ++k) _mm512_storeu_ps(dst + k * dst_stride, r[k]);
+  } else {
+    const __mmask16 mw = static_cast<__mmask16>((1u << width) - 1);
+    for (int k = 0; k < kk; ++k) _mm512_mask_storeu_ps(dst + k * dst_stride, mw, r[k]);
+  }
+}
 
 // Packs rows [i0, i0+mc) x cols [k0, k0+kc) of A into MR-row panels, k-major within a panel; pads with zeros.
 inline void pack_a(Operand<float> A, Eigen::Index i0, Eigen::Index mc, Eigen::Index k0, Eigen::Index kc, float* out) {
   for (Eigen::Index p = 0; p < mc; p += kMR) {
     const Eigen::Index rows = std::min<Eigen::Index>(kMR, mc - p);
-    for (Eigen::Index k = 0; k < kc; ++k) {
-      float* dst = out + (p / kMR) * kc * kMR + k * kMR;
-      const float* src = A.data + (i0 + p) * A.row_stride + (k0 + k) * A.col_stride;
-      Eigen::Index r = 0;
-      for (; r < rows; ++r) dst[r] = src[r * A.row_stride];
-      for (; r < kMR; ++r) dst[r] = 0.0f;
+    float* panel = out + (p / kMR) * kc * kMR;
+    if (A.row_stride == 1) {  // A transposed in memory: each k is up to 14 contiguous values
+      const __mmask16 m = static_cast<__mmask16>((1u << rows) - 1);
+      for (Eigen::Index k = 0; k < kc; ++k)
+        _mm512_mask_storeu_ps(panel + k * kMR, 0x3FFF,
+                              _mm512_maskz_loadu_ps(m, A.data + (i0 + p) + (k0 + k) * A.col_stride));
+    } else if (A.col_stride == 1) {  // rows contiguous along k: transpose 14 x 16 blocks in registers
+      const float* src = A.data + (i0 + p) * A.row_stride + k0;
+      for (Eigen::Index k = 0; k < kc; k += 16)
+        transpose_runs(src + k, A.row_stride, static_cast<int>(rows), static_cast<int>(std::min<Eigen::Index>(16, kc - k)),
+                       panel + k * kMR, kMR, kMR);
+    } else {
+      for (Eigen::Index k = 0; k < kc; ++k) {
+        float* dst = panel + k * kMR;
+        const float* src = A.data + (i0 + p) * A.row_stride + (k0 + k) * A.col_stride;
+        Eigen::Index r = 0;
+        for (; r < rows; ++r) dst[r] = src[r * A.row_stride];
+        for (; r < kMR; ++r) dst[r] = 0.0f;
+      }
     }
   }
 }
@@ -67,49 +325,36 @@ inline void pack_b(Operand<float> B, Eigen::Index k0, Eigen::Index kc, Eigen::In
   for (Eigen::Index q = 0; q < nc; q += kNR) {
     const Eigen::Index cols = std::min<Eigen::Index>(kNR, nc - q);
     float* panel = out + (q / kNR) * kc * kNR;
-    if (B.col_stride == 1 && cols == kNR) {
+    if (B.col_stride == 1) {
+      const __mmask16 m0 = static_cast<__mmask16>(cols >= 16 ? 0xFFFF : (1u << cols) - 1);
+      const __mmask16 m1 = static_cast<__mmask16>(cols >= 32 ? 0xFFFF : cols > 16 ? (1u << (cols - 16)) - 1 : 0);
       for (Eigen::Index k = 0; k < kc; ++k) {
         const float* src = B.data + (k0 + k) * B.row_stride + (j0 + q);
-        _mm512_storeu_ps(panel + k * kNR, _mm512_loadu_ps(src));
-        _mm512_storeu_ps(panel + k * kNR + 16, _mm512_loadu_ps(src + 16));
+        _mm512_store_ps(panel + k * kNR, _mm512_maskz_loadu_ps(m0, src));
+        _mm512_store_ps(panel + k * kNR + 16, _mm512_maskz_loadu_ps(m1, src + 16));
       }
-    } else if (B.row_stride == 1) {  // B transposed in memory: walk each column contiguously
-      for (Eigen::Index c = 0; c < kNR; ++c) {
-        if (c < cols) {
-          const float* src = B.data + k0 + (j0 + q + c) * B.col_stride;
-          for (Eigen::Index k = 0; k < kc; ++k) panel[k * kNR + c] = src[k];
-        } else {
-          for (Eigen::Index k = 0; k < kc; ++k) panel[k * kNR + c] = 0.0f;
-        }
+    } else if (B.row_stride == 1) {  // B transposed in memory: columns contiguous along k, transposed 16 x 16
+      for (int half = 0; half < 2; ++half) {
+        const int lines = static_cast<int>(std::clamp<Eigen::Index>(cols - 16 * half, 0, 16));
+        const float* src = B.data + k0 + (j0 + q + 16 * half) * B.col_stride;
+        for (Eigen::Index k = 0; k < kc; k += 16)
+          transpose_runs(src + k, B.col_stride, lines, static_cast<int>(std::min<Eigen::Index>(16, kc - k)),
+                         panel + k * kNR + 16 * half, kNR, 16);
       }
     } else {
       for (Eigen::Index k = 0; k < kc; ++k)
-        for (Eigen::Index c = 0; c < kNR; ++c)
-          panel[k * kNR + c] = c < cols ? B(k0 + k, j0 + q + c) : 0.0f;
+        for (Eigen::Index c = 0; c < kNR; ++c) panel[k * kNR + c] = c < cols ? B(k0 + k, j0 + q + c) : 0.0f;
     }
   }
 }
 
-// C tile (mr x nr valid of 14 x 32) (+)= Ap panel x Bp panel over kc.
-inline void micro_kernel(Eigen::Index kc, const float* __restrict ap, const float* __restrict bp, float* c,
-                         Eigen::Index ldc, int mr, int nr, bool load_c) {
-  __m512 acc[kMR][2];
-  for (int i = 0; i < kMR; ++i) acc[i][0] = acc[i][1] = _mm512_setzero_ps();
-  for (Eigen::Index k = 0; k < kc; ++k) {
-    const __m512 b0 = _mm512_loadu_ps(bp + k * kNR);
-    const __m512 b1 = _mm512_loadu_ps(bp + k * kNR + 16);
-    const float* a = ap + k * kMR;
-#define PPRL_GEMM_ROW(i)                               \
-  {                                                    \
-    const __m512 av = _mm512_set1_ps(a[i]);            \
-    acc[i][0] = _mm512_fmadd_ps(av, b0, acc[i][0]);    \
-    acc[i][1] = _mm512_fmadd_ps(av, b1, acc[i][1]);    \
-  }
-    PPRL_GEMM_ROW(0) PPRL_GEMM_ROW(1) PPRL_GEMM_ROW(2) PPRL_GEMM_ROW(3) PPRL_GEMM_ROW(4) PPRL_GEMM_ROW(5)
-    PPRL_GEMM_ROW(6) PPRL_GEMM_ROW(7) PPRL_GEMM_ROW(8) PPRL_GEMM_ROW(9) PPRL_GEMM_ROW(10) PPRL_GEMM_ROW(11)
-    PPRL_GEMM_ROW(12) PPRL_GEMM_ROW(13)
-#undef PPRL_GEMM_ROW
-  }
+// Rounds n packed floats to bfloat16 precision in place (the bf16 mode on CPUs without AVX512-BF16).
+inline void round_packed_to_bf16(float* p, Eigen::Index n) {
+  for (Eigen::Index i = 0; i < n; ++i) p[i] = round_to_bf16(p[i]);
+}
+
+// Stores the mr x nr valid part of a 14 x 32 accumulator tile to C (adding C's values when load_c).
+inline void store_tile(__m512 (&acc)[kMR][2], float* c, Eigen::Index ldc, int mr, int nr, bool load_c) {
   if (mr == kMR && nr == kNR) {
     for (int i = 0; i < kMR; ++i) {
       float* row = c + i * ldc;
@@ -135,89 +380,306 @@ inline void micro_kernel(Eigen::Index kc, const float* __restrict ap, const floa
   }
 }
 
-// Per-thread packing buffers (grow once).
-inline std::vector<float>& pack_buffer(int which) {
-  thread_local std::vector<float> buffers[2];
-  return buffers[which];
+#define PPRL_GEMM_ROWS(ROW)                                                                                      \
+  ROW(0) ROW(1) ROW(2) ROW(3) ROW(4) ROW(5) ROW(6) ROW(7) ROW(8) ROW(9) ROW(10) ROW(11) ROW(12) ROW(13)
+
+// C tile (mr x nr valid of 14 x 32) (+)= Ap panel x Bp panel over kc.
+inline void micro_kernel(Eigen::Index kc, const float* __restrict ap, const float* __restrict bp, float* c,
+                         Eigen::Index ldc, int mr, int nr, bool load_c) {
+  __m512 acc[kMR][2];
+  for (int i = 0; i < kMR; ++i) acc[i][0] = acc[i][1] = _mm512_setzero_ps();
+  for (Eigen::Index k = 0; k < kc; ++k) {
+    const __m512 b0 = _mm512_load_ps(bp + k * kNR);
+    const __m512 b1 = _mm512_load_ps(bp + k * kNR + 16);
+    const float* a = ap + k * kMR;
+#define PPRL_GEMM_ROW(i)                            \
+  {                                                 \
+    const __m512 av = _mm512_set1_ps(a[i]);         \
+    acc[i][0] = _mm512_fmadd_ps(av, b0, acc[i][0]); \
+    acc[i][1] = _mm512_fmadd_ps(av, b1, acc[i][1]); \
+  }
+    PPRL_GEMM_ROWS(PPRL_GEMM_ROW)
+#undef PPRL_GEMM_ROW
+  }
+  store_tile(acc, c, ldc, mr, nr, load_c);
 }
 
-inline void gemm_avx512(Eigen::Index M, Eigen::Index N, Eigen::Index K, Operand<float> A, Operand<float> B, float* C,
-                        Eigen::Index ldc, bool accumulate) {
+#if defined(__AVX512BF16__)
+// bf16 panels hold pairs of consecutive k as one 32-bit word (low half k, high half k+1): a KP x MR panel of A
+// and a KP x NR panel of B, KP = ceil(kc / 2), an odd kc padded with a zero k.
+inline std::uint32_t bf16_pair(float lo, float hi) {
+  return static_cast<std::uint32_t>(to_bf16_bits(lo)) | (static_cast<std::uint32_t>(to_bf16_bits(hi)) << 16);
+}
+// dst[c] = pair(r0[c], r1[c]) for c < valid (r1 may be null: a zero k), zeros up to width (a multiple of 16).
+inline void pack_pairs_interleaved(const float* r0, const float* r1, int valid, int width, std::uint32_t* dst) {
+  for (int c = 0; c < width; c += 16) {
+    const int n = std::clamp(valid - c, 0, 16);
+    const __mmask16 m = static_cast<__mmask16>(n >= 16 ? 0xFFFF : (1u << n) - 1);
+    const __m256i lo = reinterpret_cast<__m256i>(_mm512_cvtneps_pbh(_mm512_maskz_loadu_ps(m, r0 + c)));
+    __m512i v = _mm512_cvtepu16_epi32(lo);
+    if (r1) {
+      const __m256i hi = reinterpret_cast<__m256i>(_mm512_cvtneps_pbh(_mm512_maskz_loadu_ps(m, r1 + c)));
+      v = _mm512_or_si512(v, _mm512_slli_epi32(_mm512_cvtepu16_epi32(hi), 16));
+    }
+    if (width - c >= 16)
+      _mm512_storeu_si512(dst + c, v);
+    else
+      _mm512_mask_storeu_epi32(dst + c, static_cast<__mmask16>((1u << (width - c)) - 1), v);
+  }
+}
+// dst[kp * stride] = pair(src[2 kp], src[2 kp + 1]) for the kc contiguous values of src (odd kc: zero last).
+inline void pack_pairs_contiguous(const float* src, Eigen::Index kc, std::uint32_t* dst, Eigen::Index stride) {
+  Eigen::Index k = 0;
+  alignas(64) std::uint32_t words[16];
+  for (; k + 32 <= kc; k += 32) {
+    const __m512bh v = _mm512_cvtne2ps_pbh(_mm512_loadu_ps(src + k + 16), _mm512_loadu_ps(src + k));
+    _mm512_store_si512(words, reinterpret_cast<__m512i>(v));
+    for (int w = 0; w < 16; ++w) dst[(k / 2 + w) * stride] = words[w];
+  }
+  for (; k < kc; k += 2) dst[(k / 2) * stride] = bf16_pair(src[k], k + 1 < kc ? src[k + 1] : 0.0f);
+}
+
+inline void pack_a_bf16(Operand<float> A, Eigen::Index i0, Eigen::Index mc, Eigen::Index k0, Eigen::Index kc,
+                        std::uint32_t* out) {
+  const Eigen::Index kp = (kc + 1) / 2;
+  for (Eigen::Index p = 0; p < mc; p += kMR) {
+    const int rows = static_cast<int>(std::min<Eigen::Index>(kMR, mc - p));
+    std::uint32_t* panel = out + (p / kMR) * kp * kMR;
+    if (A.col_stride == 1) {
+      for (int r = 0; r < rows; ++r) pack_pairs_contiguous(A.data + (i0 + p + r) * A.row_stride + k0, kc, panel + r, kMR);
+      for (int r = rows; r < kMR; ++r)
+        for (Eigen::Index q = 0; q < kp; ++q) panel[q * kMR + r] = 0;
+    } else if (A.row_stride == 1) {
+      alignas(64) std::uint32_t tmp[16];
+      for (Eigen::Index q = 0; q < kp; ++q) {
+        const Eigen::Index k = k0 + 2 * q;
+        const float* r0 = A.data + (i0 + p) + k * A.col_stride;
+        pack_pairs_interleaved(r0, 2 * q + 1 < kc ? r0 + A.col_stride : nullptr, rows, 16, tmp);
+        std::memcpy(panel + q * kMR, tmp, kMR * 4);
+      }
+    } else {
+      for (Eigen::Index q = 0; q < kp; ++q)
+        for (int r = 0; r < kMR; ++r) {
+          const Eigen::Index k = 2 * q;
+          panel[q * kMR + r] =
+              r < rows ? bf16_pair(A(i0 + p + r, k0 + k), k + 1 < kc ? A(i0 + p + r, k0 + k + 1) : 0.0f) : 0u;
+        }
+    }
+  }
+}
+
+inline void pack_b_bf16(Operand<float> B, Eigen::Index k0, Eigen::Index kc, Eigen::Index j0, Eigen::Index nc,
+                        std::uint32_t* out) {
+  const Eigen::Index kp = (kc + 1) / 2;
+  for (Eigen::Index q0 = 0; q0 < nc; q0 += kNR) {
+    const int cols = static_cast<int>(std::min<Eigen::Index>(kNR, nc - q0));
+    std::uint32_t* panel = out + (q0 / kNR) * kp * kNR;
+    if (B.col_stride == 1) {
+      for (Eigen::Index q = 0; q < kp; ++q) {
+        const float* r0 = B.data + (k0 + 2 * q) * B.row_stride + j0 + q0;
+        pack_pairs_interleaved(r0, 2 * q + 1 < kc ? r0 + B.row_stride : nullptr, cols, kNR, panel + q * kNR);
+      }
+    } else if (B.row_stride == 1) {
+      for (int c = 0; c < cols; ++c) pack_pairs_contiguous(B.data + k0 + (j0 + q0 + c) * B.col_stride, kc, panel + c, kNR);
+      for (int c = cols; c < kNR; ++c)
+        for (Eigen::Index q = 0; q < kp; ++q) panel[q * kNR + c] = 0;
+    } else {
+      for (Eigen::Index q = 0; q < kp; ++q)
+        for (int c = 0; c < kNR; ++c) {
+          const Eigen::Index k = 2 * q;
+          panel[q * kNR + c] =
+              c < cols ? bf16_pair(B(k0 + k, j0 + q0 + c), k + 1 < kc ? B(k0 + k + 1, j0 + q0 + c) : 0.0f) : 0u;
+        }
+    }
+  }
+}
+
+// C tile (+)= Ap x Bp over kp pairs of k, with vdpbf16ps (two products of bf16 pairs into each float lane).
+inline void micro_kernel_bf16(Eigen::Index kp, const std::uint32_t* __restrict ap, const std::uint32_t* __restrict bp,
+                              float* c, Eigen::Index ldc, int mr, int nr, bool load_c) {
+  __m512 acc[kMR][2];
+  for (int i = 0; i < kMR; ++i) acc[i][0] = acc[i][1] = _mm512_setzero_ps();
+  for (Eigen::Index q = 0; q < kp; ++q) {
+    const __m512bh b0 = reinterpret_cast<__m512bh>(_mm512_load_si512(bp + q * kNR));
+    const __m512bh b1 = reinterpret_cast<__m512bh>(_mm512_load_si512(bp + q * kNR + 16));
+    const std::uint32_t* a = ap + q * kMR;
+#define PPRL_GEMM_ROW(i)                                                                       \
+  {                                                                                            \
+    const __m512bh av = reinterpret_cast<__m512bh>(_mm512_set1_epi32(static_cast<int>(a[i]))); \
+    acc[i][0] = _mm512_dpbf16_ps(acc[i][0], av, b0);                                           \
+    acc[i][1] = _mm512_dpbf16_ps(acc[i][1], av, b1);                                           \
+  }
+    PPRL_GEMM_ROWS(PPRL_GEMM_ROW)
+#undef PPRL_GEMM_ROW
+  }
+  store_tile(acc, c, ldc, mr, nr, load_c);
+}
+#endif  // __AVX512BF16__
+
+// One thread's product over a region of C: the BLIS loop nest (jc over NC, pc over KC, ic over MC, then the
+// NR and MR panels), with this thread's own packing buffers.
+inline void gemm_region(Eigen::Index M, Eigen::Index N, Eigen::Index K, Operand<float> A, Operand<float> B, float* C,
+                        Eigen::Index ldc, bool accumulate, const GemmBlocking& blk, bool bf16) {
+  AlignedBuffer& abuf = pack_buffer(0);
+  AlignedBuffer& bbuf = pack_buffer(1);
+  // sized by the blocking, not by the shape, so that a thread's buffers never grow again in steady state
+  abuf.reserve(static_cast<std::size_t>(blk.mc * blk.kc));
+  bbuf.reserve(static_cast<std::size_t>(blk.kc * blk.nc));
+#if defined(__AVX512BF16__)
+  const bool dot = bf16;                 // pairs of k per instruction: KC counts 2 k per packed word
+  const Eigen::Index kc_step = dot ? 2 * blk.kc : blk.kc;
+#else
+  const bool dot = false;
+  const Eigen::Index kc_step = blk.kc;
+#endif
+  for (Eigen::Index jc = 0; jc < N; jc += blk.nc) {
+    const Eigen::Index nc = std::min(blk.nc, N - jc);
+    for (Eigen::Index pc = 0; pc < K; pc += kc_step) {
+      const Eigen::Index kc = std::min(kc_step, K - pc);
+      const bool load_c = accumulate || pc > 0;
+      if (dot) {
+#if defined(__AVX512BF16__)
+        pack_b_bf16(B, pc, kc, jc, nc, bbuf.words());
+#endif
+      } else {
+        pack_b(B, pc, kc, jc, nc, bbuf.floats());
+        if (bf16) round_packed_to_bf16(bbuf.floats(), (nc + kNR - 1) / kNR * kNR * kc);
+      }
+      for (Eigen::Index ic = 0; ic < M; ic += blk.mc) {
+        const Eigen::Index mc = std::min(blk.mc, M - ic);
+        if (dot) {
+#if defined(__AVX512BF16__)
+          pack_a_bf16(A, ic, mc, pc, kc, abuf.words());
+#endif
+        } else {
+          pack_a(A, ic, mc, pc, kc, abuf.floats());
+          if (bf16) round_packed_to_bf16(abuf.floats(), (mc + kMR - 1) / kMR * kMR * kc);
+        }
+        const Eigen::Index kdepth = dot ? (kc + 1) / 2 : kc;
+        for (Eigen::Index jr = 0; jr < nc; jr += kNR) {
+          const int nr = static_cast<int>(std::min<Eigen::Index>(kNR, nc - jr));
+          for (Eigen::Index ir = 0; ir < mc; ir += kMR) {
+            const int mr = static_cast<int>(std::min<Eigen::Index>(kMR, mc - ir));
+            float* c = C + (ic + ir) * ldc + jc + jr;
+            if (dot) {
+#if defined(__AVX512BF16__)
+              micro_kernel_bf16(kdepth, abuf.words() + (ir / kMR) * kdepth * kMR, bbuf.words() + (jr / kNR) * kdepth * kNR,
+                                c, ldc, mr, nr, load_c);
+#endif
+            } else {
+              micro_kernel(kdepth, abuf.floats() + (ir / kMR) * kdepth * kMR, bbuf.floats() + (jr / kNR) * kdepth * kNR,
+                           c, ldc, mr, nr, load_c);
+            }
+          }
+        }
+      }
+    }
+  }
+}
+
+/// How C is cut among `threads` threads: a grid of tm row bands x tn column bands (tm * tn <= threads), bands a
+/// multiple of MR rows or NR columns. The grid keeps each region's rows-to-columns ratio closest to one, so that
+/// neither operand is packed by many threads.
+struct ThreadGrid {
+  int tm = 1, tn = 1;
+};
+inline ThreadGrid thread_grid(Eigen::Index M, Eigen::Index N, int threads) {
+  ThreadGrid best;
+  double best_score = -1;
+  for (int tm = 1; tm <= threads; ++tm) {
+    if (threads % tm) continue;
+    const int tn = threads / tm;
+    const Eigen::Index row_tiles = (M + kMR - 1) / kMR, col_tiles = (N + kNR - 1) / kNR;
+    if (tm > row_tiles || tn > col_tiles) continue;
+    const double rows = static_cast<double>(M) / tm, cols = static_cast<double>(N) / tn;
+    const double score = std::min(rows, cols) / std::max(rows, cols);
+    if (score > best_score) {
+      best_score = score;
+      best = {tm, tn};
+    }
+  }
+  return best;
+}
+
+// [start, end) of band b of n bands over `extent`, cut at multiples of `unit`.
+inline std::pair<Eigen::Index, Eigen::Index> band(Eigen::Index extent, int b, int n, Eigen::Index unit) {
+  const Eigen::Index tiles = (extent + unit - 1) / unit;
+  const Eigen::Index t0 = tiles * b / n, t1 = tiles * (b + 1) / n;
+  return {std::min(extent, t0 * unit), std::min(extent, t1 * unit)};
+}
+
+inline void gemm_builtin(Eigen::Index M, Eigen::Index N, Eigen::Index K, Operand<float> A, Operand<float> B, float* C,
+                         Eigen::Index ldc, bool accumulate, bool bf16) {
   if (K == 0) {
     if (!accumulate)
       for (Eigen::Index i = 0; i < M; ++i) std::fill(C + i * ldc, C + i * ldc + N, 0.0f);
     return;
   }
-  std::vector<float>& bpack = pack_buffer(1);
-  bpack.resize(static_cast<std::size_t>(kKC * ((std::min(kNC, N) + kNR - 1) / kNR * kNR)));
-  const Eigen::Index mblocks = (M + kMC - 1) / kMC;
+  const GemmBlocking blk = gemm_blocking();
   [[maybe_unused]] int threads = 1;
 #if defined(PPRL_HAVE_OPENMP) && defined(_OPENMP)
-  // one row block: no parallel region; more: a team of the default size even when there are fewer blocks
-  // (pprl/core/parallel.hpp: a team of another size makes libgomp end and restart pool threads, which allocates)
-  if (!omp_in_parallel() && mblocks > 1) threads = omp_get_max_threads();
+  // a team of the default size, or none (pprl/core/parallel.hpp: a team of another size makes libgomp end and
+  // restart pool threads, which allocates); none for products too small to repay waking the team
+  if (!omp_in_parallel() && static_cast<double>(M) * N * K >= 2.0e6) threads = omp_get_max_threads();
 #endif
-  for (Eigen::Index jc = 0; jc < N; jc += kNC) {
-    const Eigen::Index nc = std::min(kNC, N - jc);
-    for (Eigen::Index pc = 0; pc < K; pc += kKC) {
-      const Eigen::Index kc = std::min(kKC, K - pc);
-      const bool load_c = accumulate || pc > 0;
-      pack_b(B, pc, kc, jc, nc, bpack.data());
-      const float* bp_all = bpack.data();
-      auto do_block = [&](Eigen::Index mb) {
-        const Eigen::Index ic = mb * kMC, mc = std::min(kMC, M - ic);
-        std::vector<float>& apack = pack_buffer(0);
-        if (apack.size() < static_cast<std::size_t>(kMC * kKC)) apack.resize(static_cast<std::size_t>(kMC * kKC));
-        pack_a(A, ic, mc, pc, kc, apack.data());
-        for (Eigen::Index jr = 0; jr < nc; jr += kNR) {
-          const int nr = static_cast<int>(std::min<Eigen::Index>(kNR, nc - jr));
-          const float* bp = bp_all + (jr / kNR) * kc * kNR;
-          for (Eigen::Index ir = 0; ir < mc; ir += kMR) {
-            const int mr = static_cast<int>(std::min<Eigen::Index>(kMR, mc - ir));
-            micro_kernel(kc, apack.data() + (ir / kMR) * kc * kMR, bp, C + (ic + ir) * ldc + jc + jr, ldc, mr, nr,
-                         load_c);
-          }
-        }
-      };
+  const ThreadGrid grid = thread_grid(M, N, threads);
+  if (grid.tm * grid.tn == 1) {
+    gemm_region(M, N, K, A, B, C, ldc, accumulate, blk, bf16);
+    return;
+  }
 #if defined(PPRL_HAVE_OPENMP) && defined(_OPENMP)
-      if (threads > 1) {
 #pragma omp parallel num_threads(threads)
-        {
-          // every thread of the team grows its A panel buffer now, whether or not it gets a block this time,
-          // so that which thread gets which block later never decides whether a call allocates
-          std::vector<float>& apack = pack_buffer(0);
-          if (apack.size() < static_cast<std::size_t>(kMC * kKC)) apack.resize(static_cast<std::size_t>(kMC * kKC));
-#pragma omp for schedule(static)
-          for (Eigen::Index mb = 0; mb < mblocks; ++mb) do_block(mb);
-        }
-        continue;
-      }
-#endif
-      for (Eigen::Index mb = 0; mb < mblocks; ++mb) do_block(mb);
+  {
+    const int t = omp_get_thread_num();
+    // every thread of the team grows its buffers now, whether or not it gets a region, so that which thread
+    // gets which region never decides whether a later call allocates
+    pack_buffer(0).reserve(static_cast<std::size_t>(blk.mc * blk.kc));
+    pack_buffer(1).reserve(static_cast<std::size_t>(blk.kc * blk.nc));
+    if (t < grid.tm * grid.tn) {
+      const auto [i0, i1] = band(M, t / grid.tn, grid.tm, kMR);
+      const auto [j0, j1] = band(N, t % grid.tn, grid.tn, kNR);
+      if (i1 > i0 && j1 > j0)
+        gemm_region(i1 - i0, j1 - j0, K, {A.data + i0 * A.row_stride, A.row_stride, A.col_stride},
+                    {B.data + j0 * B.col_stride, B.row_stride, B.col_stride}, C + i0 * ldc + j0, ldc, accumulate, blk,
+                    bf16);
     }
   }
-}
 #endif
+}
+#undef PPRL_GEMM_ROWS
+#endif  // __AVX512F__
 
 }  // namespace detail
+}  // namespace pprl::nn
+
+#if defined(PPRL_HAVE_ONEDNN)
+#include "pprl/nn/gemm_onednn.hpp"
+#endif
+
+namespace pprl::nn {
 
 /// C[M,N] (row-major with row stride ldc) = A B, or C += A B when accumulate.
 template <class T>
 void gemm(Eigen::Index M, Eigen::Index N, Eigen::Index K, Operand<T> A, Operand<T> B, T* C, Eigen::Index ldc,
           bool accumulate) {
   if (M == 0 || N == 0) return;
-#if defined(__AVX512F__)
   if constexpr (std::is_same_v<T, float>) {
+    const bool bf16 = matmul_precision() == MatmulPrecision::bf16;
+#if defined(PPRL_HAVE_ONEDNN)
+    if (gemm_backend() == GemmBackend::onednn && detail::onednn_gemm(M, N, K, A, B, C, ldc, accumulate, bf16)) return;
+#endif
+#if defined(__AVX512F__)
     // the 14 x 32 micro-kernel pads a thin product to whole tiles (an N = 1 output layer would do 32 times its
     // work): thin shapes go to Eigen's matrix-vector and small-matrix kernels. A long reduction with few
     // columns (the weight gradient of a narrow input layer, K = every point of the batch) stays here: Eigen's
     // blocking buffers for it would come from the heap on every call, and the padding costs little beside K.
     if (M >= 8 && (N >= 16 || (K >= 1024 && M * N * K >= (Eigen::Index(1) << 18)))) {
-      detail::gemm_avx512(M, N, K, A, B, C, ldc, accumulate);
+      detail::gemm_builtin(M, N, K, A, B, C, ldc, accumulate, bf16);
       return;
     }
-  }
 #endif
+    (void)bf16;
+  }
   // Eigen with each operand mapped in its own storage order (a transposed operand is a column-major map), so
   // that its matrix-vector and small-matrix kernels read memory contiguously. Serially: Eigen's own OpenMP GEMM
   // allocates its blocking buffers on every call and opens teams whose size depends on the shape (see

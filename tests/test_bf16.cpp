@@ -1,0 +1,144 @@
+// bf16 mixed precision (set_matmul_precision(MatmulPrecision::bf16)): each layer with products, and the paper's
+// whole encoder, forward and backward, agree with FP32 within the tolerance that 8-bit significands allow, and
+// differ from it (so the bf16 path really ran). Finite differences are checked in double elsewhere: double
+// products never change precision (tests/test_gemm.cpp).
+//
+// Tolerances (largest error relative to the largest FP32 value of the tensor): bf16 rounds each operand with a
+// relative error of at most 2^-9 = 0.2 %; a product's error is a random-walk sum of those, so a single layer
+// stays near 0.3 % and 1 %, and the 3-block encoder's output within 3 % (its gradients within 6 %, since
+// backward multiplies rounded activations and rounded gradients again).
+#include <doctest/doctest.h>
+
+#include "cloud_gen.hpp"
+#include "nn_testing.hpp"
+#include "pprl/encoder/encoder.hpp"
+#include "pprl/nn/gemm.hpp"
+#include "pprl/nn/linear.hpp"
+#include "pprl/nn/transformer.hpp"
+
+using namespace pprl;
+using nn::Mat;
+using nn::MatmulPrecision;
+using nn::Mode;
+
+namespace {
+template <class F>
+auto in_precision(MatmulPrecision p, F&& f) {
+  nn::MatmulPrecisionScope scope(p);
+  return f();
+}
+// With bf16 in force, the products go through bf16 only where the built-in kernel or oneDNN takes them
+// (AVX-512 builds); elsewhere both runs are FP32 and equal.
+constexpr bool bf16_effective() {
+#if defined(__AVX512F__)
+  return true;
+#else
+  return nn::have_onednn();
+#endif
+}
+void check_bf16_close(double err, double tol) {
+  CHECK(err <= tol);
+  if (bf16_effective()) CHECK(err > 1e-5);  // not FP32 in disguise
+}
+}  // namespace
+
+TEST_CASE("bf16: Linear forward, input gradient and weight gradient agree with FP32") {
+  Rng rng(1);
+  nn::Linear<512, 384> lin(rng);
+  Mat<float> x(1000, 512), dy(1000, 384);
+  for (Eigen::Index i = 0; i < x.size(); ++i) x.data()[i] = static_cast<float>(rng.normal());
+  for (Eigen::Index i = 0; i < dy.size(); ++i) dy.data()[i] = static_cast<float>(rng.normal());
+  struct Result {
+    Mat<float> y, dx, dw;
+  };
+  auto run = [&] {
+    Result r{Mat<float>(1000, 384), Mat<float>(1000, 512), Mat<float>()};
+    lin.forward(x, r.y);
+    nn::zero_grad(lin);
+    nn::Out<float> dx(r.dx);
+    lin.backward(x, dy, &dx);
+    r.dw = lin.weight.grad;
+    return r;
+  };
+  const Result fp32 = in_precision(MatmulPrecision::fp32, run), bf16 = in_precision(MatmulPrecision::bf16, run);
+  const double ey = test::rel_error(bf16.y, fp32.y), edx = test::rel_error(bf16.dx, fp32.dx),
+               edw = test::rel_error(bf16.dw, fp32.dw);
+  INFO("y ", ey, " dx ", edx, " dW ", edw);
+  check_bf16_close(ey, 1e-2);
+  check_bf16_close(edx, 1e-2);
+  check_bf16_close(edw, 1e-2);
+}
+
+TEST_CASE("bf16: a transformer block (d 384, 6 heads) forward and backward agree with FP32") {
+  Rng rng(2);
+  nn::TransformerBlock<384, 6, 3> block(rng);
+  const Eigen::Index B = 4, L = 50, N = B * L;
+  Mat<float> x(N, 384), dout(N, 384);
+  for (Eigen::Index i = 0; i < x.size(); ++i) x.data()[i] = static_cast<float>(rng.normal());
+  for (Eigen::Index i = 0; i < dout.size(); ++i) dout.data()[i] = static_cast<float>(rng.normal());
+  struct Result {
+    Mat<float> y, dx, dqkv;
+  };
+  auto run = [&] {
+    Result r{Mat<float>(N, 384), Mat<float>(N, 384), Mat<float>()};
+    decltype(block)::Cache cache;
+    block.forward(x, r.y, B, L, nn::AttentionMask{}, Mode::eval, &cache);
+    nn::zero_grad(block);
+    nn::Out<float> dx(r.dx);
+    block.backward(x, dout, cache, &dx);
+    r.dqkv = block.attn.in_proj_weight.grad;
+    return r;
+  };
+  const Result fp32 = in_precision(MatmulPrecision::fp32, run), bf16 = in_precision(MatmulPrecision::bf16, run);
+  const double ey = test::rel_error(bf16.y, fp32.y), edx = test::rel_error(bf16.dx, fp32.dx),
+               edq = test::rel_error(bf16.dqkv, fp32.dqkv);
+  INFO("y ", ey, " dx ", edx, " dWqkv ", edq);
+  check_bf16_close(ey, 2e-2);
+  check_bf16_close(edx, 3e-2);
+  check_bf16_close(edq, 3e-2);
+}
+
+TEST_CASE("bf16: the paper's encoder (d 384, 3 blocks) forward and parameter gradients agree with FP32") {
+  using Enc = encoder::PointPatchEncoder<encoder::FarthestPointSampler<encoder::Ratio<1, 16>>, encoder::KnnGrouper<32>,
+                                         encoder::MiniPointNet<6, 384>, encoder::Transformer<384, 3, 6, 3>,
+                                         nn::SequencePooling<384>, 47, encoder::ReferencePadding<0>>;
+  Rng rng(3);
+  Enc enc(rng);
+  const auto batch = test::make_uniform_batch<6>({800, 640, 720, 800}, 5);
+  Mat<float> state = Mat<float>::Random(4, 47), R = Mat<float>::Random(4, 768);
+  struct Result {
+    Mat<float> out;
+    std::vector<Mat<float>> grads;
+    std::vector<std::string> names;
+  };
+  auto run = [&] {
+    Result r{Mat<float>(4, 768), {}, {}};
+    Enc::Cache cache;
+    enc.forward(batch.view(), state, r.out, Mode::eval, &cache);
+    nn::zero_grad(enc);
+    enc.backward(R, cache);
+    enc.for_each_param([&](const std::string& name, nn::Param<float>& p) {
+      r.grads.push_back(p.grad);
+      r.names.push_back(name);
+    });
+    return r;
+  };
+  const Result fp32 = in_precision(MatmulPrecision::fp32, run), bf16 = in_precision(MatmulPrecision::bf16, run);
+  const double eout = test::rel_error(bf16.out, fp32.out);
+  INFO("output: relative error ", eout);
+  check_bf16_close(eout, 3e-2);
+  REQUIRE(bf16.grads.size() == fp32.grads.size());
+  // relative to each gradient's own scale, floored at 1e-3 of the largest gradient: a gradient that is zero in
+  // exact arithmetic (the pooling logit's bias: softmax ignores a constant) is round-off in both runs
+  double global = 0;
+  for (const auto& g : fp32.grads) global = std::max(global, static_cast<double>(g.cwiseAbs().maxCoeff()));
+  double worst = 0;
+  std::size_t worst_at = 0;
+  for (std::size_t i = 0; i < fp32.grads.size(); ++i) {
+    const double scale = std::max(static_cast<double>(fp32.grads[i].cwiseAbs().maxCoeff()), 1e-3 * global);
+    const double e = (bf16.grads[i] - fp32.grads[i]).cwiseAbs().maxCoeff() / scale;
+    if (e > worst) worst = e, worst_at = i;
+  }
+  INFO("worst parameter gradient ", fp32.names[worst_at], ": relative error ", worst);
+  check_bf16_close(worst, 6e-2);
+}
