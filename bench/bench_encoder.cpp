@@ -10,6 +10,7 @@
 
 #include "pprl/aux/reconstruction.hpp"
 #include "cpu_info.hpp"  // the CPU model and ISA extensions in the run's context
+#include "gemm_mode.hpp"   // the "gemm" argument: backend and matmul precision
 
 #if defined(_OPENMP)
 #include <omp.h>
@@ -64,6 +65,7 @@ CloudBatch<6> make_batch(Index B, std::uint64_t seed) {
 
 void BM_encoder_forward_batch1(benchmark::State& state) {
   set_threads(static_cast<int>(state.range(0)));
+  const bench::GemmMode mode(state, state.range(1));
   Rng rng(1);
   Encoder enc(rng, 2);
   const auto batch = make_batch(1, 3);
@@ -80,6 +82,7 @@ void BM_encoder_forward_batch1(benchmark::State& state) {
 void BM_encoder_forward_backward(benchmark::State& state) {
   const Index B = state.range(0);
   set_threads(static_cast<int>(state.range(1)));
+  const bench::GemmMode mode(state, state.range(2));
   Rng rng(1);
   Encoder enc(rng, 2);
   const auto batch = make_batch(B, 3);
@@ -101,6 +104,7 @@ void BM_encoder_forward_backward(benchmark::State& state) {
 void run_aux_step(benchmark::State& state, bool with_embedding) {
   const Index B = state.range(0);
   set_threads(static_cast<int>(state.range(1)));
+  const bench::GemmMode mode(state, state.range(2));
   Rng rng(1);
   AuxEncoder model(rng, 2);  // the reference's dropout 0.1
   const auto batch = make_batch(B, 3);
@@ -126,15 +130,15 @@ void BM_aux_loss_forward_backward(benchmark::State& state) { run_aux_step(state,
 
 }  // namespace
 
-BENCHMARK(BM_encoder_forward_batch1)->Arg(1)->Arg(2)->ArgNames({"threads"})->UseRealTime()
-    ->Unit(benchmark::kMillisecond);
-BENCHMARK(BM_encoder_forward_backward)->ArgsProduct({{128, 512}, {1, 2}})->ArgNames({"B", "threads"})
+BENCHMARK(BM_encoder_forward_batch1)->ArgsProduct({{1, 2}, bench::gemm_modes()})->ArgNames({"threads", "gemm"})
     ->UseRealTime()->Unit(benchmark::kMillisecond);
+BENCHMARK(BM_encoder_forward_backward)->ArgsProduct({{128, 512}, {1, 2}, bench::gemm_modes()})
+    ->ArgNames({"B", "threads", "gemm"})->UseRealTime()->Unit(benchmark::kMillisecond);
 
-BENCHMARK(BM_aux_forward_backward)->ArgsProduct({{128}, {1, 2}})->ArgNames({"B", "threads"})->UseRealTime()
-    ->Unit(benchmark::kMillisecond);
+BENCHMARK(BM_aux_forward_backward)->ArgsProduct({{128}, {1, 2}, bench::gemm_modes()})
+    ->ArgNames({"B", "threads", "gemm"})->UseRealTime()->Unit(benchmark::kMillisecond);
 
-BENCHMARK(BM_aux_loss_forward_backward)->ArgsProduct({{128}, {1, 2}})->ArgNames({"B", "threads"})->UseRealTime()
-    ->Unit(benchmark::kMillisecond);
+BENCHMARK(BM_aux_loss_forward_backward)->ArgsProduct({{128}, {1, 2}, bench::gemm_modes()})
+    ->ArgNames({"B", "threads", "gemm"})->UseRealTime()->Unit(benchmark::kMillisecond);
 
 BENCHMARK_MAIN();

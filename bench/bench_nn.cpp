@@ -1,11 +1,13 @@
 // Neural building blocks: one transformer block (d 384, 6 heads, MLP ratio 3, the reference style) forward and
 // forward+backward on B x 50 tokens, and Linear(512 -> 512) on 256 x 1600 rows, in GFLOP/s (the FLOP counts are
 // those of the layer's matrix products: 2 per multiply-accumulate, backward twice the forward). The PyTorch peer
-// is bench/torch_nn.py, run in the same session. Threads: the benchmark's last argument (OpenMP / Eigen).
+// is bench/torch_nn.py, run in the same session. Threads: the benchmark's "threads" argument (OpenMP / Eigen);
+// "gemm": the backend and matmul precision (bench/gemm_mode.hpp).
 #include <benchmark/benchmark.h>
 
 #include "pprl/nn.hpp"
 #include "cpu_info.hpp"  // the CPU model and ISA extensions in the run's context
+#include "gemm_mode.hpp"
 
 #if defined(_OPENMP)
 #include <omp.h>
@@ -41,6 +43,7 @@ Mat<float> random_mat(Eigen::Index r, Eigen::Index c, std::uint64_t seed) {
 
 void BM_block_forward(benchmark::State& state) {
   const Eigen::Index B = state.range(0);
+  const bench::GemmMode mode(state, state.range(2));
   set_threads(static_cast<int>(state.range(1)));
   Rng rng(1);
   Block block(rng);
@@ -57,6 +60,7 @@ void BM_block_forward(benchmark::State& state) {
 
 void BM_block_forward_backward(benchmark::State& state) {
   const Eigen::Index B = state.range(0);
+  const bench::GemmMode mode(state, state.range(2));
   set_threads(static_cast<int>(state.range(1)));
   Rng rng(1);
   Block block(rng);
@@ -81,6 +85,7 @@ void BM_block_forward_backward(benchmark::State& state) {
 void BM_linear_forward(benchmark::State& state) {
   const Eigen::Index rows = 256 * 1600;
   set_threads(static_cast<int>(state.range(0)));
+  const bench::GemmMode mode(state, state.range(1));
   Rng rng(1);
   Linear<512, 512, float> lin(rng);
   const Mat<float> x = random_mat(rows, 512, 2);
@@ -97,6 +102,7 @@ void BM_linear_forward(benchmark::State& state) {
 void BM_linear_forward_backward(benchmark::State& state) {
   const Eigen::Index rows = 256 * 1600;
   set_threads(static_cast<int>(state.range(0)));
+  const bench::GemmMode mode(state, state.range(1));
   Rng rng(1);
   Linear<512, 512, float> lin(rng);
   const Mat<float> x = random_mat(rows, 512, 2), dy = random_mat(rows, 512, 3);
@@ -118,12 +124,13 @@ void BM_linear_forward_backward(benchmark::State& state) {
 
 }  // namespace
 
-BENCHMARK(BM_block_forward)->ArgsProduct({{128, 512}, {1, 2}})->ArgNames({"B", "threads"})->UseRealTime()
-    ->Unit(benchmark::kMillisecond);
-BENCHMARK(BM_block_forward_backward)->ArgsProduct({{128, 512}, {1, 2}})->ArgNames({"B", "threads"})->UseRealTime()
-    ->Unit(benchmark::kMillisecond);
-BENCHMARK(BM_linear_forward)->Arg(1)->Arg(2)->ArgNames({"threads"})->UseRealTime()->Unit(benchmark::kMillisecond);
-BENCHMARK(BM_linear_forward_backward)->Arg(1)->Arg(2)->ArgNames({"threads"})->UseRealTime()
-    ->Unit(benchmark::kMillisecond);
+BENCHMARK(BM_block_forward)->ArgsProduct({{128, 512}, {1, 2}, bench::gemm_modes()})
+    ->ArgNames({"B", "threads", "gemm"})->UseRealTime()->Unit(benchmark::kMillisecond);
+BENCHMARK(BM_block_forward_backward)->ArgsProduct({{128, 512}, {1, 2}, bench::gemm_modes()})
+    ->ArgNames({"B", "threads", "gemm"})->UseRealTime()->Unit(benchmark::kMillisecond);
+BENCHMARK(BM_linear_forward)->ArgsProduct({{1, 2}, bench::gemm_modes()})->ArgNames({"threads", "gemm"})
+    ->UseRealTime()->Unit(benchmark::kMillisecond);
+BENCHMARK(BM_linear_forward_backward)->ArgsProduct({{1, 2}, bench::gemm_modes()})->ArgNames({"threads", "gemm"})
+    ->UseRealTime()->Unit(benchmark::kMillisecond);
 
 BENCHMARK_MAIN();

@@ -6,6 +6,7 @@
 // validation MSE is measured in evaluation mode on 128 fixed clouds in mixed-size batches of 32.
 //
 // Usage: padding_study --padding masked|reference [--steps S] [--seed S] [--batch B] [--eval-every E]
+//                      [--precision fp32|bf16]   (the matmul precision: bf16 operands, float accumulation)
 // Prints CSV: step,train_mse,val_mse.
 #include <cstdio>
 #include <cstdlib>
@@ -131,8 +132,16 @@ int main(int argc, char** argv) {
     else if (a == "--seed") seed = std::stoull(next("--seed"));
     else if (a == "--batch") batch = std::stol(next("--batch"));
     else if (a == "--eval-every") eval_every = std::stoi(next("--eval-every"));
-    else {
-      std::fprintf(stderr, "usage: padding_study --padding masked|reference [--steps S] [--seed S] [--batch B] [--eval-every E]\n");
+    else if (a == "--precision") {
+      try {
+        nn::set_matmul_precision(nn::parse_matmul_precision(next("--precision")));
+      } catch (const std::invalid_argument& e) {
+        std::fprintf(stderr, "padding_study: %s\n", e.what());
+        return 2;
+      }
+    } else {
+      std::fprintf(stderr, "usage: padding_study --padding masked|reference [--steps S] [--seed S] [--batch B] [--eval-every E] "
+                   "[--precision fp32|bf16]\n");
       return 2;
     }
   }

@@ -36,7 +36,8 @@ struct Args {
   std::fprintf(code ? stderr : stdout,
                "usage: train [--task reach|push|open_drawer] [--encoder pprl|aux|pointnet] [--steps N] [--seed S]\n"
                "             [--out DIR] [--resume] [--envs N] [--camera PIXELS] [--max-points N] [--frame world|base|camera]\n"
-               "             [--warmup N] [--eval-episodes N] [--eval-every N] [--checkpoint-every N] [--quiet]\n");
+               "             [--warmup N] [--eval-episodes N] [--eval-every N] [--checkpoint-every N] [--precision fp32|bf16]\n"
+               "             [--quiet]\n");
   std::exit(code);
 }
 
@@ -66,6 +67,7 @@ Args parse(int argc, char** argv) {
     else if (k == "--eval-episodes") a.eval_episodes = std::stoi(value());
     else if (k == "--eval-every") a.eval_every = std::stoll(value());
     else if (k == "--checkpoint-every") a.checkpoint_every = std::stoll(value());
+    else if (k == "--precision") pprl::nn::set_matmul_precision(pprl::nn::parse_matmul_precision(value()));
     else if (k == "--help" || k == "-h") usage(0);
     else {
       std::fprintf(stderr, "train: unknown option '%s'\n", k.c_str());

@@ -50,10 +50,12 @@ Args parse(int argc, char** argv) {
     else if (k == "--eval-episodes") a.eval_episodes = std::stoi(value());
     else if (k == "--eval-every") a.eval_every = std::stoll(value());
     else if (k == "--envs") a.envs = std::stoi(value());
+    else if (k == "--precision") nn::set_matmul_precision(nn::parse_matmul_precision(value()));
     else {
       std::fprintf(stderr,
                    "usage: train_pendulum [--encoder state|state-rltools|pprl|pprl-ref|aux|pointnet] [--steps N] "
-                   "[--seed S] [--out DIR] [--resume] [--eval-episodes N] [--eval-every N] [--envs N] [--quiet]\n");
+                   "[--seed S] [--out DIR] [--resume] [--eval-episodes N] [--eval-every N] [--envs N] "
+                   "[--precision fp32|bf16] [--quiet]\n");
       std::exit(k == "--help" || k == "-h" ? 0 : 2);
     }
   }

@@ -22,7 +22,7 @@ endforeach()
 # With the oneDNN backend compiled in, the float-product tests run a second time on it (the backend is chosen
 # at run time from PPRL_GEMM_BACKEND): the same assertions and PyTorch fixtures hold for both.
 if(PPRL_WITH_ONEDNN)
-  foreach(name IN ITEMS test_gemm test_nn_torch test_encoder test_encoder_torch test_aux test_aux_torch)
+  foreach(name IN ITEMS test_gemm test_bf16 test_nn_torch test_encoder test_encoder_torch test_aux test_aux_torch)
     add_test(NAME ${name}_onednn COMMAND ${name})
     set_tests_properties(${name}_onednn PROPERTIES ENVIRONMENT "PPRL_GEMM_BACKEND=onednn")
   endforeach()

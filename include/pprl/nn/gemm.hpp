@@ -88,6 +88,12 @@ enum class MatmulPrecision { fp32, bf16 };
 
 inline const char* to_string(GemmBackend b) { return b == GemmBackend::builtin ? "builtin" : "onednn"; }
 inline const char* to_string(MatmulPrecision p) { return p == MatmulPrecision::fp32 ? "fp32" : "bf16"; }
+/// "fp32" or "bf16" (a program's --precision option); anything else throws std::invalid_argument.
+inline MatmulPrecision parse_matmul_precision(const std::string& s) {
+  if (s == "fp32") return MatmulPrecision::fp32;
+  if (s == "bf16") return MatmulPrecision::bf16;
+  throw std::invalid_argument("matmul precision must be fp32 or bf16, got '" + s + "'");
+}
 
 /// Whether this build can use oneDNN (compiled with PPRL_HAVE_ONEDNN).
 constexpr bool have_onednn() {
