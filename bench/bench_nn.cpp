@@ -5,6 +5,8 @@
 // "gemm": the backend and matmul precision (bench/gemm_mode.hpp).
 #include <benchmark/benchmark.h>
 
+#include <vector>
+
 #include "pprl/nn.hpp"
 #include "cpu_info.hpp"  // the CPU model and ISA extensions in the run's context
 #include "gemm_mode.hpp"
@@ -82,6 +84,43 @@ void BM_block_forward_backward(benchmark::State& state) {
                                                  benchmark::Counter::kIsIterationInvariantRate);
 }
 
+// The block's large products alone (q/k/v, output projection, MLP up and down: forward, input gradient and
+// weight gradient of each, the shapes BM_block_forward_backward runs): its time against the whole block's is the
+// share of the non-GEMM work (norms, GELU, softmax and the per-head attention products, dropout, copies).
+void BM_block_gemms_only(benchmark::State& state) {
+  const Eigen::Index N = state.range(0) * L;
+  set_threads(static_cast<int>(state.range(1)));
+  const bench::GemmMode mode(state, state.range(2));
+  constexpr int Hd = R * D;
+  struct Layer {
+    int in, out;
+  };
+  const Layer layers[] = {{D, 3 * D}, {D, D}, {D, Hd}, {Hd, D}};
+  std::vector<Mat<float>> x, w, y, dw;
+  for (const Layer& l : layers) {
+    x.push_back(random_mat(N, l.in, 2));
+    w.push_back(random_mat(l.out, l.in, 3));
+    y.push_back(random_mat(N, l.out, 4));
+    dw.push_back(Mat<float>::Zero(l.out, l.in));
+  }
+  Mat<float> dx(N, Hd);
+  auto run = [&] {
+    for (std::size_t i = 0; i < x.size(); ++i) {
+      matmul_nt<float>(x[i], w[i], y[i]);                    // forward
+      matmul_tn<float>(y[i], x[i], dw[i], true);             // weight gradient (y stands in for dy)
+      auto dxi = dx.leftCols(layers[i].in);
+      matmul_nn<float>(y[i], w[i], dxi);                     // input gradient
+    }
+  };
+  run();
+  for (auto _ : state) {
+    run();
+    benchmark::DoNotOptimize(dx.data());
+  }
+  state.counters["GFLOP/s"] = benchmark::Counter(3.0 * 2.0 * N * Block::linear_macs_per_token() * 1e-9,
+                                                 benchmark::Counter::kIsIterationInvariantRate);
+}
+
 void BM_linear_forward(benchmark::State& state) {
   const Eigen::Index rows = 256 * 1600;
   set_threads(static_cast<int>(state.range(0)));
@@ -127,6 +166,8 @@ void BM_linear_forward_backward(benchmark::State& state) {
 BENCHMARK(BM_block_forward)->ArgsProduct({{128, 512}, {1, 2}, bench::gemm_modes()})
     ->ArgNames({"B", "threads", "gemm"})->UseRealTime()->Unit(benchmark::kMillisecond);
 BENCHMARK(BM_block_forward_backward)->ArgsProduct({{128, 512}, {1, 2}, bench::gemm_modes()})
+    ->ArgNames({"B", "threads", "gemm"})->UseRealTime()->Unit(benchmark::kMillisecond);
+BENCHMARK(BM_block_gemms_only)->ArgsProduct({{128}, {1, 2}, bench::gemm_modes()})
     ->ArgNames({"B", "threads", "gemm"})->UseRealTime()->Unit(benchmark::kMillisecond);
 BENCHMARK(BM_linear_forward)->ArgsProduct({{1, 2}, bench::gemm_modes()})->ArgNames({"threads", "gemm"})
     ->UseRealTime()->Unit(benchmark::kMillisecond);

@@ -6,6 +6,9 @@
 #include <benchmark/benchmark.h>
 
 #include <fstream>
+
+#include "pprl/core/cpu.hpp"
+#include "pprl/nn/gemm.hpp"
 #include <set>
 #include <sstream>
 #include <string>
@@ -87,12 +90,23 @@ inline std::string compiled_isa() {
   return s.empty() ? "baseline" : s;
 }
 
-/// Adds cpu_model, cpu_isa and compiled_isa to the benchmark context.
+/// Adds cpu_model, cpu_isa, compiled_isa, the cache sizes, the GEMM blocking and backends, and AMX's state to
+/// the benchmark context.
 inline bool add_cpu_context() {
   const CpuInfo info = read_cpu_info();
   benchmark::AddCustomContext("cpu_model", info.model);
   benchmark::AddCustomContext("cpu_isa", info.isa);
   benchmark::AddCustomContext("compiled_isa", compiled_isa());
+  // what the products will use: the caches the blocking came from, the blocking, AMX availability
+  const cpu::CacheSizes c = cpu::cache_sizes();
+  benchmark::AddCustomContext("caches_l1d_l2_l3", std::to_string(c.l1d >> 10) + " KiB / " + std::to_string(c.l2 >> 10) +
+                                                      " KiB / " + std::to_string(c.l3 >> 20) + " MiB");
+  const nn::GemmBlocking b = nn::gemm_blocking();
+  benchmark::AddCustomContext("gemm_blocking_mc_kc_nc",
+                              std::to_string(b.mc) + " / " + std::to_string(b.kc) + " / " + std::to_string(b.nc));
+  benchmark::AddCustomContext("gemm_backends", nn::have_onednn() ? "builtin onednn" : "builtin");
+  benchmark::AddCustomContext("amx", cpu::cpu_has_amx_bf16() ? (cpu::request_amx() ? "granted" : "refused by the OS")
+                                                             : "not on this CPU");
   return true;
 }
 

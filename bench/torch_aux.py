@@ -21,6 +21,7 @@ Prints each repetition and the median over --reps (after one warm-up iteration),
     OPENBLAS_CORETYPE=Cooperlake /usr/bin/python3 bench/torch_aux.py --threads 1 --reps 3
 """
 import argparse
+import contextlib
 import os
 import statistics
 import sys
@@ -41,7 +42,9 @@ def main():
     ap.add_argument("--warmup", type=int, default=1)
     ap.add_argument("--aux-only", action="store_true",
                     help="time the reconstruction alone (no RL embedding), forward + backward of the aux loss")
+    ap.add_argument("--bf16", action="store_true", help="torch.autocast(cpu, bfloat16) around the forwards")
     args = ap.parse_args()
+    prec = (lambda: torch.autocast("cpu", dtype=torch.bfloat16)) if args.bf16 else contextlib.nullcontext
     torch.set_num_threads(args.threads)
     torch.manual_seed(0)
     B = args.batch
@@ -52,16 +55,19 @@ def main():
     pts, centres, centre_offsets, groups, state = torch_encoder.make_inputs(B, 2)
     g = torch.randn(B, 2 * aux.D)
     print(f"torch {torch.__version__}, threads {torch.get_num_threads()}, B {B}, params {n_params}, "
-          f"patches {len(centres)} ({len(centres) // B} per cloud), dropout 0.1, train mode")
+          f"patches {len(centres)} ({len(centres) // B} per cloud), dropout 0.1, train mode, "
+          f"{'bf16 autocast' if args.bf16 else 'fp32'}")
 
     def step():
         model.zero_grad(set_to_none=False)
-        r = aux.aux_forward(model, pts, centres, centre_offsets, groups)
+        with prec():
+            r = aux.aux_forward(model, pts, centres, centre_offsets, groups)
+            if not args.aux_only:
+                emb, _ = model(pts, centres, centre_offsets, groups, state=state, padding_value=aux.PADDING)
         if args.aux_only:
-            r["loss"].backward()
+            r["loss"].float().backward()
         else:
-            emb, _ = model(pts, centres, centre_offsets, groups, state=state, padding_value=aux.PADDING)
-            ((emb * g).sum() + r["loss"]).backward()
+            ((emb.float() * g).sum() + r["loss"].float()).backward()
         return r["loss"].item()
 
     for i in range(args.warmup):

@@ -8,6 +8,7 @@ figures include its FPS and kNN). Medians.
     OPENBLAS_CORETYPE=Cooperlake /usr/bin/python3 bench/torch_encoder.py --threads 1
 """
 import argparse
+import contextlib
 import os
 import statistics
 import sys
@@ -47,14 +48,19 @@ def main():
     ap.add_argument("--threads", type=int, default=1)
     ap.add_argument("--batches", type=int, nargs="*", default=[128, 512])
     ap.add_argument("--reps", type=int, default=3)
+    ap.add_argument("--bf16", action="store_true", help="torch.autocast(cpu, bfloat16) around the forwards")
     args = ap.parse_args()
+
+    def prec():
+        return torch.autocast("cpu", dtype=torch.bfloat16) if args.bf16 else contextlib.nullcontext()
+
     torch.set_num_threads(args.threads)
     torch.manual_seed(0)
     model = ref.Encoder(6, 47)
-    print(f"torch {torch.__version__}, threads {torch.get_num_threads()}")
+    print(f"torch {torch.__version__}, threads {torch.get_num_threads()}, {'bf16 autocast' if args.bf16 else 'fp32'}")
     inp = make_inputs(1, 1)
     model.eval()
-    with torch.no_grad():
+    with torch.no_grad(), prec():
         t = timeit(lambda: model(*inp[:4], state=inp[4]), 20, warmup=3)
     print(f"encoder_forward_batch1: {t * 1e3:.2f} ms")
     model.train()
@@ -64,8 +70,9 @@ def main():
 
         def fb():
             model.zero_grad(set_to_none=False)
-            out, _ = model(*inp[:4], state=inp[4])
-            out.backward(g)
+            with prec():
+                out, _ = model(*inp[:4], state=inp[4])
+            out.float().backward(g)
 
         reps = args.reps if B <= 128 else 1
         t = timeit(fb, reps, warmup=1 if B <= 128 else 0)

@@ -5,8 +5,11 @@ with the same FLOP counts as the C++ benchmark. Medians over repetitions.
 
 Run with Debian's torch and its fastest OpenBLAS kernels on this CPU, for this command alone:
     OPENBLAS_CORETYPE=Cooperlake /usr/bin/python3 bench/torch_nn.py --threads 1
+--bf16: PyTorch's own mixed precision, torch.autocast("cpu", dtype=torch.bfloat16), around every forward (the
+peer of pprl's bf16 matmul precision).
 """
 import argparse
+import contextlib
 import statistics
 import time
 
@@ -54,16 +57,21 @@ def main():
     ap = argparse.ArgumentParser()
     ap.add_argument("--threads", type=int, default=1)
     ap.add_argument("--reps", type=int, default=5)
+    ap.add_argument("--bf16", action="store_true", help="torch.autocast(cpu, bfloat16) around the forwards")
     args = ap.parse_args()
+
+    def prec():
+        return torch.autocast("cpu", dtype=torch.bfloat16) if args.bf16 else contextlib.nullcontext()
+
     torch.set_num_threads(args.threads)
     torch.manual_seed(0)
     block = Block()
-    print(f"torch {torch.__version__}, threads {torch.get_num_threads()}")
+    print(f"torch {torch.__version__}, threads {torch.get_num_threads()}, {'bf16 autocast' if args.bf16 else 'fp32'}")
     for B in (128, 512):
         x = torch.randn(B, L, D)
         dy = torch.randn(B, L, D)
         block.eval()
-        with torch.no_grad():
+        with torch.no_grad(), prec():
             t = timeit(lambda: block(x), args.reps)
         print(f"block_forward B={B}: {t * 1e3:.2f} ms, {block_flops(B * L) / t * 1e-9:.1f} GFLOP/s")
         block.train()
@@ -72,14 +80,16 @@ def main():
         def fb():
             block.zero_grad(set_to_none=False)
             xg.grad = None
-            block(xg).backward(dy)
+            with prec():
+                y = block(xg)
+            y.float().backward(dy)
 
         t = timeit(fb, args.reps)
         print(f"block_forward_backward B={B}: {t * 1e3:.2f} ms, {3 * block_flops(B * L) / t * 1e-9:.1f} GFLOP/s")
     rows = 256 * 1600
     lin = nn.Linear(512, 512)
     x = torch.randn(rows, 512)
-    with torch.no_grad():
+    with torch.no_grad(), prec():
         t = timeit(lambda: lin(x), args.reps)
     print(f"linear_forward: {t * 1e3:.1f} ms, {2 * rows * 512 * 512 / t * 1e-9:.1f} GFLOP/s")
     xg = x.clone().requires_grad_(True)
@@ -88,7 +98,9 @@ def main():
     def lfb():
         lin.zero_grad(set_to_none=False)
         xg.grad = None
-        lin(xg).backward(dy)
+        with prec():
+            y = lin(xg)
+        y.float().backward(dy)
 
     t = timeit(lfb, args.reps)
     print(f"linear_forward_backward: {t * 1e3:.1f} ms, {6 * rows * 512 * 512 / t * 1e-9:.1f} GFLOP/s")

@@ -219,6 +219,12 @@ TEST_CASE("the paper's encoder allocates nothing in steady state (acting and tra
     omp_set_num_threads(saved);
   }
 #endif
+  // bf16 matmul precision: the same packing buffers, so the same guarantee (the built-in backend; oneDNN's
+  // primitives manage their own memory)
+  if (nn::gemm_backend() == nn::GemmBackend::builtin) {
+    nn::MatmulPrecisionScope bf16(nn::MatmulPrecision::bf16);
+    check_encoder_steady_state(enc, "bf16");
+  }
 }
 
 TEST_CASE("the counter sees an allocation") {

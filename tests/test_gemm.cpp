@@ -7,6 +7,7 @@
 
 #include <cmath>
 #include <cstdlib>
+#include <fstream>
 #include <limits>
 #include <string>
 #include <tuple>
@@ -234,4 +235,20 @@ TEST_CASE("gemm backends: the environment's choice, refusals, and oneDNN against
       check_all_layouts(M, N, K, rng, bf16);
     }
   }
+}
+
+TEST_CASE("cpu: AMX is reported as /proc/cpuinfo lists it, asked for only where present, and the answer is stable") {
+  const bool has = cpu::cpu_has_amx_bf16();
+  std::ifstream in("/proc/cpuinfo");
+  if (in) {
+    std::string line;
+    while (std::getline(in, line) && line.rfind("flags", 0) != 0) {
+    }
+    const bool listed = line.find(" amx_bf16") != std::string::npos && line.find(" amx_tile") != std::string::npos;
+    CHECK(has == listed);  // Linux lists the AMX flags only when it also enables their state
+  }
+  const bool granted = cpu::request_amx();
+  if (!has) CHECK_FALSE(granted);  // the clean fallback: no tiles, no request, no AMX path
+  CHECK(cpu::request_amx() == granted);
+  MESSAGE("AMX-BF16: " + std::string(has ? (granted ? "granted" : "refused") : "not on this CPU"));
 }
