@@ -250,5 +250,6 @@ TEST_CASE("cpu: AMX is reported as /proc/cpuinfo lists it, asked for only where 
   const bool granted = cpu::request_amx();
   if (!has) CHECK_FALSE(granted);  // the clean fallback: no tiles, no request, no AMX path
   CHECK(cpu::request_amx() == granted);
-  MESSAGE("AMX-BF16: " + std::string(has ? (granted ? "granted" : "refused") : "not on this CPU"));
+  const std::string amx = has ? (granted ? "granted" : "refused") : "not on this CPU";
+  MESSAGE("AMX-BF16: ", amx);
 }
