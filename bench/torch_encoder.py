@@ -60,7 +60,9 @@ def main():
     print(f"torch {torch.__version__}, threads {torch.get_num_threads()}, {'bf16 autocast' if args.bf16 else 'fp32'}")
     inp = make_inputs(1, 1)
     model.eval()
-    with torch.no_grad(), prec():
+    # eval + no_grad takes nn.MultiheadAttention's fused fast path, which fails under autocast in torch 1.13
+    # ("expected scalar type BFloat16"): in bf16 the batch-1 forward keeps grad mode on (eval mode, same maths)
+    with (contextlib.nullcontext() if args.bf16 else torch.no_grad()), prec():
         t = timeit(lambda: model(*inp[:4], state=inp[4]), 20, warmup=3)
     print(f"encoder_forward_batch1: {t * 1e3:.2f} ms")
     model.train()

@@ -70,7 +70,9 @@ def main():
     for B in (128, 512):
         x = torch.randn(B, L, D)
         dy = torch.randn(B, L, D)
-        block.eval()
+        # eval + no_grad takes nn.MultiheadAttention's fused fast path, which fails under autocast in torch 1.13
+        # ("expected scalar type BFloat16"): in bf16 the forward runs in train mode (no dropout here, same maths)
+        block.train(args.bf16)
         with torch.no_grad(), prec():
             t = timeit(lambda: block(x), args.reps)
         print(f"block_forward B={B}: {t * 1e3:.2f} ms, {block_flops(B * L) / t * 1e-9:.1f} GFLOP/s")
