@@ -15,7 +15,8 @@ for arg in "$@"; do
 done
 pkgs=(build-essential cmake ninja-build pkg-config
       libeigen3-dev xtl-dev libxsimd-dev libboost-dev doctest-dev libbenchmark-dev libnanoflann-dev
-      libdnnl-dev  # oneDNN, the optional GEMM backend (PPRL_WITH_ONEDNN), which the tests also run on
+      libdnnl-dev ocl-icd-opencl-dev  # oneDNN, the optional GEMM backend (PPRL_WITH_ONEDNN), which the tests also
+      # run on; its CMake config requires OpenCL (Debian builds it with the OpenCL GPU runtime), only Recommended
       clang libclang-rt-14-dev)  # clang++ with libFuzzer and its sanitizers, for scripts/fuzz.sh
 if [ "$want_examples" = 1 ]; then
   pkgs+=(libdart-dev libdart-collision-bullet-dev libdart-utils-urdf-dev libdart-utils-dev libdart-external-ikfast-dev)

@@ -29,11 +29,11 @@ auto in_precision(MatmulPrecision p, F&& f) {
 }
 // With bf16 in force, the products go through bf16 only where the built-in kernel or oneDNN takes them
 // (AVX-512 builds); elsewhere both runs are FP32 and equal.
-constexpr bool bf16_effective() {
+bool bf16_effective() {
 #if defined(__AVX512F__)
   return true;
 #else
-  return nn::have_onednn();
+  return nn::gemm_backend() == nn::GemmBackend::onednn;
 #endif
 }
 void check_bf16_close(double err, double tol) {

@@ -75,6 +75,15 @@ template <class M>
 void fill_normal(M& m, Rng& rng) {
   for (Eigen::Index i = 0; i < m.size(); ++i) m.data()[i] = static_cast<float>(rng.normal());
 }
+// Whether bf16 precision rounds the operands of the products these tests run: the built-in kernel does on
+// AVX-512 builds, oneDNN always; elsewhere (Eigen) bf16 computes in float.
+bool bf16_rounds() {
+#if defined(__AVX512F__)
+  return true;
+#else
+  return gemm_backend() == GemmBackend::onednn;
+#endif
+}
 // Restores the process-wide GEMM settings a test changes.
 struct SettingsGuard {
   GemmBackend backend = gemm_backend();
@@ -161,7 +170,7 @@ TEST_CASE("gemm blocking: derived from the cache sizes, validated, and every edg
             CAPTURE(M);
             CAPTURE(N);
             CAPTURE(K);
-            check_all_layouts(M, N, K, rng, bf16);
+            check_all_layouts(M, N, K, rng, bf16 && bf16_rounds());
           }
       // big enough to be cut among threads (rows, columns, or both), with partial tiles at every cut
       for (const auto& [M, N, K] : {std::tuple<Eigen::Index, Eigen::Index, Eigen::Index>{337, 97, 601},
@@ -169,7 +178,7 @@ TEST_CASE("gemm blocking: derived from the cache sizes, validated, and every edg
         CAPTURE(M);
         CAPTURE(N);
         CAPTURE(K);
-        check_all_layouts(M, N, K, rng, bf16);
+        check_all_layouts(M, N, K, rng, bf16 && bf16_rounds());
       }
     }
   }
@@ -204,7 +213,10 @@ TEST_CASE("bf16 matmul precision: operands rounded to nearest even bf16, float a
   }
   CHECK(matmul_precision() == guard.precision);  // the scope restored it
   const double diff = (low - fp32).cwiseAbs().maxCoeff() / fp32.cwiseAbs().maxCoeff();
-  CHECK(diff > 1e-4);  // bf16 has 8 significant bits: the products differ visibly
+  if (bf16_rounds())
+    CHECK(diff > 1e-4);  // bf16 has 8 significant bits: the products differ visibly
+  else
+    CHECK(diff == 0.0);  // no bf16 path in this build: float
   CHECK(diff < 2e-2);
   // double-precision products stay double whatever the setting
   Mat<double> ad = a.cast<double>(), bd = b.cast<double>(), cd(M, N), cref(M, N);
