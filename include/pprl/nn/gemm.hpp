@@ -26,6 +26,7 @@
 #include <algorithm>
 #include <atomic>
 #include <cstdint>
+#include <cstdio>
 #include <cstdlib>
 #include <cstring>
 #include <new>
@@ -129,7 +130,8 @@ inline void check_blocking(const GemmBlocking& b) {
 
 /// The blocking for a CPU with these per-core cache sizes (0: unknown, a common size is assumed): a KC x NR
 /// panel of B takes two thirds of L1 (it is reused by every MR panel of A and must stay there, and a long KC
-/// amortises the C tile's loads and stores), an MC x KC block of A a third of L2, and a KC x NC block of B at most a quarter of L3 (capped at 8 MiB).
+/// amortises the C tile's loads and stores), an MC x KC block of A a third of L2, and a KC x NC block of B at
+/// most a quarter of L3 (capped at 8 MiB).
 inline GemmBlocking gemm_blocking_for(const cpu::CacheSizes& caches) {
   const Eigen::Index l1 = caches.l1d ? static_cast<Eigen::Index>(caches.l1d) : 32 * 1024;
   const Eigen::Index l2 = caches.l2 ? static_cast<Eigen::Index>(caches.l2) : 512 * 1024;
