@@ -71,13 +71,4 @@ inline bool request_amx() {
   return granted;
 }
 
-/// Whether this binary was compiled with the AVX512-BF16 dot-product instructions (the built-in bf16 GEMM).
-constexpr bool compiled_avx512_bf16() {
-#if defined(__AVX512BF16__) && defined(__AVX512F__)
-  return true;
-#else
-  return false;
-#endif
-}
-
 }  // namespace pprl::cpu

@@ -152,12 +152,15 @@ struct GemmSettings {
   std::atomic<Eigen::Index> mc{0}, kc{0}, nc{0};
 };
 
+inline GemmBackend available_backend(GemmBackend b) {
+  if (b == GemmBackend::onednn && !have_onednn())
+    throw gemm_error("backend 'onednn' asked for, but this build has no oneDNN (PPRL_WITH_ONEDNN)");
+  return b;
+}
+
 inline GemmBackend parse_backend(const std::string& s) {
   if (s == "builtin") return GemmBackend::builtin;
-  if (s == "onednn") {
-    if (!have_onednn()) throw gemm_error("backend 'onednn' asked for, but this build has no oneDNN (PPRL_WITH_ONEDNN)");
-    return GemmBackend::onednn;
-  }
+  if (s == "onednn") return available_backend(GemmBackend::onednn);
   throw gemm_error("unknown backend '" + s + "' (builtin or onednn)");
 }
 
@@ -191,9 +194,7 @@ inline GemmSettings& settings() {
 inline GemmBackend gemm_backend() { return static_cast<GemmBackend>(detail::settings().backend.load()); }
 /// Chooses the backend for all later products (throws std::invalid_argument for oneDNN in a build without it).
 inline void set_gemm_backend(GemmBackend b) {
-  if (b == GemmBackend::onednn && !have_onednn())
-    throw detail::gemm_error("backend 'onednn' asked for, but this build has no oneDNN (PPRL_WITH_ONEDNN)");
-  detail::settings().backend = static_cast<int>(b);
+  detail::settings().backend = static_cast<int>(detail::available_backend(b));
 }
 inline MatmulPrecision matmul_precision() {
   return static_cast<MatmulPrecision>(detail::settings().precision.load());
