@@ -9,6 +9,10 @@
 // backward multiplies rounded activations and rounded gradients again).
 #include <doctest/doctest.h>
 
+#if defined(PPRL_HAVE_OPENMP) && defined(_OPENMP)
+#include <omp.h>
+#endif
+
 #include "cloud_gen.hpp"
 #include "nn_testing.hpp"
 #include "pprl/encoder/encoder.hpp"
@@ -96,6 +100,46 @@ TEST_CASE("bf16: a transformer block (d 384, 6 heads) forward and backward agree
   check_bf16_close(ey, 2e-2);
   check_bf16_close(edx, 3e-2);
   check_bf16_close(edq, 3e-2);
+}
+
+TEST_CASE("a transformer block (d 384) gives the same bits on 1 and 3 threads, FP32 and bf16") {
+  // the products cut C among the threads (each element from one thread, K in the same order) and the
+  // element-wise passes (bias adds, LayerNorm, GELU, residuals) cut rows at multiples of the SIMD width: no
+  // result may depend on the thread count. 400 rows make every one of those passes large enough to be cut.
+#if defined(PPRL_HAVE_OPENMP) && defined(_OPENMP)
+  Rng rng(4);
+  nn::TransformerBlock<384, 6, 3> block(rng);
+  const Eigen::Index B = 8, L = 50, N = B * L;
+  Mat<float> x(N, 384), dout(N, 384);
+  for (Eigen::Index i = 0; i < x.size(); ++i) x.data()[i] = static_cast<float>(rng.normal());
+  for (Eigen::Index i = 0; i < dout.size(); ++i) dout.data()[i] = static_cast<float>(rng.normal());
+  auto run = [&](int threads) {
+    const int saved = omp_get_max_threads();
+    omp_set_num_threads(threads);
+    std::vector<Mat<float>> r{Mat<float>(N, 384), Mat<float>(N, 384)};
+    decltype(block)::Cache cache;
+    block.forward(x, r[0], B, L, nn::AttentionMask{}, Mode::train, &cache);
+    nn::zero_grad(block);
+    nn::Out<float> dx(r[1]);
+    block.backward(x, dout, cache, &dx);
+    block.for_each_param([&](const std::string&, nn::Param<float>& p) { r.push_back(p.grad); });
+    omp_set_num_threads(saved);
+    return r;
+  };
+  for (const MatmulPrecision p : {MatmulPrecision::fp32, MatmulPrecision::bf16}) {
+    nn::MatmulPrecisionScope scope(p);
+    const auto one = run(1), three = run(3);
+    REQUIRE(one.size() == three.size());
+    for (std::size_t i = 0; i < one.size(); ++i) {
+      CAPTURE(i);
+      CHECK(one[i].allFinite());
+      CHECK(one[i] == three[i]);
+    }
+    CHECK(one[0].cwiseAbs().maxCoeff() > 0.1f);  // a real output
+  }
+#else
+  MESSAGE("built without OpenMP: one thread only");
+#endif
 }
 
 TEST_CASE("bf16: the paper's encoder (d 384, 3 blocks) forward and parameter gradients agree with FP32") {

@@ -134,6 +134,24 @@ TEST_CASE("every pprl error is caught as pprl::Error with its message, and as it
   }
 }
 
+TEST_CASE("parallel_chunks covers the range once, cuts at multiples of the granule, and stays serial when small") {
+  for (const std::int64_t n : {std::int64_t(0), std::int64_t(1), std::int64_t(100), std::int64_t(1000),
+                               std::int64_t(100003)}) {
+    CAPTURE(n);
+    std::vector<std::atomic<int>> hits(static_cast<std::size_t>(n));
+    std::atomic<int> chunks{0}, misaligned{0};
+    pprl::parallel_chunks(n, 300, 16, [&](std::int64_t b, std::int64_t e) {
+      chunks++;
+      if (b % 16 != 0) misaligned++;
+      for (std::int64_t i = b; i < e; ++i) hits[static_cast<std::size_t>(i)]++;
+    });
+    for (auto& h : hits) CHECK(h.load() == 1);
+    CHECK(misaligned.load() == 0);
+    if (n < 600) CHECK(chunks.load() == (n > 0 ? 1 : 0));  // below 2 x min_per_thread: one call, f(0, n)
+    CHECK(chunks.load() <= std::max(1, pprl::default_threads()));
+  }
+}
+
 TEST_CASE("parallel_for visits every index once and rethrows the first error") {
   std::vector<std::atomic<int>> hits(1000);
   pprl::parallel_for(1000, 2, [&](std::int64_t i) { hits[i]++; });

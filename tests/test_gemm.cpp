@@ -143,14 +143,14 @@ TEST_CASE("gemm blocking: derived from the cache sizes, validated, and every edg
     CHECK(b.kc % 16 == 0);
     CHECK(b.mc % 14 == 0);
     CHECK(b.nc % 32 == 0);
-    CHECK(b.kc * 32 * 4 <= l1 * 2 / 3);           // the B micro-panel fits in 2/3 of L1
-    CHECK((b.kc + 16) * 32 * 4 > l1 * 2 / 3);     // ... and is as long as that allows
+    CHECK(b.kc * 32 * 4 <= l1 * 4 / 3);           // the B micro-panel in 4/3 of L1 (the rest streams from L2)
+    CHECK((b.kc + 16) * 32 * 4 > l1 * 4 / 3);     // ... and as long as that allows
     CHECK(b.mc * b.kc * 4 <= l2 / 3);             // the A block in a third of L2
     CHECK((b.mc + 14) * b.kc * 4 > l2 / 3);
     CHECK_NOTHROW(set_gemm_blocking(b));
   }
-  CHECK(gemm_blocking_for({48 << 10, 1 << 20, 32 << 20}) == GemmBlocking{336, 256, 8192});
-  CHECK(gemm_blocking_for({48 << 10, 2 << 20, 105 << 20}) == GemmBlocking{672, 256, 8192});
+  CHECK(gemm_blocking_for({48 << 10, 1 << 20, 32 << 20}) == GemmBlocking{168, 512, 4096});
+  CHECK(gemm_blocking_for({48 << 10, 2 << 20, 105 << 20}) == GemmBlocking{336, 512, 4096});
   CHECK_THROWS_AS(set_gemm_blocking({15, 256, 4096}), std::invalid_argument);
   CHECK_THROWS_AS(set_gemm_blocking({14, 24, 4096}), std::invalid_argument);
   CHECK_THROWS_AS(set_gemm_blocking({14, 256, 40}), std::invalid_argument);

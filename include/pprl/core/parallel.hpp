@@ -8,6 +8,7 @@
 // team follows. So every parallel region of the library has the same team size, default_threads(), or is not
 // opened at all (one work item, one thread): parallel_team() says which, and per-thread scratch is sized by it
 // before the region and indexed by thread_index() inside it.
+#include <algorithm>
 #include <atomic>
 #include <cstdint>
 #include <exception>
@@ -71,6 +72,28 @@ void parallel_for(std::int64_t n, int num_threads, F&& f) {
   }
   if (error) std::rethrow_exception(error);
 #endif
+}
+
+/// Calls f(begin, end) on contiguous chunks that cover [0, n), one chunk per thread of the team, with each
+/// boundary a multiple of `granule`; or f(0, n) on the calling thread when n is below 2 * min_per_thread, when
+/// there is one thread, or inside a parallel region already. For element-wise passes (activations, bias and
+/// residual adds, per-row norms), whose results do not depend on where the range is cut as long as every chunk
+/// starts at a multiple of the SIMD width they use.
+template <class F>
+void parallel_chunks(std::int64_t n, std::int64_t min_per_thread, std::int64_t granule, F&& f) {
+  int team = parallel_team(n);
+#if defined(PPRL_HAVE_OPENMP) && defined(_OPENMP)
+  if (omp_in_parallel()) team = 1;
+#endif
+  if (team <= 1 || n < 2 * min_per_thread || granule <= 0) {
+    if (n > 0) f(std::int64_t(0), n);
+    return;
+  }
+  const std::int64_t units = (n + granule - 1) / granule;
+  parallel_for(team, 0, [&](std::int64_t t) {
+    const std::int64_t b = std::min(n, units * t / team * granule), e = std::min(n, units * (t + 1) / team * granule);
+    if (e > b) f(b, e);
+  });
 }
 
 }  // namespace pprl

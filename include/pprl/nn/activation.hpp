@@ -6,6 +6,7 @@
 #include <cmath>
 #include <numbers>
 
+#include "pprl/core/parallel.hpp"
 #include "pprl/core/random.hpp"
 #include "pprl/nn/tensor.hpp"
 
@@ -88,12 +89,12 @@ struct Identity {
 namespace detail {
 template <class T>
 using Batch = xsimd::batch<T>;
-}
+}  // namespace detail
 
-/// y = Act(x) over n contiguous values (y may alias x).
+namespace detail {
 template <class Act, class T>
-void activation_forward(const T* x, T* y, std::size_t n) {
-  using B = detail::Batch<T>;
+void activation_forward_serial(const T* x, T* y, std::size_t n) {
+  using B = Batch<T>;
   constexpr std::size_t L = B::size;
   std::size_t i = 0;
   for (; i + L <= n; i += L) Act::f(B::load_unaligned(x + i)).store_unaligned(y + i);
@@ -105,10 +106,9 @@ void activation_forward(const T* x, T* y, std::size_t n) {
   }
 }
 
-/// dx = dy * Act'(x) (y = Act(x) is passed for the activations whose derivative uses it); dx may alias dy.
 template <class Act, class T>
-void activation_backward(const T* x, const T* y, const T* dy, T* dx, std::size_t n) {
-  using B = detail::Batch<T>;
+void activation_backward_serial(const T* x, const T* y, const T* dy, T* dx, std::size_t n) {
+  using B = Batch<T>;
   constexpr std::size_t L = B::size;
   std::size_t i = 0;
   for (; i + L <= n; i += L)
@@ -123,6 +123,27 @@ void activation_backward(const T* x, const T* y, const T* dy, T* dx, std::size_t
     (B::load_aligned(bd) * Act::df(B::load_aligned(bx), B::load_aligned(by))).store_aligned(bd);
     for (std::size_t j = i; j < n; ++j) dx[j] = bd[j - i];
   }
+}
+
+}  // namespace detail
+
+/// y = Act(x) over n contiguous values (y may alias x). Large buffers are cut among the threads at multiples of
+/// the SIMD width, so every value goes through the same formula whatever the thread count.
+template <class Act, class T>
+void activation_forward(const T* x, T* y, std::size_t n) {
+  parallel_chunks(static_cast<std::int64_t>(n), std::int64_t(1) << 16, detail::Batch<T>::size,
+                  [&](std::int64_t b, std::int64_t e) {
+                    detail::activation_forward_serial<Act>(x + b, y + b, static_cast<std::size_t>(e - b));
+                  });
+}
+
+/// dx = dy * Act'(x) (y = Act(x) is passed for the activations whose derivative uses it); dx may alias dy.
+template <class Act, class T>
+void activation_backward(const T* x, const T* y, const T* dy, T* dx, std::size_t n) {
+  parallel_chunks(static_cast<std::int64_t>(n), std::int64_t(1) << 16, detail::Batch<T>::size,
+                  [&](std::int64_t b, std::int64_t e) {
+                    detail::activation_backward_serial<Act>(x + b, y + b, dy + b, dx + b, static_cast<std::size_t>(e - b));
+                  });
 }
 
 /// Matrix forms of the two functions above (contiguous row-major matrices).

@@ -11,7 +11,8 @@
 //   compiled with PPRL_HAVE_ONEDNN, CMake option PPRL_WITH_ONEDNN): oneDNN's sgemm and bf16 matmul, the library
 //   PyTorch uses on CPU (pprl/nn/gemm_onednn.hpp).
 // - The blocking (MC, KC, NC): chosen at run time from the CPU's cache sizes (gemm_blocking_for), in the way of
-//   BLIS's analytical model: a KC x NR panel of B in 2/3 of L1, an MC x KC block of A in 1/3 of L2.
+//   BLIS's analytical model: an MC x KC block of A in 1/3 of L2, and a KC x NR panel of B of 4/3 of L1 (longer
+//   than BLIS's, see gemm_blocking_for). K is cut into equal passes of at most KC.
 // - The matmul precision (set_matmul_precision, PyTorch's torch.set_float32_matmul_precision): `fp32`, or
 //   `bf16`: float operands rounded to bfloat16 (round to nearest even) as they are packed, products accumulated
 //   in float. Everything outside the products (master weights, optimiser, norms, softmax, losses) stays float.
@@ -129,15 +130,18 @@ inline void check_blocking(const GemmBlocking& b) {
 }  // namespace detail
 
 /// The blocking for a CPU with these per-core cache sizes (0: unknown, a common size is assumed): a KC x NR
-/// panel of B takes two thirds of L1 (it is reused by every MR panel of A and must stay there, and a long KC
-/// amortises the C tile's loads and stores), an MC x KC block of A a third of L2, and a KC x NC block of B at
-/// most a quarter of L3 (capped at 8 MiB).
+/// panel of B of four thirds of L1, an MC x KC block of A a third of L2, and a KC x NC block of B at most a
+/// quarter of L3 (capped at 8 MiB). KC is longer than BLIS's "B micro-panel in L1" (2/3 of L1): the panel is
+/// reread by every MR panel of A, and the part of it not in L1 comes from L2 at 128 bytes per 28 FMAs, which L2
+/// sustains; a longer KC saves whole passes over C (each pass loads and stores every C tile, from memory when C
+/// is big). Measured on Zen 5 (48 KiB L1): KC 512 against 256 is 10-15 % faster on the models' tall products,
+/// and 512-1024 are alike.
 inline GemmBlocking gemm_blocking_for(const cpu::CacheSizes& caches) {
   const Eigen::Index l1 = caches.l1d ? static_cast<Eigen::Index>(caches.l1d) : 32 * 1024;
   const Eigen::Index l2 = caches.l2 ? static_cast<Eigen::Index>(caches.l2) : 512 * 1024;
   const Eigen::Index l3 = caches.l3 ? static_cast<Eigen::Index>(caches.l3) : 8 * 1024 * 1024;
   GemmBlocking b;
-  b.kc = std::clamp<Eigen::Index>(l1 * 2 / 3 / (detail::kNR * 4) / 16 * 16, 64, 512);
+  b.kc = std::clamp<Eigen::Index>(l1 * 4 / 3 / (detail::kNR * 4) / 16 * 16, 64, 512);
   b.mc = std::clamp<Eigen::Index>(l2 / 3 / (b.kc * 4) / detail::kMR * detail::kMR, 4 * detail::kMR, 2016);
   const Eigen::Index l3_budget = std::min<Eigen::Index>(l3 / 4, Eigen::Index(8) << 20);
   b.nc = std::clamp<Eigen::Index>(l3_budget / (b.kc * 4) / detail::kNR * detail::kNR, 8 * detail::kNR, 8192);
@@ -291,6 +295,12 @@ inline void transpose_runs(const float* src, Eigen::Index run_stride, int lines,
                            Eigen::Index dst_stride, int width) {
   __m512 r[16];
   const __mmask16 mk = static_cast<__mmask16>(kk >= 16 ? 0xFFFF : (1u << kk) - 1);
+  // 16 strided streams defeat the hardware prefetchers: asking for each run's line 4 blocks ahead gives 1.5x
+  // the bandwidth when the operand comes from memory (a batch-1 forward's weights: 12 to 20 GB/s on Zen 5)
+  // (the address may lie past the operand's end: a prefetch never faults, and it is formed as an integer)
+  for (int c = 0; c < lines; ++c)
+    _mm_prefetch(reinterpret_cast<const char*>(reinterpret_cast<std::uintptr_t>(src + c * run_stride) + 256),
+                 _MM_HINT_T0);
   for (int c = 0; c < 16; ++c)
     r[c] = c < lines ? _mm512_maskz_loadu_ps(mk, src + c * run_stride) : _mm512_setzero_ps();
   transpose16(r);
@@ -362,6 +372,18 @@ inline void round_packed_to_bf16(float* p, Eigen::Index n) {
   for (Eigen::Index i = 0; i < n; ++i) p[i] = round_to_bf16(p[i]);
 }
 
+// Asks for the C tile's lines (for writing) before the k loop, so that the stores at its end do not wait on
+// memory: the first pass over C finds it in DRAM, and a tile's 28 lines would otherwise miss together.
+// (A partial tile's row may end before the second line: a prefetch never faults, and its address is formed as
+// an integer.)
+inline void prefetch_tile(const float* c, Eigen::Index ldc, int mr) {
+  for (int i = 0; i < mr; ++i) {
+    const std::uintptr_t row = reinterpret_cast<std::uintptr_t>(c + i * ldc);
+    _mm_prefetch(reinterpret_cast<const char*>(row), _MM_HINT_ET0);
+    _mm_prefetch(reinterpret_cast<const char*>(row + (kNR - 1) * sizeof(float)), _MM_HINT_ET0);
+  }
+}
+
 // Stores the mr x nr valid part of a 14 x 32 accumulator tile to C (adding C's values when load_c).
 inline void store_tile(__m512 (&acc)[kMR][2], float* c, Eigen::Index ldc, int mr, int nr, bool load_c) {
   if (mr == kMR && nr == kNR) {
@@ -395,6 +417,7 @@ inline void store_tile(__m512 (&acc)[kMR][2], float* c, Eigen::Index ldc, int mr
 // C tile (mr x nr valid of 14 x 32) (+)= Ap panel x Bp panel over kc.
 inline void micro_kernel(Eigen::Index kc, const float* __restrict ap, const float* __restrict bp, float* c,
                          Eigen::Index ldc, int mr, int nr, bool load_c) {
+  prefetch_tile(c, ldc, mr);
   __m512 acc[kMR][2];
   for (int i = 0; i < kMR; ++i) acc[i][0] = acc[i][1] = _mm512_setzero_ps();
   for (Eigen::Index k = 0; k < kc; ++k) {
@@ -506,6 +529,7 @@ inline void pack_b_bf16(Operand<float> B, Eigen::Index k0, Eigen::Index kc, Eige
 // C tile (+)= Ap x Bp over kp pairs of k, with vdpbf16ps (two products of bf16 pairs into each float lane).
 inline void micro_kernel_bf16(Eigen::Index kp, const std::uint32_t* __restrict ap, const std::uint32_t* __restrict bp,
                               float* c, Eigen::Index ldc, int mr, int nr, bool load_c) {
+  prefetch_tile(c, ldc, mr);
   __m512 acc[kMR][2];
   for (int i = 0; i < kMR; ++i) acc[i][0] = acc[i][1] = _mm512_setzero_ps();
   for (Eigen::Index q = 0; q < kp; ++q) {
@@ -543,8 +567,11 @@ inline void gemm_region(Eigen::Index M, Eigen::Index N, Eigen::Index K, Operand<
 #endif
   for (Eigen::Index jc = 0; jc < N; jc += blk.nc) {
     const Eigen::Index nc = std::min(blk.nc, N - jc);
-    for (Eigen::Index pc = 0; pc < K; pc += kc_step) {
-      const Eigen::Index kc = std::min(kc_step, K - pc);
+    // K cut into equal passes (K = 640 at KC 512: two of 320, not 512 + 128), each a multiple of the unit
+    const Eigen::Index passes = (K + kc_step - 1) / kc_step, unit = dot ? 32 : 16;
+    const Eigen::Index kc_pass = std::min(kc_step, ((K + passes - 1) / passes + unit - 1) / unit * unit);
+    for (Eigen::Index pc = 0; pc < K; pc += kc_pass) {
+      const Eigen::Index kc = std::min(kc_pass, K - pc);
       const bool load_c = accumulate || pc > 0;
       if (dot) {
 #if defined(__AVX512BF16__)

@@ -56,7 +56,10 @@ struct Linear {
     check_cols(x, In_, "Linear::forward input");
     check_shape(y, x.rows(), Out_, "Linear::forward output");
     matmul_nt<T>(x, weight.value, y);
-    if constexpr (Bias) y.rowwise() += bias.value.row(0);
+    if constexpr (Bias)
+      for_row_chunks(y.rows(), Out_, [&](Eigen::Index r0, Eigen::Index r1) {
+        y.middleRows(r0, r1 - r0).rowwise() += bias.value.row(0);
+      });
   }
 
   /// Accumulates dW += dy^T x and db += sum_rows(dy) (unless param_grads is false: the input gradient only, for

@@ -32,17 +32,19 @@ struct LayerNorm {
     if (cache) cache->rows = x.rows();
     const auto w = weight.value.row(0);
     const auto b = bias.value.row(0);
-    for (Eigen::Index r = 0; r < x.rows(); ++r) {
-      const auto xr = x.row(r);
-      const T mean = xr.mean();
-      const T var = (xr.array() - mean).square().mean();
-      const T rstd = T(1) / std::sqrt(var + eps);
-      y.row(r) = ((xr.array() - mean) * rstd * w.array() + b.array()).matrix();
-      if (stats) {
-        stats[2 * r] = mean;
-        stats[2 * r + 1] = rstd;
+    for_row_chunks(x.rows(), D, [&](Eigen::Index r0, Eigen::Index r1) {
+      for (Eigen::Index r = r0; r < r1; ++r) {
+        const auto xr = x.row(r);
+        const T mean = xr.mean();
+        const T var = (xr.array() - mean).square().mean();
+        const T rstd = T(1) / std::sqrt(var + eps);
+        y.row(r) = ((xr.array() - mean) * rstd * w.array() + b.array()).matrix();
+        if (stats) {
+          stats[2 * r] = mean;
+          stats[2 * r + 1] = rstd;
+        }
       }
-    }
+    });
   }
 
   /// Accumulates dw, db; writes dx when given. x is the forward input.

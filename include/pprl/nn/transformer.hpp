@@ -72,18 +72,18 @@ struct TransformerBlock {
     norm1.forward(x, h, &c.ln1);
     attn.forward(h, y, batch, length, mask, mode, &c.attn);
     if constexpr (std::is_same_v<Style, NormalisedResidual>)
-      y += h;
+      add_rows(y, h);
     else
-      y += x;
+      add_rows(y, x);
     norm2.forward(y, h2, &c.ln2);
     fc1.forward(h2, u);
     activation_forward<Act>(u.data(), g.data(), static_cast<std::size_t>(u.size()));
     mlp_dropout.forward(g.data(), g.data(), static_cast<std::size_t>(g.size()), mode, &c.drop);
     fc2.forward(g, out);
     if constexpr (std::is_same_v<Style, NormalisedResidual>)
-      out += h2;
+      add_rows(out, h2);
     else
-      out += y;
+      add_rows(out, y);
   }
 
   /// Accumulates every parameter gradient and writes dx when given; x is the forward input.
@@ -102,24 +102,24 @@ struct TransformerBlock {
     Out<T> dh2_out(dh2);
     fc1.backward(h2, dg, &dh2_out);
     if constexpr (std::is_same_v<Style, NormalisedResidual>) {
-      dh2 += dout;  // out = h2 + MLP(h2)
+      add_rows(dh2, dout);  // out = h2 + MLP(h2)
       Out<T> dy_out(dy);
       norm2.backward(y, dh2, c.ln2, &dy_out);
       // y = h + attn(h)
       Out<T> dh_out(dh);
       attn.backward(h, dy, c.attn, &dh_out);
-      dh += dy;
+      add_rows(dh, dy);
     } else {
       Out<T> dy_out(dy);
       norm2.backward(y, dh2, c.ln2, &dy_out);
-      dy += dout;
+      add_rows(dy, dout);
       Out<T> dh_out(dh);
       attn.backward(h, dy, c.attn, &dh_out);
     }
     if (dx) {
       check_shape(*dx, N, D, "TransformerBlock::backward input gradient");
       norm1.backward(x, dh, c.ln1, dx);
-      if constexpr (std::is_same_v<Style, PreNorm>) *dx += dy;
+      if constexpr (std::is_same_v<Style, PreNorm>) add_rows(*dx, dy);
     } else {
       norm1.backward(x, dh, c.ln1, nullptr);
     }
@@ -146,6 +146,13 @@ struct TransformerBlock {
   static constexpr double linear_macs_per_token() { return 4.0 * D * D + 2.0 * D * hidden; }
 
  private:
+  // a += b over D-wide rows (residual connections), cut among the threads when large
+  template <class A, class B>
+  static void add_rows(A& a, const B& b) {
+    for_row_chunks(a.rows(), D, [&](Eigen::Index r0, Eigen::Index r1) {
+      a.middleRows(r0, r1 - r0) += b.middleRows(r0, r1 - r0);
+    });
+  }
   // dg = dg * Act'(u), computing Act(u) again only for the activations whose derivative needs it.
   void activation_backward_from_input(const MatMap<T>& u, MatMap<T>& dg) {
     const auto n = static_cast<std::size_t>(u.size());
