@@ -40,6 +40,14 @@ bool bf16_effective() {
   return nn::gemm_backend() == nn::GemmBackend::onednn;
 #endif
 }
+// Fills each matrix in turn with standard normal values from rng.
+template <class... M>
+void fill_normal(Rng& rng, M&... ms) {
+  auto fill = [&](Mat<float>& m) {
+    for (Eigen::Index i = 0; i < m.size(); ++i) m.data()[i] = static_cast<float>(rng.normal());
+  };
+  (fill(ms), ...);
+}
 void check_bf16_close(double err, double tol) {
   CHECK(err <= tol);
   if (bf16_effective()) CHECK(err > 1e-5);  // not FP32 in disguise
@@ -50,8 +58,7 @@ TEST_CASE("bf16: Linear forward, input gradient and weight gradient agree with F
   Rng rng(1);
   nn::Linear<512, 384> lin(rng);
   Mat<float> x(1000, 512), dy(1000, 384);
-  for (Eigen::Index i = 0; i < x.size(); ++i) x.data()[i] = static_cast<float>(rng.normal());
-  for (Eigen::Index i = 0; i < dy.size(); ++i) dy.data()[i] = static_cast<float>(rng.normal());
+  fill_normal(rng, x, dy);
   struct Result {
     Mat<float> y, dx, dw;
   };
@@ -78,8 +85,7 @@ TEST_CASE("bf16: a transformer block (d 384, 6 heads) forward and backward agree
   nn::TransformerBlock<384, 6, 3> block(rng);
   const Eigen::Index B = 4, L = 50, N = B * L;
   Mat<float> x(N, 384), dout(N, 384);
-  for (Eigen::Index i = 0; i < x.size(); ++i) x.data()[i] = static_cast<float>(rng.normal());
-  for (Eigen::Index i = 0; i < dout.size(); ++i) dout.data()[i] = static_cast<float>(rng.normal());
+  fill_normal(rng, x, dout);
   struct Result {
     Mat<float> y, dx, dqkv;
   };
@@ -111,8 +117,7 @@ TEST_CASE("a transformer block (d 384) gives the same bits on 1 and 3 threads, F
   nn::TransformerBlock<384, 6, 3> block(rng);
   const Eigen::Index B = 8, L = 50, N = B * L;
   Mat<float> x(N, 384), dout(N, 384);
-  for (Eigen::Index i = 0; i < x.size(); ++i) x.data()[i] = static_cast<float>(rng.normal());
-  for (Eigen::Index i = 0; i < dout.size(); ++i) dout.data()[i] = static_cast<float>(rng.normal());
+  fill_normal(rng, x, dout);
   auto run = [&](int threads) {
     const int saved = omp_get_max_threads();
     omp_set_num_threads(threads);

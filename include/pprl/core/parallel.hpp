@@ -74,6 +74,9 @@ void parallel_for(std::int64_t n, int num_threads, F&& f) {
 #endif
 }
 
+/// How many values of an element-wise pass one thread should get before a parallel region repays its cost.
+inline constexpr std::int64_t kMinValuesPerThread = std::int64_t(1) << 16;
+
 /// Calls f(begin, end) on contiguous chunks that cover [0, n), one chunk per thread of the team, with each
 /// boundary a multiple of `granule`; or f(0, n) on the calling thread when n is below 2 * min_per_thread, when
 /// there is one thread, or inside a parallel region already. For element-wise passes (activations, bias and

@@ -131,7 +131,7 @@ void activation_backward_serial(const T* x, const T* y, const T* dy, T* dx, std:
 /// the SIMD width, so every value goes through the same formula whatever the thread count.
 template <class Act, class T>
 void activation_forward(const T* x, T* y, std::size_t n) {
-  parallel_chunks(static_cast<std::int64_t>(n), std::int64_t(1) << 16, detail::Batch<T>::size,
+  parallel_chunks(static_cast<std::int64_t>(n), kMinValuesPerThread, detail::Batch<T>::size,
                   [&](std::int64_t b, std::int64_t e) {
                     detail::activation_forward_serial<Act>(x + b, y + b, static_cast<std::size_t>(e - b));
                   });
@@ -140,7 +140,7 @@ void activation_forward(const T* x, T* y, std::size_t n) {
 /// dx = dy * Act'(x) (y = Act(x) is passed for the activations whose derivative uses it); dx may alias dy.
 template <class Act, class T>
 void activation_backward(const T* x, const T* y, const T* dy, T* dx, std::size_t n) {
-  parallel_chunks(static_cast<std::int64_t>(n), std::int64_t(1) << 16, detail::Batch<T>::size,
+  parallel_chunks(static_cast<std::int64_t>(n), kMinValuesPerThread, detail::Batch<T>::size,
                   [&](std::int64_t b, std::int64_t e) {
                     detail::activation_backward_serial<Act>(x + b, y + b, dy + b, dx + b, static_cast<std::size_t>(e - b));
                   });

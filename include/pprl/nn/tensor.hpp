@@ -87,11 +87,11 @@ class Workspace {
 };
 
 /// Calls f(r0, r1) on row ranges covering [0, rows) of a matrix with `cols` columns, one range per thread when
-/// the matrix is big enough to repay a parallel region (64 Ki values per thread), else f(0, rows). For per-row
+/// the matrix is big enough to repay a parallel region (kMinValuesPerThread per thread), else f(0, rows). For per-row
 /// passes: each row's result does not depend on the cut.
 template <class F>
 void for_row_chunks(Eigen::Index rows, Eigen::Index cols, F&& f) {
-  const std::int64_t min_rows = std::max<std::int64_t>(1, (std::int64_t(1) << 16) / std::max<Eigen::Index>(1, cols));
+  const std::int64_t min_rows = std::max<std::int64_t>(1, kMinValuesPerThread / std::max<Eigen::Index>(1, cols));
   parallel_chunks(rows, min_rows, 1, [&](std::int64_t r0, std::int64_t r1) { f(Eigen::Index(r0), Eigen::Index(r1)); });
 }
 
