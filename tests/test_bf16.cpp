@@ -1,7 +1,8 @@
 // bf16 mixed precision (set_matmul_precision(MatmulPrecision::bf16)): each layer with products, and the paper's
 // whole encoder, forward and backward, agree with FP32 within the tolerance that 8-bit significands allow, and
 // differ from it (so the bf16 path really ran). Finite differences are checked in double elsewhere: double
-// products never change precision (tests/test_gemm.cpp).
+// products never change precision (tests/test_gemm.cpp). Also here: results that must not depend on the
+// number of threads (a block, the tokenizer, the blocked column reductions), in FP32 and bf16.
 //
 // Tolerances (largest error relative to the largest FP32 value of the tensor): bf16 rounds each operand with a
 // relative error of at most 2^-9 = 0.2 %; a product's error is a random-walk sum of those, so a single layer
@@ -19,6 +20,9 @@
 #include "pprl/nn/gemm.hpp"
 #include "pprl/nn/linear.hpp"
 #include "pprl/nn/transformer.hpp"
+
+#include <algorithm>
+#include <vector>
 
 using namespace pprl;
 using nn::Mat;
@@ -52,6 +56,33 @@ void check_bf16_close(double err, double tol) {
   CHECK(err <= tol);
   if (bf16_effective()) CHECK(err > 1e-5);  // not FP32 in disguise
 }
+#if defined(PPRL_HAVE_OPENMP) && defined(_OPENMP)
+// f() run on `threads` OpenMP threads, the previous count restored after.
+template <class F>
+auto with_threads(int threads, F&& f) {
+  const int saved = omp_get_max_threads();
+  omp_set_num_threads(threads);
+  auto r = f();
+  omp_set_num_threads(saved);
+  return r;
+}
+// run() returns tensors that must be finite and the same bits on 1 and 3 threads, in FP32 and in bf16;
+// check_one(tensors) adds the checks that show they were really computed.
+template <class F, class G>
+void check_same_bits_on_1_and_3_threads(F&& run, G&& check_one) {
+  for (const MatmulPrecision p : {MatmulPrecision::fp32, MatmulPrecision::bf16}) {
+    nn::MatmulPrecisionScope scope(p);
+    const auto one = with_threads(1, run), three = with_threads(3, run);
+    REQUIRE(one.size() == three.size());
+    for (std::size_t i = 0; i < one.size(); ++i) {
+      CAPTURE(i);
+      CHECK(one[i].allFinite());
+      CHECK(one[i] == three[i]);
+    }
+    check_one(one);
+  }
+}
+#endif
 }  // namespace
 
 TEST_CASE("bf16: Linear forward, input gradient and weight gradient agree with FP32") {
@@ -118,9 +149,7 @@ TEST_CASE("a transformer block (d 384) gives the same bits on 1 and 3 threads, F
   const Eigen::Index B = 8, L = 50, N = B * L;
   Mat<float> x(N, 384), dout(N, 384);
   fill_normal(rng, x, dout);
-  auto run = [&](int threads) {
-    const int saved = omp_get_max_threads();
-    omp_set_num_threads(threads);
+  auto run = [&] {
     std::vector<Mat<float>> r{Mat<float>(N, 384), Mat<float>(N, 384)};
     decltype(block)::Cache cache;
     block.forward(x, r[0], B, L, nn::AttentionMask{}, Mode::train, &cache);
@@ -128,20 +157,90 @@ TEST_CASE("a transformer block (d 384) gives the same bits on 1 and 3 threads, F
     nn::Out<float> dx(r[1]);
     block.backward(x, dout, cache, &dx);
     block.for_each_param([&](const std::string&, nn::Param<float>& p) { r.push_back(p.grad); });
-    omp_set_num_threads(saved);
     return r;
   };
-  for (const MatmulPrecision p : {MatmulPrecision::fp32, MatmulPrecision::bf16}) {
-    nn::MatmulPrecisionScope scope(p);
-    const auto one = run(1), three = run(3);
-    REQUIRE(one.size() == three.size());
-    for (std::size_t i = 0; i < one.size(); ++i) {
-      CAPTURE(i);
-      CHECK(one[i].allFinite());
-      CHECK(one[i] == three[i]);
-    }
+  check_same_bits_on_1_and_3_threads(run, [](const std::vector<Mat<float>>& one) {
     CHECK(one[0].cwiseAbs().maxCoeff() > 0.1f);  // a real output
+  });
+#else
+  MESSAGE("built without OpenMP: one thread only");
+#endif
+}
+
+TEST_CASE("reduce_row_blocks: every row once, block sums in block order, the same bits on 1 and 3 threads") {
+  // rows that are not a whole number of blocks, fewer rows than a block, and none
+  for (const Eigen::Index rows : {Eigen::Index(0), Eigen::Index(7), 5 * nn::kReduceBlockRows + 37}) {
+    CAPTURE(rows);
+    constexpr Eigen::Index W = 300;  // 5 blocks of 512 x 300 values: enough to be cut among the threads
+    // doubles with full significands: their sums round at every step, so the order of the additions shows
+    // (sums of floats in double are mostly exact, whatever the order)
+    Mat<double> x(rows, W);
+    Rng rng(11);
+    for (Eigen::Index i = 0; i < x.size(); ++i) x.data()[i] = rng.normal();
+    auto run = [&](int threads) {
+#if defined(PPRL_HAVE_OPENMP) && defined(_OPENMP)
+      const int saved = omp_get_max_threads();
+      omp_set_num_threads(threads);
+#else
+      (void)threads;
+#endif
+      nn::Workspace<double> partials;
+      std::vector<double> out(W, -1.0);
+      std::vector<int> seen(static_cast<std::size_t>(rows), 0);
+      nn::reduce_row_blocks<double>(rows, W, partials, out.data(), [&](Eigen::Index r0, Eigen::Index r1, double* acc) {
+        CHECK(r0 % nn::kReduceBlockRows == 0);
+        CHECK(r1 - r0 <= nn::kReduceBlockRows);
+        for (Eigen::Index r = r0; r < r1; ++r) {
+          ++seen[static_cast<std::size_t>(r)];  // each row in exactly one block: no two threads touch it
+          for (Eigen::Index c = 0; c < W; ++c) acc[c] += x(r, c);
+        }
+      });
+#if defined(PPRL_HAVE_OPENMP) && defined(_OPENMP)
+      omp_set_num_threads(saved);
+#endif
+      CHECK(std::all_of(seen.begin(), seen.end(), [](int n) { return n == 1; }));
+      return out;
+    };
+    const auto one = run(1), three = run(3);
+    CHECK(one == three);
+    // against the plain sum: the blocks, each summed from zero, added in order
+    for (Eigen::Index c = 0; c < W; ++c) {
+      double expect = 0;
+      for (Eigen::Index b0 = 0; b0 < rows; b0 += nn::kReduceBlockRows) {
+        double block = 0;
+        for (Eigen::Index r = b0; r < std::min(rows, b0 + nn::kReduceBlockRows); ++r) block += x(r, c);
+        expect += block;
+      }
+      CHECK(one[static_cast<std::size_t>(c)] == expect);
+    }
   }
+}
+
+TEST_CASE("the tokenizer in training mode gives the same bits on 1 and 3 threads") {
+  // BatchNorm's statistics and gradients, the bias gradients and the weight gradients' reductions are cut
+  // among the threads by fixed blocks of rows, the patch max and its scatter by patches: no result may depend
+  // on the thread count. 64 patches of 32 make every one of those passes large enough to be cut.
+#if defined(PPRL_HAVE_OPENMP) && defined(_OPENMP)
+  Rng rng(5);
+  encoder::MiniPointNet<6, 384> net(rng);
+  const Eigen::Index G = 64, K = 32, R = G * K;
+  Mat<float> points(R, 6), dtokens(G, 384);
+  fill_normal(rng, points, dtokens);
+  const auto saved_net = net;
+  auto run = [&] {
+    net = saved_net;  // the running statistics start from the same values
+    std::vector<Mat<float>> r{Mat<float>(G, 384)};
+    decltype(net)::Cache cache;
+    net.forward(points, r[0], K, Mode::train, &cache);
+    nn::zero_grad(net);
+    net.backward(points, dtokens, cache);
+    net.for_each_param([&](const std::string&, nn::Param<float>& p) { r.push_back(p.grad); });
+    net.for_each_buffer([&](const std::string&, nn::Buffer<float>& b) { r.push_back(b.value); });
+    return r;
+  };
+  check_same_bits_on_1_and_3_threads(run, [](const std::vector<Mat<float>>& one) {
+    for (const auto& m : one) CHECK(m.cwiseAbs().maxCoeff() > 0.0f);  // every gradient and statistic computed
+  });
 #else
   MESSAGE("built without OpenMP: one thread only");
 #endif

@@ -81,7 +81,9 @@ struct MiniPointNet {
     nn::matmul_nt<T>(m, w_max, pm);
     pm.rowwise() += lin3.bias.value.row(0);
     nn::matmul_nt<T>(f, w_pt, z3);
-    for (Eigen::Index g = 0; g < G; ++g) z3.middleRows(g * K, K).rowwise() += pm.row(g);
+    nn::for_row_chunks(G, K * h3, [&](Eigen::Index g0, Eigen::Index g1) {
+      for (Eigen::Index g = g0; g < g1; ++g) z3.middleRows(g * K, K).rowwise() += pm.row(g);
+    });
     bn3.forward(z3, a3, mode, &c.bn3);
     nn::activation_forward<nn::ReLU>(a3.data(), a3.data(), static_cast<std::size_t>(a3.size()));
     lin4.forward(a3, z4);
@@ -105,17 +107,21 @@ struct MiniPointNet {
     Out<T> dz3_out(dz3);
     bn3.backward(z3, da3, c.bn3, &dz3_out);
     // lin3 split: the patch term's gradient is the sum over the patch's points
-    for (Eigen::Index g = 0; g < G; ++g) dpatch.row(g) = dz3.middleRows(g * K, K).colwise().sum();
+    nn::for_row_chunks(G, K * h3, [&](Eigen::Index g0, Eigen::Index g1) {
+      for (Eigen::Index g = g0; g < g1; ++g) dpatch.row(g) = dz3.middleRows(g * K, K).colwise().sum();
+    });
     auto g_max = lin3.weight.grad.leftCols(h2);
     auto g_pt = lin3.weight.grad.rightCols(h2);
     nn::matmul_tn<T>(dpatch, m, g_max, true);
     nn::matmul_tn<T>(dz3, f, g_pt, true);
-    lin3.bias.grad.row(0) += dpatch.colwise().sum();
+    nn::add_column_sums<T>(dpatch, lin3.bias.grad.row(0), reduce_);
     nn::matmul_nn<T>(dpatch, lin3.weight.value.leftCols(h2), dm);
     nn::matmul_nn<T>(dz3, lin3.weight.value.rightCols(h2), df);
     const std::int32_t* am = c.pool1.argmax.data();
-    for (Eigen::Index g = 0; g < G; ++g)
-      for (Eigen::Index col = 0; col < h2; ++col) df(g * K + am[g * h2 + col], col) += dm(g, col);
+    nn::for_row_chunks(G, K * h2, [&](Eigen::Index g0, Eigen::Index g1) {
+      for (Eigen::Index g = g0; g < g1; ++g)
+        for (Eigen::Index col = 0; col < h2; ++col) df(g * K + am[g * h2 + col], col) += dm(g, col);
+    });
     Out<T> da1_out(da1);
     lin2.backward(a1, df, &da1_out);
     nn::activation_backward<nn::ReLU>(a1.data(), a1.data(), da1.data(), da1.data(), static_cast<std::size_t>(da1.size()));
@@ -146,6 +152,7 @@ struct MiniPointNet {
   }
 
  private:
+  nn::ReduceScratch reduce_;  // lin3's bias gradient (its patch term)
   Cache scratch_;
   Workspace<T> w_patch_, w_dz4_, w_da3_, w_dz3_, w_dm_, w_df_, w_da1_, w_dz1_;
 };

@@ -153,7 +153,7 @@ struct MultiheadAttention {
       dqkv.block(b * L, D + h * head_dim, L, head_dim).noalias() = dp.transpose() * q;
     });
     matmul_tn<T>(dqkv, x, in_proj_weight.grad, /*accumulate=*/true);
-    in_proj_bias.grad.row(0) += dqkv.colwise().sum();
+    add_column_sums<T>(dqkv, in_proj_bias.grad.row(0), reduce_);
     if (dx) {
       check_shape(*dx, N, D, "MultiheadAttention::backward input gradient");
       matmul_nn<T>(dqkv, in_proj_weight.value, *dx);
@@ -177,6 +177,7 @@ struct MultiheadAttention {
  private:
   Cache scratch_cache_;  // used by inference calls without a cache
   Workspace<T> work_dheads_, work_dqkv_, work_dp_;
+  ReduceScratch reduce_;  // the in-projection bias gradient's column sums
 };
 
 }  // namespace pprl::nn

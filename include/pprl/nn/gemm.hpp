@@ -314,15 +314,24 @@ inline void transpose_runs(const float* src, Eigen::Index run_stride, int lines,
 
 // Packs rows [i0, i0+mc) x cols [k0, k0+kc) of A into MR-row panels, k-major within a panel; pads with zeros.
 inline void pack_a(Operand<float> A, Eigen::Index i0, Eigen::Index mc, Eigen::Index k0, Eigen::Index kc, float* out) {
+  if (A.row_stride == 1) {  // A transposed in memory (a weight gradient's dy^T): each k is mc contiguous values
+    // k outermost, so that A is read as a stream of whole rows (panel by panel, each row's lines would be
+    // fetched again for every panel: a strided walk the hardware prefetchers follow poorly)
+    const Eigen::Index panels = (mc + kMR - 1) / kMR;
+    const __mmask16 last = static_cast<__mmask16>((1u << (mc - (panels - 1) * kMR)) - 1);
+    for (Eigen::Index k = 0; k < kc; ++k) {
+      const float* src = A.data + i0 + (k0 + k) * A.col_stride;
+      float* dst = out + k * kMR;
+      for (Eigen::Index p = 0; p < panels; ++p)
+        _mm512_mask_storeu_ps(dst + p * kc * kMR, 0x3FFF,
+                              _mm512_maskz_loadu_ps(p + 1 < panels ? __mmask16(0x3FFF) : last, src + p * kMR));
+    }
+    return;
+  }
   for (Eigen::Index p = 0; p < mc; p += kMR) {
     const Eigen::Index rows = std::min<Eigen::Index>(kMR, mc - p);
     float* panel = out + (p / kMR) * kc * kMR;
-    if (A.row_stride == 1) {  // A transposed in memory: each k is up to 14 contiguous values
-      const __mmask16 m = static_cast<__mmask16>((1u << rows) - 1);
-      for (Eigen::Index k = 0; k < kc; ++k)
-        _mm512_mask_storeu_ps(panel + k * kMR, 0x3FFF,
-                              _mm512_maskz_loadu_ps(m, A.data + (i0 + p) + (k0 + k) * A.col_stride));
-    } else if (A.col_stride == 1) {  // rows contiguous along k: transpose 14 x 16 blocks in registers
+    if (A.col_stride == 1) {  // rows contiguous along k: transpose 14 x 16 blocks in registers
       const float* src = A.data + (i0 + p) * A.row_stride + k0;
       for (Eigen::Index k = 0; k < kc; k += 16)
         transpose_runs(src + k, A.row_stride, static_cast<int>(rows), static_cast<int>(std::min<Eigen::Index>(16, kc - k)),

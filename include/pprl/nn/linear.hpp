@@ -68,7 +68,7 @@ struct Linear {
     check_shape(dy, x.rows(), Out_, "Linear::backward output gradient");
     if (param_grads) {
       matmul_tn<T>(dy, x, weight.grad, /*accumulate=*/true);
-      if constexpr (Bias) bias.grad.row(0) += dy.colwise().sum();
+      if constexpr (Bias) add_column_sums<T>(dy, bias.grad.row(0), reduce_);
     }
     if (dx) {
       check_shape(*dx, x.rows(), In_, "Linear::backward input gradient");
@@ -87,6 +87,9 @@ struct Linear {
 
   /// Multiply-accumulates per row (for GFLOP/s figures).
   static constexpr double macs_per_row() { return double(In_) * Out_; }
+
+ private:
+  ReduceScratch reduce_;  // the bias gradient's column sums
 };
 
 }  // namespace pprl::nn

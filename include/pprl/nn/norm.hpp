@@ -47,28 +47,34 @@ struct LayerNorm {
     });
   }
 
-  /// Accumulates dw, db; writes dx when given. x is the forward input.
+  /// Accumulates dw, db; writes dx when given. x is the forward input. The rows' dx and the weight and bias
+  /// gradients' column sums (in double, by blocks of rows: reduce_row_blocks) are cut among the threads.
   void backward(In<T> x, In<T> dy, const Cache& cache, Out<T>* dx = nullptr) {
     check_shape(dy, cache.rows, D, "LayerNorm::backward output gradient");
     check_shape(x, cache.rows, D, "LayerNorm::backward input");
+    if (dx) check_shape(*dx, cache.rows, D, "LayerNorm::backward input gradient");
     const T* stats = cache.stats.data();
     const auto w = weight.value.row(0).array();
-    auto gw = weight.grad.row(0).array();
-    auto gb = bias.grad.row(0).array();
-    auto& xhat = xhat_;
-    auto& dxhat = dxhat_;
-    for (Eigen::Index r = 0; r < cache.rows; ++r) {
-      const T mean = stats[2 * r], rstd = stats[2 * r + 1];
-      xhat = (x.row(r).array() - mean) * rstd;
-      const auto dyr = dy.row(r).array();
-      gw += dyr * xhat;
-      gb += dyr;
-      if (dx) {
-        dxhat = dyr * w;
-        const T m1 = dxhat.mean();
-        const T m2 = (dxhat * xhat).mean();
-        dx->row(r) = (rstd * (dxhat - m1 - xhat * m2)).matrix();
+    double* sums = reduce_.sums.data(2 * D);
+    reduce_row_blocks<double>(cache.rows, 2 * D, reduce_.partials, sums,
+                              [&](Eigen::Index r0, Eigen::Index r1, double* acc) {
+      Eigen::Map<Eigen::Array<double, 1, Eigen::Dynamic>> gw(acc, D), gb(acc + D, D);
+      for (Eigen::Index r = r0; r < r1; ++r) {
+        const T mean = stats[2 * r], rstd = stats[2 * r + 1];
+        const auto xhat = (x.row(r).array() - mean) * rstd;
+        const auto dyr = dy.row(r).array();
+        gw += (dyr * xhat).template cast<double>();
+        gb += dyr.template cast<double>();
+        if (dx) {
+          const T m1 = (dyr * w).mean();
+          const T m2 = (dyr * w * xhat).mean();
+          dx->row(r) = (rstd * (dyr * w - m1 - xhat * m2)).matrix();
+        }
       }
+    });
+    for (Eigen::Index c = 0; c < D; ++c) {
+      weight.grad(0, c) += static_cast<T>(sums[c]);
+      bias.grad(0, c) += static_cast<T>(sums[D + c]);
     }
   }
 
@@ -81,9 +87,7 @@ struct LayerNorm {
   void for_each_buffer(F&&, const std::string& = "") {}
 
  private:
-  // Dynamic-size scratch rows (fixed-size ones of odd widths trip GCC 12's array-bounds analysis under AVX-512).
-  using RowArray = Eigen::Array<T, 1, Eigen::Dynamic>;
-  RowArray xhat_ = RowArray::Zero(D), dxhat_ = RowArray::Zero(D);
+  ReduceScratch reduce_;  // the weight and bias gradients' column sums
 };
 
 /// BatchNorm over rows for C channels (PyTorch BatchNorm1d on [rows, C]): in training, batch statistics
@@ -111,7 +115,8 @@ struct BatchNorm {
 
   BatchNorm() { weight.value.setOnes(); }
 
-  /// y = BN(x). In training mode the running statistics are updated (x needs 2 or more rows).
+  /// y = BN(x). In training mode the running statistics are updated (x needs 2 or more rows). The column sums
+  /// (in double, by blocks of rows: reduce_row_blocks) and the normalisation are cut among the threads.
   void forward(In<T> x, Out<T> y, Mode mode, Cache* cache = nullptr) {
     check_cols(x, C, "BatchNorm::forward input");
     check_shape(y, x.rows(), C, "BatchNorm::forward output");
@@ -120,14 +125,18 @@ struct BatchNorm {
     auto& rstd = rstd_;
     if (mode == Mode::train) {
       require(n > 1, "BatchNorm::forward: training needs more than one row per channel, got ", n);
-      // Column sums over many rows are accumulated in double (BatchNorm sees every point of a batch).
-      acc_.setZero();
-      for (Eigen::Index r = 0; r < n; ++r) acc_ += x.row(r).array().template cast<double>();
-      mean = (acc_ / static_cast<double>(n)).template cast<T>();
-      acc_.setZero();
-      for (Eigen::Index r = 0; r < n; ++r) acc_ += (x.row(r).array() - mean).template cast<double>().square();
+      double* sums = reduce_.sums.data(C);
+      reduce_row_blocks<double>(n, C, reduce_.partials, sums, [&](Eigen::Index r0, Eigen::Index r1, double* acc) {
+        Eigen::Map<Eigen::Array<double, 1, Eigen::Dynamic>> a(acc, C);
+        for (Eigen::Index r = r0; r < r1; ++r) a += x.row(r).array().template cast<double>();
+      });
+      for (Eigen::Index c = 0; c < C; ++c) mean(c) = static_cast<T>(sums[c] / static_cast<double>(n));
+      reduce_row_blocks<double>(n, C, reduce_.partials, sums, [&](Eigen::Index r0, Eigen::Index r1, double* acc) {
+        Eigen::Map<Eigen::Array<double, 1, Eigen::Dynamic>> a(acc, C);
+        for (Eigen::Index r = r0; r < r1; ++r) a += (x.row(r).array() - mean).template cast<double>().square();
+      });
       auto& var = var_;
-      var = (acc_ / static_cast<double>(n)).template cast<T>();
+      for (Eigen::Index c = 0; c < C; ++c) var(c) = static_cast<T>(sums[c] / static_cast<double>(n));
       rstd = (var + eps).rsqrt();
       const T unbias = static_cast<T>(n) / static_cast<T>(n - 1);
       running_mean.value.row(0).array() = (T(1) - momentum) * running_mean.value.row(0).array() + momentum * mean;
@@ -142,7 +151,9 @@ struct BatchNorm {
     auto& shift = shift_;
     scale = rstd * weight.value.row(0).array();
     shift = bias.value.row(0).array() - mean * scale;
-    for (Eigen::Index r = 0; r < n; ++r) y.row(r) = (x.row(r).array() * scale + shift).matrix();
+    for_row_chunks(n, C, [&](Eigen::Index r0, Eigen::Index r1) {
+      for (Eigen::Index r = r0; r < r1; ++r) y.row(r) = (x.row(r).array() * scale + shift).matrix();
+    });
     if (cache) {
       cache->mean.row(0) = mean.matrix();
       cache->rstd.row(0) = rstd.matrix();
@@ -154,27 +165,35 @@ struct BatchNorm {
   /// Accumulates dw, db; writes dx when given. x is the forward input.
   void backward(In<T> x, In<T> dy, const Cache& cache, Out<T>* dx = nullptr) {
     check_shape(dy, cache.rows, C, "BatchNorm::backward output gradient");
+    check_shape(x, cache.rows, C, "BatchNorm::backward input");
+    if (dx) check_shape(*dx, cache.rows, C, "BatchNorm::backward input gradient");
     const Eigen::Index n = cache.rows;
     const auto mean = cache.mean.row(0).array();
     const auto rstd = cache.rstd.row(0).array();
     auto& sum_dy = mean_;
     auto& sum_dy_xhat = rstd_;
-    acc_.setZero();
-    acc2_.setZero();
-    for (Eigen::Index r = 0; r < n; ++r) {
-      const auto dyr = dy.row(r).array();
-      acc_ += dyr.template cast<double>();
-      acc2_ += (dyr * (x.row(r).array() - mean) * rstd).template cast<double>();
+    double* sums = reduce_.sums.data(2 * C);
+    reduce_row_blocks<double>(n, 2 * C, reduce_.partials, sums, [&](Eigen::Index r0, Eigen::Index r1, double* acc) {
+      Eigen::Map<Eigen::Array<double, 1, Eigen::Dynamic>> a(acc, C), a2(acc + C, C);
+      for (Eigen::Index r = r0; r < r1; ++r) {
+        const auto dyr = dy.row(r).array();
+        a += dyr.template cast<double>();
+        a2 += (dyr * (x.row(r).array() - mean) * rstd).template cast<double>();
+      }
+    });
+    for (Eigen::Index c = 0; c < C; ++c) {
+      sum_dy(c) = static_cast<T>(sums[c]);
+      sum_dy_xhat(c) = static_cast<T>(sums[C + c]);
     }
-    sum_dy = acc_.template cast<T>();
-    sum_dy_xhat = acc2_.template cast<T>();
     weight.grad.row(0).array() += sum_dy_xhat;
     bias.grad.row(0).array() += sum_dy;
     if (!dx) return;
     auto& wr = scale_;
     wr = weight.value.row(0).array() * rstd;
     if (cache.mode == Mode::eval) {
-      for (Eigen::Index r = 0; r < n; ++r) dx->row(r) = (dy.row(r).array() * wr).matrix();
+      for_row_chunks(n, C, [&](Eigen::Index r0, Eigen::Index r1) {
+        for (Eigen::Index r = r0; r < r1; ++r) dx->row(r) = (dy.row(r).array() * wr).matrix();
+      });
       return;
     }
     // dx = w rstd (dy - mean(dy) - xhat mean(dy xhat))
@@ -182,10 +201,12 @@ struct BatchNorm {
     auto& m2 = var_;
     m1 = sum_dy / static_cast<T>(n);
     m2 = sum_dy_xhat / static_cast<T>(n);
-    for (Eigen::Index r = 0; r < n; ++r) {
-      const auto xhat = (x.row(r).array() - mean) * rstd;
-      dx->row(r) = (wr * (dy.row(r).array() - m1 - xhat * m2)).matrix();
-    }
+    for_row_chunks(n, C, [&](Eigen::Index r0, Eigen::Index r1) {
+      for (Eigen::Index r = r0; r < r1; ++r) {
+        const auto xhat = (x.row(r).array() - mean) * rstd;
+        dx->row(r) = (wr * (dy.row(r).array() - m1 - xhat * m2)).matrix();
+      }
+    });
   }
 
   template <class F>
@@ -203,8 +224,7 @@ struct BatchNorm {
   using RowArray = Eigen::Array<T, 1, Eigen::Dynamic>;
   RowArray mean_ = RowArray::Zero(C), rstd_ = RowArray::Zero(C), var_ = RowArray::Zero(C), scale_ = RowArray::Zero(C),
            shift_ = RowArray::Zero(C);
-  Eigen::Array<double, 1, Eigen::Dynamic> acc_ = Eigen::Array<double, 1, Eigen::Dynamic>::Zero(C),
-                                          acc2_ = Eigen::Array<double, 1, Eigen::Dynamic>::Zero(C);
+  ReduceScratch reduce_;  // the column sums (statistics in forward, gradients in backward)
 };
 
 }  // namespace pprl::nn

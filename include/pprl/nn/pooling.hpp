@@ -30,34 +30,44 @@ struct MaxPoolGroups {
       cache->group_size = group_size;
       cache->cols = C;
     }
-    for (Eigen::Index g = 0; g < G; ++g) {
-      auto yr = y.row(g);
-      yr = x.row(g * group_size);
-      if (am)
-        for (Eigen::Index c = 0; c < C; ++c) am[g * C + c] = 0;
-      for (Eigen::Index s = 1; s < group_size; ++s) {
-        const auto xr = x.row(g * group_size + s);
-        if (am) {
-          for (Eigen::Index c = 0; c < C; ++c)
-            if (xr(c) > yr(c)) {
-              yr(c) = xr(c);
-              am[g * C + c] = static_cast<std::int32_t>(s);
-            }
-        } else {
-          yr = yr.cwiseMax(xr);
+    for_row_chunks(G, group_size * C, [&](Eigen::Index g0, Eigen::Index g1) {
+      for (Eigen::Index g = g0; g < g1; ++g) {
+        T* yr = y.data() + g * y.outerStride();
+        const T* x0 = x.data() + g * group_size * x.outerStride();
+        for (Eigen::Index c = 0; c < C; ++c) yr[c] = x0[c];
+        if (!am) {
+          for (Eigen::Index s = 1; s < group_size; ++s) {
+            const T* xr = x.data() + (g * group_size + s) * x.outerStride();
+            for (Eigen::Index c = 0; c < C; ++c) yr[c] = xr[c] > yr[c] ? xr[c] : yr[c];
+          }
+          continue;
+        }
+        std::int32_t* ar = am + g * C;
+        for (Eigen::Index c = 0; c < C; ++c) ar[c] = 0;
+        for (Eigen::Index s = 1; s < group_size; ++s) {
+          const T* xr = x.data() + (g * group_size + s) * x.outerStride();
+          const auto si = static_cast<std::int32_t>(s);
+          for (Eigen::Index c = 0; c < C; ++c) {  // branch-free, so that it vectorises
+            const bool gt = xr[c] > yr[c];
+            yr[c] = gt ? xr[c] : yr[c];
+            ar[c] = gt ? si : ar[c];
+          }
         }
       }
-    }
+    });
   }
   /// dx = scatter of dy to the winning rows (dx is overwritten).
   static void backward(In<T> dy, const Cache& c, Out<T> dx) {
     check_shape(dy, c.groups, c.cols, "MaxPoolGroups::backward output gradient");
     check_shape(dx, c.groups * c.group_size, c.cols, "MaxPoolGroups::backward input gradient");
-    dx.setZero();
     const std::int32_t* am = c.argmax.data();
-    for (Eigen::Index g = 0; g < c.groups; ++g)
-      for (Eigen::Index col = 0; col < c.cols; ++col) dx(g * c.group_size + am[g * c.cols + col], col) = dy(g, col);
+    for_row_chunks(c.groups, c.group_size * c.cols, [&](Eigen::Index g0, Eigen::Index g1) {
+      dx.middleRows(g0 * c.group_size, (g1 - g0) * c.group_size).setZero();
+      for (Eigen::Index g = g0; g < g1; ++g)
+        for (Eigen::Index col = 0; col < c.cols; ++col) dx(g * c.group_size + am[g * c.cols + col], col) = dy(g, col);
+    });
   }
+
 };
 
 /// Sequence pooling of D-wide tokens: z = LN(x); a = softmax_t(z w + b); e = sum_t a_t z_t.

@@ -88,11 +88,57 @@ class Workspace {
 
 /// Calls f(r0, r1) on row ranges covering [0, rows) of a matrix with `cols` columns, one range per thread when
 /// the matrix is big enough to repay a parallel region (kMinValuesPerThread per thread), else f(0, rows). For per-row
-/// passes: each row's result does not depend on the cut.
+/// passes: each row's result does not depend on the cut. A "row" may also be a group of rows (a patch) with
+/// `cols` its number of values.
 template <class F>
 void for_row_chunks(Eigen::Index rows, Eigen::Index cols, F&& f) {
   const std::int64_t min_rows = std::max<std::int64_t>(1, kMinValuesPerThread / std::max<Eigen::Index>(1, cols));
   parallel_chunks(rows, min_rows, 1, [&](std::int64_t r0, std::int64_t r1) { f(Eigen::Index(r0), Eigen::Index(r1)); });
+}
+
+/// Rows per block of the column reductions (bias and norm-weight gradients, BatchNorm statistics).
+inline constexpr Eigen::Index kReduceBlockRows = 512;
+
+/// Column sums that do not depend on the number of threads: the rows [0, rows) are cut into blocks of
+/// kReduceBlockRows, add_rows(r0, r1, acc) adds the contribution of rows [r0, r1) of one block into acc (width
+/// values, zeroed first), the blocks run on the team's threads when there are enough of them, and out (width
+/// values) is set to the blocks' sums added in block order. add_rows is called once for each block, so it may
+/// also write per-row results. `partials` is grow-only scratch (no allocation in steady state).
+template <class Acc, class F>
+void reduce_row_blocks(Eigen::Index rows, Eigen::Index width, Workspace<Acc>& partials, Acc* out, F&& add_rows) {
+  const Eigen::Index blocks = (rows + kReduceBlockRows - 1) / kReduceBlockRows;
+  std::fill(out, out + width, Acc(0));
+  if (blocks == 0) return;
+  Acc* part = partials.data(static_cast<std::size_t>(blocks * width));
+  const std::int64_t min_blocks =
+      std::max<std::int64_t>(1, kMinValuesPerThread / std::max<Eigen::Index>(1, kReduceBlockRows * width));
+  parallel_chunks(blocks, min_blocks, 1, [&](std::int64_t b0, std::int64_t b1) {
+    for (std::int64_t b = b0; b < b1; ++b) {
+      Acc* acc = part + b * width;
+      std::fill(acc, acc + width, Acc(0));
+      add_rows(Eigen::Index(b * kReduceBlockRows), std::min<Eigen::Index>(rows, (b + 1) * kReduceBlockRows), acc);
+    }
+  });
+  for (Eigen::Index b = 0; b < blocks; ++b)
+    for (Eigen::Index c = 0; c < width; ++c) out[c] += part[b * width + c];
+}
+
+/// Scratch of the column reductions in double: the blocks' partial sums and the result.
+struct ReduceScratch {
+  Workspace<double> partials, sums;
+};
+
+/// out (a row of x.cols() values) += the column sums of x, formed in double by reduce_row_blocks (the bias
+/// gradients).
+template <class T, class Row>
+void add_column_sums(const Eigen::Ref<const Mat<T>>& x, Row&& out, ReduceScratch& scratch) {
+  const Eigen::Index C = x.cols();
+  double* s = scratch.sums.data(static_cast<std::size_t>(C));
+  reduce_row_blocks<double>(x.rows(), C, scratch.partials, s, [&](Eigen::Index r0, Eigen::Index r1, double* acc) {
+    Eigen::Map<Eigen::Array<double, 1, Eigen::Dynamic>> a(acc, C);
+    for (Eigen::Index r = r0; r < r1; ++r) a += x.row(r).array().template cast<double>();
+  });
+  for (Eigen::Index c = 0; c < C; ++c) out(c) += static_cast<T>(s[c]);
 }
 
 /// Checks a runtime shape against the expected one (ShapeError naming the layer and both shapes).
