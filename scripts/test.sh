@@ -29,6 +29,7 @@ cmake -S tests/consumer -B build/consumer -DCMAKE_PREFIX_PATH="$PWD/build/prefix
 cmake --build build/consumer -j"$jobs"
 ./build/consumer/pprl_consumer
 
-echo "== libFuzzer (safetensors reader, cloud batch validation; PPRL_FUZZ_SECONDS per target, default 60)"
-bash scripts/fuzz.sh
+# 30 s per target here (fuzz.sh alone defaults to 60): the whole command stays well inside CI's 45 minutes
+echo "== libFuzzer (safetensors reader, cloud batch validation; PPRL_FUZZ_SECONDS per target, default 30 here)"
+PPRL_FUZZ_SECONDS=${PPRL_FUZZ_SECONDS:-30} bash scripts/fuzz.sh
 echo "== all test stages passed"

@@ -60,7 +60,7 @@ inline rl::SacConfig sac_config(Task t) {
 
 /// The loop's settings: 15,000 steps; 1,000 uniform warm-up steps, batch 128, 0.5 updates per step, 20 deterministic evaluation
 /// episodes every 5,000 steps.
-inline rl::TrainerConfig trainer_config(Task t) {
+inline rl::TrainerConfig trainer_config(Task) {  // the same loop for every task
   rl::TrainerConfig tc;
   tc.total_steps = 15000;
   tc.warmup_steps = 1000;

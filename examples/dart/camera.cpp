@@ -18,7 +18,9 @@ namespace pprl::dart_env {
 namespace {
 constexpr double kInf = std::numeric_limits<double>::infinity();
 Eigen::Vector3d to_eigen(const btVector3& v) { return {v.x(), v.y(), v.z()}; }
-btVector3 to_bt(const Eigen::Vector3d& v) { return {v.x(), v.y(), v.z()}; }
+btVector3 to_bt(const Eigen::Vector3d& v) {
+  return {static_cast<btScalar>(v.x()), static_cast<btScalar>(v.y()), static_cast<btScalar>(v.z())};
+}
 
 // The segment from + t (to - from), t in [0, 1], against the box [lo, hi]: whether some t in [0, t_max] is inside.
 bool segment_hits_box(const Eigen::Vector3d& from, const Eigen::Vector3d& d, const Eigen::Vector3d& lo,
@@ -113,7 +115,8 @@ void SensingScene::sync() {
     bt->getCollisionShape()->getAabb(bt->getWorldTransform(), lo, hi);
     Eigen::Vector3f rgb(0.5f, 0.5f, 0.5f);
     if (const auto* visual = info->mFrame->getVisualAspect()) rgb = visual->getRGB().cast<float>();
-    Object o{bt, to_eigen(lo), to_eigen(hi), rgb, Kind::other, Eigen::Vector3d::Zero(), info->mFrame->getWorldTransform()};
+    const Eigen::Isometry3d pose = info->mFrame->getWorldTransform();
+    Object o{bt, to_eigen(lo), to_eigen(hi), rgb, Kind::other, Eigen::Vector3d::Zero(), pose, pose.inverse(Eigen::Isometry)};
     const auto* shape = info->mFrame->getShape().get();
     using namespace dart::dynamics;
     if (shape->is<BoxShape>()) {
@@ -131,7 +134,6 @@ void SensingScene::sync() {
       o.param = {static_cast<const CapsuleShape*>(shape)->getRadius(),
                  0.5 * static_cast<const CapsuleShape*>(shape)->getHeight(), 0.0};
     }
-    o.inv = o.pose.inverse(Eigen::Isometry);
     objects_.push_back(o);
   }
 }
