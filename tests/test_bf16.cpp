@@ -19,9 +19,11 @@
 #include "pprl/encoder/encoder.hpp"
 #include "pprl/nn/gemm.hpp"
 #include "pprl/nn/linear.hpp"
+#include "pprl/nn/activation.hpp"
 #include "pprl/nn/transformer.hpp"
 
 #include <algorithm>
+#include <cmath>
 #include <vector>
 
 using namespace pprl;
@@ -214,6 +216,31 @@ TEST_CASE("reduce_row_blocks: every row once, block sums in block order, the sam
       CHECK(one[static_cast<std::size_t>(c)] == expect);
     }
   }
+}
+
+TEST_CASE("dropout draws the same mask on 1 and 3 threads, at its rate") {
+#if defined(PPRL_HAVE_OPENMP) && defined(_OPENMP)
+  const std::size_t n = (std::size_t(1) << 18) + 123;  // enough to be cut, and not a whole number of runs
+  std::vector<float> x(n, 1.0f);
+  auto run = [&] {
+    nn::Dropout<float> d(0.25, 17);
+    nn::Dropout<float>::Cache c;
+    std::vector<float> y(n), again(n), dx(n);
+    d.forward(x.data(), y.data(), n, Mode::train, &c);
+    d.forward(x.data(), again.data(), n, Mode::train);  // the next call draws a new mask
+    d.backward(x.data(), dx.data(), n, c);
+    return std::vector<std::vector<float>>{y, again, dx};
+  };
+  const auto one = with_threads(1, run), three = with_threads(3, run);
+  CHECK(one == three);
+  CHECK(one[0] != one[1]);
+  CHECK(one[2] == one[0]);  // backward applies the forward's mask
+  const auto dropped = std::count(one[0].begin(), one[0].end(), 0.0f);
+  CHECK(std::abs(static_cast<double>(dropped) / n - 0.25) < 0.005);
+  CHECK(std::count(one[0].begin(), one[0].end(), 1.0f / 0.75f) == static_cast<std::ptrdiff_t>(n) - dropped);
+#else
+  MESSAGE("built without OpenMP: one thread only");
+#endif
 }
 
 TEST_CASE("the tokenizer in training mode gives the same bits on 1 and 3 threads") {

@@ -188,11 +188,22 @@ struct Dropout {
     }
     T* m = cache ? cache->mask.data(n) : nullptr;
     const T scale = static_cast<T>(1.0 / (1.0 - p));
-    for (std::size_t i = 0; i < n; ++i) {
-      const T s = rng.uniform() < p ? T(0) : scale;
-      if (m) m[i] = s;
-      y[i] = x[i] * s;
-    }
+    // One draw from the layer's generator per call; run r of kRun values then draws from its own generator,
+    // seeded from that draw and r (as the attention's dropout does per head), so the runs can be cut among the
+    // threads and the mask is the same whichever thread draws a run.
+    const std::uint64_t seed = rng();
+    const std::int64_t total = static_cast<std::int64_t>(n);
+    parallel_chunks(total, kMinValuesPerThread, kRun, [&](std::int64_t b, std::int64_t e) {
+      for (std::int64_t r0 = b; r0 < e; r0 += kRun) {
+        Rng local(seed + 0x9E3779B97F4A7C15ull * static_cast<std::uint64_t>(r0 / kRun + 1));
+        const std::int64_t r1 = std::min(e, r0 + kRun);
+        for (std::int64_t i = r0; i < r1; ++i) {
+          const T s = local.uniform() < p ? T(0) : scale;
+          if (m) m[i] = s;
+          y[i] = x[i] * s;
+        }
+      }
+    });
   }
   /// dx = dy * mask (dx may alias dy).
   void backward(const T* dy, T* dx, std::size_t n, const Cache& cache) const {
@@ -201,8 +212,13 @@ struct Dropout {
       return;
     }
     const T* m = cache.mask.data();
-    for (std::size_t i = 0; i < n; ++i) dx[i] = dy[i] * m[i];
+    parallel_chunks(static_cast<std::int64_t>(n), kMinValuesPerThread, 16, [&](std::int64_t b, std::int64_t e) {
+      for (std::int64_t i = b; i < e; ++i) dx[i] = dy[i] * m[i];
+    });
   }
+
+ private:
+  static constexpr std::int64_t kRun = 4096;  // values per generator
 };
 
 }  // namespace pprl::nn
