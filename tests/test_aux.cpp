@@ -12,6 +12,7 @@
 
 #include "cloud_gen.hpp"
 #include "nn_testing.hpp"
+#include "temp_path.hpp"
 #include "pprl/aux/reconstruction.hpp"
 #include "pprl/io/state_dict.hpp"
 
@@ -327,7 +328,7 @@ TEST_CASE("PPRL+Aux checkpoints: save, load into a fresh model, same loss; anoth
   const double l1 = trained.aux.forward(trained.encoder, batch.view(), Mode::eval, c1).total;
   const auto recorded = copy_bools(c1.masks.random(), 2 * 7);
   const std::span<const bool> mask(recorded.get(), 2 * 7);
-  const auto path = std::filesystem::temp_directory_path() / "pprl_test_aux_checkpoint.safetensors";
+  const auto path = test::unique_temp_path("aux_checkpoint.safetensors");
   io::save_state_dict(trained, path);
   CHECK(fresh.aux.forward(fresh.encoder, batch.view(), Mode::eval, c2, mask).total != doctest::Approx(l1));
   io::load_state_dict(fresh, path);
@@ -336,7 +337,7 @@ TEST_CASE("PPRL+Aux checkpoints: save, load into a fresh model, same loss; anoth
   using Other = AuxPointPatchEncoder<Enc, 2>;
   Rng d(23);
   Other other(d, 1, 0.0);
-  const auto other_path = std::filesystem::temp_directory_path() / "pprl_test_aux_other.safetensors";
+  const auto other_path = test::unique_temp_path("aux_other.safetensors");
   io::save_state_dict(other, other_path);
   CHECK_THROWS_WITH_AS(io::load_state_dict(fresh, other_path),
                        doctest::Contains("gpt_decoder.transformer_decoder.blocks.1"), Error);

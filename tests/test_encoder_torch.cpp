@@ -18,6 +18,7 @@
 #include <numbers>
 
 #include "torch_fixture.hpp"
+#include "temp_path.hpp"
 #include "pprl/encoder/encoder.hpp"
 
 using namespace pprl;
@@ -107,7 +108,7 @@ TEST_CASE("a PyTorch state_dict exported to safetensors loads by name and gives 
   PPRL_CHECK_CLOSE(out, pprl::test::tensor(st, "output_eval", 3, 768), 1e-4);
 
   SUBCASE("save, then load into another encoder: the same embedding") {
-    const auto path = std::filesystem::temp_directory_path() / "pprl_enc_ckpt.safetensors";
+    const auto path = test::unique_temp_path("enc_ckpt.safetensors");
     io::save_state_dict(enc, path);
     Rng rng2(9);
     Enc other(rng2);

@@ -1,4 +1,5 @@
 #include <doctest/doctest.h>
+#include "temp_path.hpp"
 
 #include <cstring>
 #include <filesystem>
@@ -110,7 +111,7 @@ TEST_CASE("safetensors parsing is strict") {
 }
 
 TEST_CASE("atomic save keeps the previous file when the new one cannot be written") {
-  const auto dir = std::filesystem::temp_directory_path() / "pprl_test_io";
+  const auto dir = test::unique_temp_path("test_io");
   std::filesystem::create_directories(dir);
   const auto path = dir / "ckpt.safetensors";
   const float v[2] = {1.f, 2.f};
@@ -188,7 +189,7 @@ TEST_CASE("load_state_dict through a name map: prefix and exact renames, saved m
     for (Eigen::Index i = 0; i < b.value.size(); ++i) b.value.data()[i] = 0.5f + 0.25f * static_cast<float>(i);
   });
   REQUIRE(snapshot(src) != snapshot(dst));
-  const auto dir = std::filesystem::temp_directory_path() / "pprl_test_namemap";
+  const auto dir = test::unique_temp_path("test_namemap");
   std::filesystem::create_directories(dir);
 
   SUBCASE("prefix rule") {

@@ -4,6 +4,7 @@
 // leaves the critics and the encoder untouched), the direction of the temperature update, Polyak averaging of
 // parameters and BatchNorm buffers, the policy file, bootstrap intervals, and that a short run learns.
 #include <doctest/doctest.h>
+#include "temp_path.hpp"
 
 #include "nn_testing.hpp"
 #include "pprl/rl/checkpoint.hpp"
@@ -405,7 +406,7 @@ TEST_CASE("SAC: the policy file reproduces the agent's deterministic actions; a 
   Rng init(15);
   using S = Sac<StateEncoder<3>, 1, MlpHead<nn::ReLU, 16>, MlpHead<nn::ReLU, 16>>;
   S sac(SacConfig{}, StateEncoder<3>{}, init, 1);
-  const auto path = std::filesystem::temp_directory_path() / "pprl_test_policy.safetensors";
+  const auto path = test::unique_temp_path("policy.safetensors");
   save_policy(sac, path);
   InferencePolicy<StateEncoder<3>, 1, MlpHead<nn::ReLU, 16>> policy;
   policy.load(path);

@@ -4,6 +4,7 @@
 // the previous checkpoint intact; a checkpoint of another configuration, or a truncated one, is refused
 // without changing anything.
 #include <doctest/doctest.h>
+#include "temp_path.hpp"
 
 #include <csignal>
 #include <sys/wait.h>
@@ -24,7 +25,7 @@ namespace {
 
 namespace fs = std::filesystem;
 
-fs::path temp_path(const std::string& name) { return fs::temp_directory_path() / ("pprl_ckpt_" + std::to_string(getpid()) + "_" + name); }
+fs::path temp_path(const std::string& name) { return test::unique_temp_path("ckpt_" + name); }
 
 // Every value of the agent's training state, flattened in visiting order (parameters, buffers, Adam moments).
 template <class S>
