@@ -125,12 +125,9 @@ struct BatchNorm {
     auto& rstd = rstd_;
     if (mode == Mode::train) {
       require(n > 1, "BatchNorm::forward: training needs more than one row per channel, got ", n);
+      const double* col_sums = column_sums<T>(x, reduce_);
+      for (Eigen::Index c = 0; c < C; ++c) mean(c) = static_cast<T>(col_sums[c] / static_cast<double>(n));
       double* sums = reduce_.sums.data(C);
-      reduce_row_blocks<double>(n, C, reduce_.partials, sums, [&](Eigen::Index r0, Eigen::Index r1, double* acc) {
-        Eigen::Map<Eigen::Array<double, 1, Eigen::Dynamic>> a(acc, C);
-        for (Eigen::Index r = r0; r < r1; ++r) a += x.row(r).array().template cast<double>();
-      });
-      for (Eigen::Index c = 0; c < C; ++c) mean(c) = static_cast<T>(sums[c] / static_cast<double>(n));
       reduce_row_blocks<double>(n, C, reduce_.partials, sums, [&](Eigen::Index r0, Eigen::Index r1, double* acc) {
         Eigen::Map<Eigen::Array<double, 1, Eigen::Dynamic>> a(acc, C);
         for (Eigen::Index r = r0; r < r1; ++r) a += (x.row(r).array() - mean).template cast<double>().square();

@@ -128,17 +128,23 @@ struct ReduceScratch {
   Workspace<double> partials, sums;
 };
 
-/// out (a row of x.cols() values) += the column sums of x, formed in double by reduce_row_blocks (the bias
-/// gradients).
-template <class T, class Row>
-void add_column_sums(const Eigen::Ref<const Mat<T>>& x, Row&& out, ReduceScratch& scratch) {
+/// The column sums of x (x.cols() values, in scratch), formed in double by reduce_row_blocks.
+template <class T>
+const double* column_sums(const Eigen::Ref<const Mat<T>>& x, ReduceScratch& scratch) {
   const Eigen::Index C = x.cols();
   double* s = scratch.sums.data(static_cast<std::size_t>(C));
   reduce_row_blocks<double>(x.rows(), C, scratch.partials, s, [&](Eigen::Index r0, Eigen::Index r1, double* acc) {
     Eigen::Map<Eigen::Array<double, 1, Eigen::Dynamic>> a(acc, C);
     for (Eigen::Index r = r0; r < r1; ++r) a += x.row(r).array().template cast<double>();
   });
-  for (Eigen::Index c = 0; c < C; ++c) out(c) += static_cast<T>(s[c]);
+  return s;
+}
+
+/// out (a row of x.cols() values) += the column sums of x (the bias gradients).
+template <class T, class Row>
+void add_column_sums(const Eigen::Ref<const Mat<T>>& x, Row&& out, ReduceScratch& scratch) {
+  const double* s = column_sums<T>(x, scratch);
+  for (Eigen::Index c = 0; c < x.cols(); ++c) out(c) += static_cast<T>(s[c]);
 }
 
 /// Checks a runtime shape against the expected one (ShapeError naming the layer and both shapes).
