@@ -2,7 +2,10 @@
 // nearest-neighbour kernel against its plain reference.
 #include <doctest/doctest.h>
 
+#include <algorithm>
+
 #include "cloud_gen.hpp"
+#include "pprl/core/random.hpp"
 #include "pprl/kernels/chamfer.hpp"
 #include "pprl/kernels/morton.hpp"
 #include "pprl/kernels/reference.hpp"
@@ -40,6 +43,26 @@ TEST_CASE("Morton order is descending by code, lower index first on ties, paddin
   std::vector<std::uint64_t> codes;
   for (Index i : order) codes.push_back(kernels::morton_code(c[i * 3], c[i * 3 + 1], c[i * 3 + 2]));
   CHECK(std::is_sorted(codes.rbegin(), codes.rend()));
+}
+
+TEST_CASE("Morton order into kept vectors equals a stable sort by descending code, across sizes and ties") {
+  // coordinates on a coarse lattice (many equal codes) with padding centres mixed in; the same scratch vectors
+  // serve every size, growing and shrinking
+  std::vector<std::pair<std::uint64_t, Index>> keys;
+  std::vector<Index> order;
+  Rng rng(7);
+  for (Index n : {0, 1, 2, 50, 17, 300, 64}) {
+    std::vector<float> c(static_cast<std::size_t>(3 * n));
+    for (auto& v : c) v = rng.uniform() < 0.1 ? -1.0f : static_cast<float>(static_cast<int>(rng.uniform() * 4)) * 0.25f;
+    kernels::morton_order(c.data(), n, keys, order);
+    std::vector<Index> expected(static_cast<std::size_t>(n));
+    for (Index i = 0; i < n; ++i) expected[i] = i;
+    auto code = [&](Index i) { return kernels::morton_code(c[3 * i], c[3 * i + 1], c[3 * i + 2]); };
+    std::stable_sort(expected.begin(), expected.end(), [&](Index a, Index b) { return code(a) > code(b); });
+    CAPTURE(n);
+    CHECK(order == expected);
+    CHECK(kernels::morton_order(c.data(), n) == expected);
+  }
 }
 
 TEST_CASE_TEMPLATE("Chamfer nearest neighbours match the plain scan, with ties to the lowest index", T, float, double) {

@@ -15,6 +15,7 @@
 #include <limits>
 #include <span>
 #include <string>
+#include <utility>
 #include <vector>
 
 #include "pprl/aux/loss.hpp"
@@ -131,7 +132,8 @@ class MaskedReconstruction {
       xyz.resize(static_cast<std::size_t>(3 * n));
       for (Index t = 0; t < n; ++t)
         for (int k = 0; k < 3; ++k) xyz[3 * t + k] = static_cast<float>(batch.data[c.centres.values[off + t] * W + k]);
-      const std::vector<Index> order = kernels::morton_order(xyz.data(), n);
+      std::vector<Index>& order = w_order_;
+      kernels::morton_order(xyz.data(), n, w_morton_keys_, order);
       for (Index t = 0; t < n; ++t) {
         const Index g = off + order[t], r = b * L + t;
         c.slot[r] = g;
@@ -234,6 +236,8 @@ class MaskedReconstruction {
     return v;
   }
   std::vector<float> w_xyz_;
+  std::vector<std::pair<std::uint64_t, Index>> w_morton_keys_;  // the Morton sort's scratch
+  std::vector<Index> w_order_;
   Workspace<T> w_pe_, w_dirs_, w_dpred_, w_d1_, w_d2_, w_dtok_;
 };
 

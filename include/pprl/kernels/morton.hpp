@@ -8,7 +8,7 @@
 #include <cfenv>
 #include <cmath>
 #include <cstdint>
-#include <numeric>
+#include <utility>
 #include <vector>
 
 #include "pprl/cloud/batch.hpp"
@@ -43,14 +43,30 @@ inline std::uint64_t morton_code(float x, float y, float z) {
          morton_spread(morton_quantise(z)) << 2;
 }
 
-/// The order of n points (xyz rows with the given stride) by descending Morton code, lower index first on ties.
-inline std::vector<Index> morton_order(const float* xyz, Index n, Index stride = 3) {
+/// The order of n points (xyz rows with the given stride) by descending Morton code, lower index first on ties,
+/// written into `order`. `keys` is scratch: both vectors grow only when n exceeds their capacity, so a caller
+/// that keeps them allocates nothing in steady state (std::sort on (code, index) pairs sorts in place, where
+/// std::stable_sort would take a temporary buffer from the heap on every call).
+inline void morton_order(const float* xyz, Index n, std::vector<std::pair<std::uint64_t, Index>>& keys,
+                         std::vector<Index>& order, Index stride = 3) {
+  require(n >= 0, "morton_order: the point count is negative");
   require(fegetround() == FE_TONEAREST, "morton_order: the floating-point rounding mode must be round-to-nearest");
-  std::vector<std::uint64_t> codes(static_cast<std::size_t>(n));
-  for (Index i = 0; i < n; ++i) codes[i] = morton_code(xyz[i * stride], xyz[i * stride + 1], xyz[i * stride + 2]);
-  std::vector<Index> order(static_cast<std::size_t>(n));
-  std::iota(order.begin(), order.end(), Index(0));
-  std::stable_sort(order.begin(), order.end(), [&](Index a, Index b) { return codes[a] > codes[b]; });
+  keys.resize(static_cast<std::size_t>(n));
+  for (Index i = 0; i < n; ++i)
+    keys[i] = {morton_code(xyz[i * stride], xyz[i * stride + 1], xyz[i * stride + 2]), i};
+  // descending code, then ascending index: a total order, so the result is that of a stable sort by code
+  std::sort(keys.begin(), keys.end(), [](const auto& a, const auto& b) {
+    return a.first != b.first ? a.first > b.first : a.second < b.second;
+  });
+  order.resize(static_cast<std::size_t>(n));
+  for (Index i = 0; i < n; ++i) order[i] = keys[i].second;
+}
+
+/// The order of n points by descending Morton code, lower index first on ties (allocates its result).
+inline std::vector<Index> morton_order(const float* xyz, Index n, Index stride = 3) {
+  std::vector<std::pair<std::uint64_t, Index>> keys;
+  std::vector<Index> order;
+  morton_order(xyz, n, keys, order, stride);
   return order;
 }
 
