@@ -1,5 +1,6 @@
 // The PointPatchRL encoder at the paper's setting (800 points with colour, 50 patches of 32, d 384, 3 blocks,
-// state 47): batch-1 forward latency in evaluation mode (FPS and kNN included), and forward+backward of the RL
+// state 47): batch-1 forward latency in evaluation mode (FPS and kNN included; the model itself, and an
+// nn::Frozen copy with its weights packed once), and forward+backward of the RL
 // embedding at batch 128 and 512 in training mode. GFLOP/s counts the matrix products our algorithm performs
 // (1.62 GFLOP per sample forward with the patch-max split; the reference's 2.0 GFLOP without it is the "floor"
 // figure of spec/performance.md), backward twice the forward. The PyTorch peer is bench/torch_encoder.py.
@@ -9,6 +10,7 @@
 #include <benchmark/benchmark.h>
 
 #include "pprl/aux/reconstruction.hpp"
+#include "pprl/nn/frozen.hpp"
 #include "cpu_info.hpp"  // the CPU model and ISA extensions in the run's context
 #include "gemm_mode.hpp"   // the "gemm" argument: backend and matmul precision
 
@@ -63,6 +65,7 @@ CloudBatch<6> make_batch(Index B, std::uint64_t seed) {
   return batch;
 }
 
+// frozen = 1: through nn::Frozen, whose weights are packed once for the GEMM (the way to deploy a policy)
 void BM_encoder_forward_batch1(benchmark::State& state) {
   set_threads(static_cast<int>(state.range(0)));
   const bench::GemmMode mode(state, state.range(1));
@@ -70,10 +73,18 @@ void BM_encoder_forward_batch1(benchmark::State& state) {
   Encoder enc(rng, 2);
   const auto batch = make_batch(1, 3);
   Mat<float> st = Mat<float>::Random(1, 47), out(1, 768);
-  enc.forward(batch.view(), st, out, Mode::eval);  // warm-up: sizes the workspaces
-  for (auto _ : state) {
-    enc.forward(batch.view(), st, out, Mode::eval);
-    benchmark::DoNotOptimize(out.data());
+  auto run = [&](auto& model) {
+    model.forward(batch.view(), st, out, Mode::eval);  // warm-up: sizes the workspaces (and packs the weights)
+    for (auto _ : state) {
+      model.forward(batch.view(), st, out, Mode::eval);
+      benchmark::DoNotOptimize(out.data());
+    }
+  };
+  if (state.range(2)) {
+    nn::Frozen<Encoder> frozen(enc);
+    run(frozen);
+  } else {
+    run(enc);
   }
   state.counters["GFLOP/s"] =
       benchmark::Counter(forward_flops_per_sample() * 1e-9, benchmark::Counter::kIsIterationInvariantRate);
@@ -130,7 +141,8 @@ void BM_aux_loss_forward_backward(benchmark::State& state) { run_aux_step(state,
 
 }  // namespace
 
-BENCHMARK(BM_encoder_forward_batch1)->ArgsProduct({{1, 2}, bench::gemm_modes()})->ArgNames({"threads", "gemm"})
+BENCHMARK(BM_encoder_forward_batch1)->ArgsProduct({{1, 2}, bench::gemm_modes(), {0, 1}})
+    ->ArgNames({"threads", "gemm", "frozen"})
     ->UseRealTime()->Unit(benchmark::kMillisecond);
 BENCHMARK(BM_encoder_forward_backward)->ArgsProduct({{128, 512}, {1, 2}, bench::gemm_modes()})
     ->ArgNames({"B", "threads", "gemm"})->UseRealTime()->Unit(benchmark::kMillisecond);

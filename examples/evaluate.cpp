@@ -11,6 +11,7 @@
 #include <vector>
 
 #include "agents.hpp"
+#include "pprl/nn/frozen.hpp"
 
 using namespace pprl;
 using namespace pprl::rl;
@@ -72,8 +73,9 @@ int main(int argc, char** argv) try {
     if (conf.count("frame")) opt.frame = parse_frame(conf.at("frame"));
     const auto result = with_encoder(conf.at("encoder"), [&](auto type, auto) {
       using Enc = typename decltype(type)::type;
-      InferencePolicy<Enc, kJoints, Head> policy;
-      policy.load(dir / "policy.safetensors");
+      InferencePolicy<Enc, kJoints, Head> loaded;
+      loaded.load(dir / "policy.safetensors");
+      nn::Frozen<InferencePolicy<Enc, kJoints, Head>> policy(loaded);  // acts with its weights packed once
       Rng noise(seed + 17);
       std::function<DartEnv()> make_env = [opt] { return DartEnv(opt); };
       return evaluate<DartEnv>(make_env, episodes, seed, [&](const auto& batch, nn::Out<float> actions) {

@@ -3,13 +3,16 @@
 // allocate with those directly), counts every allocation in a window on any thread (OpenMP workers included),
 // and checks that the paper's encoder allocates nothing once warmed up: a batch-1 eval forward (acting) and a
 // batch-8 train forward + backward with a cache (learning), with the default OpenMP team and, where that team
-// is small, a team of 4 as well.
+// is small, a team of 4 as well; and that a PPRL+Aux training step (the RL pass and the reconstruction pass
+// through the shared encoder, then both backward) allocates nothing after the first, nor an nn::Frozen
+// encoder's batch-1 forward once it has packed its weights.
 //
 // Under AddressSanitizer (scripts/test.sh builds the tests with -fsanitize=address,undefined) the sanitizer owns
 // malloc and operator new: nothing is replaced there and the counting checks are skipped (the passes still run).
 #include <doctest/doctest.h>
 
 #include <atomic>
+#include <cmath>
 #include <cerrno>
 #include <cstddef>
 #include <cstdlib>
@@ -17,7 +20,9 @@
 #include <vector>
 
 #include "cloud_gen.hpp"
+#include "pprl/aux/reconstruction.hpp"
 #include "pprl/encoder/encoder.hpp"
+#include "pprl/nn/frozen.hpp"
 
 #if defined(__SANITIZE_ADDRESS__)
 #define PPRL_TEST_ASAN 1
@@ -225,6 +230,50 @@ TEST_CASE("the paper's encoder allocates nothing in steady state (acting and tra
     nn::MatmulPrecisionScope bf16(nn::MatmulPrecision::bf16);
     check_encoder_steady_state(enc, "bf16");
   }
+}
+
+TEST_CASE("a frozen encoder (packed weights) acts without allocating after its first forward") {
+  Rng init(4);
+  const PaperEncoder enc(init, /*sampling seed*/ 1);
+  nn::Frozen<PaperEncoder> frozen(enc);
+  const auto one = test::make_uniform_batch<6>({800}, 3);
+  nn::Mat<float> state = nn::Mat<float>::Constant(1, 47, 0.25f), out(1, 768);
+  for (int i = 0; i < 2; ++i) frozen.forward(one.view(), state, out, nn::Mode::eval);  // the first packs
+  check_zero(allocations_in([&] {
+               for (int i = 0; i < 5; ++i) frozen.forward(one.view(), state, out, nn::Mode::eval);
+             }),
+             "frozen batch-1 eval forward");
+  CHECK(out.allFinite());
+}
+
+TEST_CASE("a PPRL+Aux training step allocates nothing after the first") {
+  Rng init(3);
+  aux::AuxPointPatchEncoder<PaperEncoder> model(init, /*seed*/ 2);  // dropout 0.1 everywhere, as the reference
+  using Model = decltype(model);
+  // ragged clouds, so that the sequences are padded; a second batch of the same sizes in another order
+  const auto a = test::make_uniform_batch<6>({800, 656, 720, 592}, 8);
+  const auto b = test::make_uniform_batch<6>({592, 800, 656, 720}, 9);
+  nn::Mat<float> state = nn::Mat<float>::Constant(4, 47, 0.1f), out(4, 768);
+  const nn::Mat<float> dout = nn::Mat<float>::Constant(4, 768, 1e-3f);
+  Model::Encoder::Cache ec;
+  Model::Reconstruction::Cache ac;
+  double loss = 0;
+  auto step = [&](const CloudBatch<6>& batch) {
+    model.encoder.forward(batch.view(), state, out, nn::Mode::train, &ec);
+    loss = model.aux.forward(model.encoder, batch.view(), nn::Mode::train, ac).total;
+    model.encoder.backward(dout, ec);
+    model.aux.backward(model.encoder, ac);
+  };
+  step(a);
+  step(b);
+  const long n = allocations_in([&] {
+    step(a);
+    step(b);
+    step(a);
+  });
+  check_zero(n, "PPRL+Aux train step");
+  CHECK(std::isfinite(loss));
+  CHECK(out.allFinite());
 }
 
 TEST_CASE("the counter sees an allocation") {

@@ -17,6 +17,7 @@
 #include "cloud_gen.hpp"
 #include "nn_testing.hpp"
 #include "pprl/encoder/encoder.hpp"
+#include "pprl/nn/frozen.hpp"
 #include "pprl/nn/gemm.hpp"
 #include "pprl/nn/linear.hpp"
 #include "pprl/nn/activation.hpp"
@@ -273,10 +274,14 @@ TEST_CASE("the tokenizer in training mode gives the same bits on 1 and 3 threads
 #endif
 }
 
+namespace {
+using PaperEnc = encoder::PointPatchEncoder<encoder::FarthestPointSampler<encoder::Ratio<1, 16>>, encoder::KnnGrouper<32>,
+                                            encoder::MiniPointNet<6, 384>, encoder::Transformer<384, 3, 6, 3>,
+                                            nn::SequencePooling<384>, 47, encoder::ReferencePadding<0>>;
+}  // namespace
+
 TEST_CASE("bf16: the paper's encoder (d 384, 3 blocks) forward and parameter gradients agree with FP32") {
-  using Enc = encoder::PointPatchEncoder<encoder::FarthestPointSampler<encoder::Ratio<1, 16>>, encoder::KnnGrouper<32>,
-                                         encoder::MiniPointNet<6, 384>, encoder::Transformer<384, 3, 6, 3>,
-                                         nn::SequencePooling<384>, 47, encoder::ReferencePadding<0>>;
+  using Enc = PaperEnc;
   Rng rng(3);
   Enc enc(rng);
   const auto batch = test::make_uniform_batch<6>({800, 640, 720, 800}, 5);
@@ -316,4 +321,52 @@ TEST_CASE("bf16: the paper's encoder (d 384, 3 blocks) forward and parameter gra
   }
   INFO("worst parameter gradient ", fp32.names[worst_at], ": relative error ", worst);
   check_bf16_close(worst, 6e-2);
+}
+
+TEST_CASE("nn::Frozen: the paper's encoder acts with the same bits as the model, and is a snapshot") {
+  Rng rng(9);
+  PaperEnc enc(rng);
+  nn::Frozen<PaperEnc> frozen(enc);
+  const auto one = test::make_uniform_batch<6>({800}, 7);
+  const auto four = test::make_uniform_batch<6>({800, 640, 720, 800}, 5);
+  const Mat<float> s1 = Mat<float>::Constant(1, 47, 0.3f), s4 = Mat<float>::Constant(4, 47, -0.2f);
+  auto act = [&](auto& model, const CloudBatch<6>& b, const Mat<float>& s) {
+    Mat<float> out(s.rows(), 768);
+    model.forward(b.view(), s, out, Mode::eval);
+    return out;
+  };
+  auto check_same = [&] {
+    for (int round = 0; round < 2; ++round) {  // the first forward packs the weights, the second uses the packs
+      CAPTURE(round);
+      const Mat<float> m1 = act(enc, one, s1), f1 = act(frozen, one, s1);
+      CHECK(m1.allFinite());
+      CHECK(f1 == m1);
+      CHECK(act(frozen, four, s4) == act(enc, four, s4));
+    }
+  };
+  for (const MatmulPrecision p : {MatmulPrecision::fp32, MatmulPrecision::bf16}) {
+    nn::MatmulPrecisionScope scope(p);
+    CAPTURE(nn::to_string(p));
+#if defined(PPRL_HAVE_OPENMP) && defined(_OPENMP)
+    for (const int threads : {1, 3}) {
+      CAPTURE(threads);
+      with_threads(threads, [&] {
+        check_same();
+        return 0;
+      });
+    }
+#else
+    check_same();
+#endif
+  }
+  // a snapshot: training the model afterwards changes the model's actions, not the frozen copy's; a copy of the
+  // frozen model acts as it does
+  const Mat<float> before = act(frozen, one, s1);
+  enc.for_each_param([](const std::string&, nn::Param<float>& p) { p.value *= 1.01f; });
+  CHECK(act(enc, one, s1) != before);
+  CHECK(act(frozen, one, s1) == before);
+  nn::Frozen<PaperEnc> copy = frozen;
+  CHECK(act(copy, one, s1) == before);
+  copy = nn::Frozen<PaperEnc>(enc);
+  CHECK(act(copy, one, s1) == act(enc, one, s1));
 }

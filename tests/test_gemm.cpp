@@ -5,12 +5,17 @@
 #include "pprl/core/random.hpp"
 #include "pprl/nn/gemm.hpp"
 
+#if defined(PPRL_HAVE_OPENMP) && defined(_OPENMP)
+#include <omp.h>
+#endif
+
 #include <cmath>
 #include <cstdlib>
 #include <fstream>
 #include <limits>
 #include <string>
 #include <tuple>
+#include <utility>
 
 using namespace pprl;
 using namespace pprl::nn;
@@ -182,6 +187,96 @@ TEST_CASE("gemm blocking: derived from the cache sizes, validated, and every edg
       }
     }
   }
+}
+
+namespace {
+#if defined(PPRL_HAVE_OPENMP) && defined(_OPENMP)
+void set_threads(int n) { omp_set_num_threads(n); }
+int threads_now() { return omp_get_max_threads(); }
+#else
+void set_threads(int) {}
+int threads_now() { return 1; }
+#endif
+}  // namespace
+
+TEST_CASE("a weight's inference pack: the same bits as packing on every call, repacked when a setting changes") {
+  SettingsGuard guard;
+  const int saved_threads = threads_now();
+  Rng rng(11);
+  // shapes of the models at batch 1 (M = 50) and edge shapes: partial panels, several passes over K, products
+  // cut among 3 threads by columns (bands starting at later panels) or by rows, and thin ones (not built-in)
+  const std::tuple<Eigen::Index, Eigen::Index, Eigen::Index> shapes[] = {
+      {50, 384, 384}, {50, 1152, 384}, {13, 33, 47}, {29, 700, 300}, {337, 97, 601}, {8, 16, 1}, {3, 40, 20}, {60, 5, 30}};
+  for (const GemmBlocking blk : {GemmBlocking{14, 16, 64}, GemmBlocking{28, 48, 96}, gemm_blocking_for(cpu::cache_sizes())}) {
+    set_gemm_blocking(blk);
+    CAPTURE(blk.kc);
+    for (const bool bf16 : {false, true}) {
+      set_matmul_precision(bf16 ? MatmulPrecision::bf16 : MatmulPrecision::fp32);
+      CAPTURE(bf16);
+      for (const auto& [M, N, K] : shapes) {
+        CAPTURE(M);
+        CAPTURE(N);
+        CAPTURE(K);
+        Param<float> w = Param<float>::matrix(N, K);
+        fill_normal(w.value, rng);
+        Mat<float> x(M, K);
+        fill_normal(x, rng);
+        for (const int threads : {1, 3}) {
+          set_threads(threads);
+          CAPTURE(threads);
+          Mat<float> plain(M, N), packed = Mat<float>::Constant(M, N, 7.0f);
+          matmul_nt<float>(x, w.value, plain);
+          w.pack.set_enabled(true);
+          matmul_nt<float>(x, w, packed);  // packs W
+          REQUIRE(packed == plain);
+          packed.setConstant(7.0f);
+          matmul_nt<float>(x, w, packed);  // from the pack
+          REQUIRE(packed == plain);
+          w.pack.set_enabled(false);
+          Mat<float> off = Mat<float>::Constant(M, N, 7.0f);
+          matmul_nt<float>(x, w, off);  // off: the value itself
+          REQUIRE(off == plain);
+        }
+      }
+    }
+  }
+  set_threads(saved_threads);
+
+  // the pack is what is multiplied (the reason only nn::Frozen, whose weights nothing writes, switches it on);
+  // a change of blocking or precision packs again
+  set_gemm_blocking(gemm_blocking_for(cpu::cache_sizes()));
+  set_matmul_precision(MatmulPrecision::fp32);
+  Param<float> w = Param<float>::matrix(384, 384);
+  fill_normal(w.value, rng);
+  Mat<float> x(50, 384), before(50, 384), after(50, 384), fresh(50, 384);
+  fill_normal(x, rng);
+  w.pack.set_enabled(true);
+  matmul_nt<float>(x, w, before);
+  w.value *= 2.0f;
+  matmul_nt<float>(x, w, after);
+  matmul_nt<float>(x, w.value, fresh);
+#if defined(__AVX512F__)
+  if (gemm_backend() == GemmBackend::builtin) CHECK(after == before);  // the pack, not the new value
+#endif
+  set_gemm_blocking({28, 48, 96});
+  matmul_nt<float>(x, w, after);
+  matmul_nt<float>(x, w.value, fresh);
+  CHECK(after == fresh);  // repacked from the current value under the new blocking
+  set_matmul_precision(MatmulPrecision::bf16);
+  matmul_nt<float>(x, w.value, fresh);
+  matmul_nt<float>(x, w, after);
+  CHECK(after == fresh);
+
+  // a copy (or a move, or an assignment) never carries the pack: it starts off
+  Param<float> copy = w;
+  CHECK(w.pack.enabled());
+  CHECK_FALSE(copy.pack.enabled());
+  Param<float> moved = std::move(copy);
+  CHECK_FALSE(moved.pack.enabled());
+  moved.pack.set_enabled(true);
+  moved = w;
+  CHECK_FALSE(moved.pack.enabled());
+  CHECK(moved.value == w.value);
 }
 
 TEST_CASE("bf16 matmul precision: operands rounded to nearest even bf16, float accumulation") {

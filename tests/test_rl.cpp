@@ -7,6 +7,7 @@
 #include "temp_path.hpp"
 
 #include "nn_testing.hpp"
+#include "pprl/nn/frozen.hpp"
 #include "pprl/rl/checkpoint.hpp"
 #include "pprl/rl/envs/pendulum.hpp"
 #include "pprl/rl/evaluation.hpp"
@@ -419,6 +420,16 @@ TEST_CASE("SAC: the policy file reproduces the agent's deterministic actions; a 
   policy.act(obs, a2);
   CHECK(a1 == a2);
   CHECK((a1.array().abs() < 1.0f).all());
+  // deployed frozen (weights packed once; 40 rows, so the hidden layer's product takes the packed path)
+  ObsBatch<0, 3> many;
+  for (int i = 0; i < 40; ++i) many.push_back({{}, {float(r.normal()), float(r.normal()), float(r.normal())}});
+  nn::Frozen<decltype(policy)> frozen(policy);
+  Mat<float> b1(40, 1), b2(40, 1);
+  for (int round = 0; round < 2; ++round) {
+    policy.act(many, b1);
+    frozen.act(many, b2);
+    CHECK(b1 == b2);
+  }
   InferencePolicy<StateEncoder<3>, 1, MlpHead<nn::ReLU, 32>> wider;
   CHECK_THROWS_WITH_AS(wider.load(path), doctest::Contains("actor.lins.0.weight"), ShapeError);
   std::filesystem::remove(path);

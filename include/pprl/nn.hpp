@@ -2,6 +2,7 @@
 // All neural building blocks.
 #include "pprl/nn/activation.hpp"
 #include "pprl/nn/attention.hpp"
+#include "pprl/nn/frozen.hpp"
 #include "pprl/nn/init.hpp"
 #include "pprl/nn/linear.hpp"
 #include "pprl/nn/mlp.hpp"

@@ -30,9 +30,11 @@
 #include <cstdio>
 #include <cstdlib>
 #include <cstring>
+#include <memory>
 #include <new>
 #include <stdexcept>
 #include <string>
+#include <type_traits>
 #include <vector>
 
 #if defined(__AVX512F__)
@@ -248,6 +250,7 @@ class AlignedBuffer {
   }
   float* floats() { return reinterpret_cast<float*>(data_); }
   std::uint32_t* words() { return data_; }
+  const std::uint32_t* words() const { return data_; }
 
  private:
   std::uint32_t* data_ = nullptr;
@@ -259,6 +262,37 @@ inline AlignedBuffer& pack_buffer(int which) {
   thread_local AlignedBuffer buffers[2];
   return buffers[which];
 }
+
+// B packed ahead of the product (PackedWeight below): the pass over K that starts at p * kc_pass holds every
+// NR-column panel of B, panel j at words + pass_offset[p] + j * depth * NR (depth: the pass's k, or its pairs
+// of k); a region whose columns start at column first_panel * NR reads from panel first_panel on.
+struct PrepackedB {
+  const std::uint32_t* words = nullptr;
+  const Eigen::Index* pass_offset = nullptr;
+  Eigen::Index first_panel = 0;
+};
+
+/// A weight W [N, K] (row-major, row stride ld) packed once as the B = W^T of y = x W^T, in the layout
+/// gemm_region reads (PrepackedB), for one blocking and one matmul precision (InferencePack owns one).
+class PackedWeight {
+ public:
+  bool matches(const float* w, Eigen::Index n, Eigen::Index k, Eigen::Index ld, const GemmBlocking& blk,
+               bool bf16) const {
+    return packed_ && source_ == w && n_ == n && k_ == k && ld_ == ld && blk_ == blk && bf16_ == bf16;
+  }
+  /// Packs W (allocates: the first use, or a change of shape, blocking or precision).
+  void pack(const float* w, Eigen::Index n, Eigen::Index k, Eigen::Index ld, const GemmBlocking& blk, bool bf16);
+  /// The packed panels for a region whose columns start at first_panel * NR.
+  PrepackedB at_panel(Eigen::Index first_panel) const { return {buf_.words(), offsets_.data(), first_panel}; }
+
+ private:
+  AlignedBuffer buf_;
+  std::vector<Eigen::Index> offsets_;  // per pass over K, in words
+  const float* source_ = nullptr;
+  Eigen::Index n_ = 0, k_ = 0, ld_ = 0;
+  GemmBlocking blk_{};
+  bool bf16_ = false, packed_ = false;
+};
 
 #if defined(__AVX512F__)
 
@@ -558,31 +592,46 @@ inline void micro_kernel_bf16(Eigen::Index kp, const std::uint32_t* __restrict a
 }
 #endif  // __AVX512BF16__
 
+// Whether the product's packed panels are bf16 pairs for vdpbf16ps (else floats, rounded to bf16 in bf16 mode).
+inline bool packs_bf16_pairs([[maybe_unused]] bool bf16) {
+#if defined(__AVX512BF16__)
+  return bf16;
+#else
+  return false;
+#endif
+}
+
+// The length of each pass over K: K cut into equal passes of at most KC (K = 640 at KC 512: two of 320, not
+// 512 + 128), each a multiple of the unit (KC counts 2 k per packed word with bf16 pairs).
+inline Eigen::Index kc_pass_for(Eigen::Index K, const GemmBlocking& blk, bool pairs) {
+  const Eigen::Index kc_step = pairs ? 2 * blk.kc : blk.kc;
+  const Eigen::Index passes = (K + kc_step - 1) / kc_step, unit = pairs ? 32 : 16;
+  return std::min(kc_step, ((K + passes - 1) / passes + unit - 1) / unit * unit);
+}
+
 // One thread's product over a region of C: the BLIS loop nest (jc over NC, pc over KC, ic over MC, then the
-// NR and MR panels), with this thread's own packing buffers.
+// NR and MR panels), with this thread's own packing buffers (B's panels read from `pre` when B was packed
+// ahead, with the same blocking and precision).
 inline void gemm_region(Eigen::Index M, Eigen::Index N, Eigen::Index K, Operand<float> A, Operand<float> B, float* C,
-                        Eigen::Index ldc, bool accumulate, const GemmBlocking& blk, bool bf16) {
+                        Eigen::Index ldc, bool accumulate, const GemmBlocking& blk, bool bf16,
+                        const PrepackedB* pre = nullptr) {
   AlignedBuffer& abuf = pack_buffer(0);
   AlignedBuffer& bbuf = pack_buffer(1);
   // sized by the blocking, not by the shape, so that a thread's buffers never grow again in steady state
   abuf.reserve(static_cast<std::size_t>(blk.mc * blk.kc));
   bbuf.reserve(static_cast<std::size_t>(blk.kc * blk.nc));
-#if defined(__AVX512BF16__)
-  const bool dot = bf16;                 // pairs of k per instruction: KC counts 2 k per packed word
-  const Eigen::Index kc_step = dot ? 2 * blk.kc : blk.kc;
-#else
-  const bool dot = false;
-  const Eigen::Index kc_step = blk.kc;
-#endif
+  const bool dot = packs_bf16_pairs(bf16);  // pairs of k per instruction
+  const Eigen::Index kc_pass = kc_pass_for(K, blk, dot);
   for (Eigen::Index jc = 0; jc < N; jc += blk.nc) {
     const Eigen::Index nc = std::min(blk.nc, N - jc);
-    // K cut into equal passes (K = 640 at KC 512: two of 320, not 512 + 128), each a multiple of the unit
-    const Eigen::Index passes = (K + kc_step - 1) / kc_step, unit = dot ? 32 : 16;
-    const Eigen::Index kc_pass = std::min(kc_step, ((K + passes - 1) / passes + unit - 1) / unit * unit);
     for (Eigen::Index pc = 0; pc < K; pc += kc_pass) {
       const Eigen::Index kc = std::min(kc_pass, K - pc);
       const bool load_c = accumulate || pc > 0;
-      if (dot) {
+      const std::uint32_t* bwords = bbuf.words();
+      if (pre) {
+        const Eigen::Index depth = dot ? (kc + 1) / 2 : kc;
+        bwords = pre->words + pre->pass_offset[pc / kc_pass] + (pre->first_panel + jc / kNR) * depth * kNR;
+      } else if (dot) {
 #if defined(__AVX512BF16__)
         pack_b_bf16(B, pc, kc, jc, nc, bbuf.words());
 #endif
@@ -590,6 +639,7 @@ inline void gemm_region(Eigen::Index M, Eigen::Index N, Eigen::Index K, Operand<
         pack_b(B, pc, kc, jc, nc, bbuf.floats());
         if (bf16) round_packed_to_bf16(bbuf.floats(), (nc + kNR - 1) / kNR * kNR * kc);
       }
+      const float* bfloats = reinterpret_cast<const float*>(bwords);
       for (Eigen::Index ic = 0; ic < M; ic += blk.mc) {
         const Eigen::Index mc = std::min(blk.mc, M - ic);
         if (dot) {
@@ -608,11 +658,11 @@ inline void gemm_region(Eigen::Index M, Eigen::Index N, Eigen::Index K, Operand<
             float* c = C + (ic + ir) * ldc + jc + jr;
             if (dot) {
 #if defined(__AVX512BF16__)
-              micro_kernel_bf16(kdepth, abuf.words() + (ir / kMR) * kdepth * kMR, bbuf.words() + (jr / kNR) * kdepth * kNR,
+              micro_kernel_bf16(kdepth, abuf.words() + (ir / kMR) * kdepth * kMR, bwords + (jr / kNR) * kdepth * kNR,
                                 c, ldc, mr, nr, load_c);
 #endif
             } else {
-              micro_kernel(kdepth, abuf.floats() + (ir / kMR) * kdepth * kMR, bbuf.floats() + (jr / kNR) * kdepth * kNR,
+              micro_kernel(kdepth, abuf.floats() + (ir / kMR) * kdepth * kMR, bfloats + (jr / kNR) * kdepth * kNR,
                            c, ldc, mr, nr, load_c);
             }
           }
@@ -653,14 +703,52 @@ inline std::pair<Eigen::Index, Eigen::Index> band(Eigen::Index extent, int b, in
   return {std::min(extent, t0 * unit), std::min(extent, t1 * unit)};
 }
 
+inline void PackedWeight::pack(const float* w, Eigen::Index n, Eigen::Index k, Eigen::Index ld,
+                               const GemmBlocking& blk, bool bf16) {
+  packed_ = false;
+  const bool pairs = packs_bf16_pairs(bf16);
+  const Eigen::Index kc_pass = kc_pass_for(k, blk, pairs), panels = (n + kNR - 1) / kNR;
+  offsets_.clear();
+  std::size_t total = 0;
+  for (Eigen::Index pc = 0; pc < k; pc += kc_pass) {
+    offsets_.push_back(static_cast<Eigen::Index>(total));
+    const Eigen::Index kc = std::min(kc_pass, k - pc);
+    total += static_cast<std::size_t>(panels * (pairs ? (kc + 1) / 2 : kc) * kNR);
+  }
+  buf_.reserve(total);
+  const Operand<float> B{w, 1, ld};  // B = W^T: B(k, j) = W(j, k)
+  for (std::size_t p = 0; p < offsets_.size(); ++p) {
+    const Eigen::Index pc = static_cast<Eigen::Index>(p) * kc_pass, kc = std::min(kc_pass, k - pc);
+    std::uint32_t* dst = buf_.words() + offsets_[p];
+    if (pairs) {
+#if defined(__AVX512BF16__)
+      pack_b_bf16(B, pc, kc, 0, n, dst);
+#endif
+    } else {
+      float* f = reinterpret_cast<float*>(dst);
+      pack_b(B, pc, kc, 0, n, f);
+      if (bf16) round_packed_to_bf16(f, panels * kNR * kc);
+    }
+  }
+  source_ = w;
+  n_ = n;
+  k_ = k;
+  ld_ = ld;
+  blk_ = blk;
+  bf16_ = bf16;
+  packed_ = true;
+}
+
+// C = A B (or C += A B) on the built-in kernel, on the default team when the product is big enough; `pre`: B
+// already packed for this blocking and precision (a weight's inference pack).
 inline void gemm_builtin(Eigen::Index M, Eigen::Index N, Eigen::Index K, Operand<float> A, Operand<float> B, float* C,
-                         Eigen::Index ldc, bool accumulate, bool bf16) {
+                         Eigen::Index ldc, bool accumulate, bool bf16, const GemmBlocking& blk,
+                         const PackedWeight* pre = nullptr) {
   if (K == 0) {
     if (!accumulate)
       for (Eigen::Index i = 0; i < M; ++i) std::fill(C + i * ldc, C + i * ldc + N, 0.0f);
     return;
   }
-  const GemmBlocking blk = gemm_blocking();
   [[maybe_unused]] int threads = 1;
 #if defined(PPRL_HAVE_OPENMP) && defined(_OPENMP)
   // a team of the default size, or none (pprl/core/parallel.hpp: a team of another size makes libgomp end and
@@ -669,7 +757,8 @@ inline void gemm_builtin(Eigen::Index M, Eigen::Index N, Eigen::Index K, Operand
 #endif
   const ThreadGrid grid = thread_grid(M, N, threads);
   if (grid.tm * grid.tn == 1) {
-    gemm_region(M, N, K, A, B, C, ldc, accumulate, blk, bf16);
+    const PrepackedB whole = pre ? pre->at_panel(0) : PrepackedB{};
+    gemm_region(M, N, K, A, B, C, ldc, accumulate, blk, bf16, pre ? &whole : nullptr);
     return;
   }
 #if defined(PPRL_HAVE_OPENMP) && defined(_OPENMP)
@@ -683,10 +772,12 @@ inline void gemm_builtin(Eigen::Index M, Eigen::Index N, Eigen::Index K, Operand
     if (t < grid.tm * grid.tn) {
       const auto [i0, i1] = band(M, t / grid.tn, grid.tm, kMR);
       const auto [j0, j1] = band(N, t % grid.tn, grid.tn, kNR);
-      if (i1 > i0 && j1 > j0)
+      if (i1 > i0 && j1 > j0) {
+        const PrepackedB part = pre ? pre->at_panel(j0 / kNR) : PrepackedB{};  // bands start at multiples of NR
         gemm_region(i1 - i0, j1 - j0, K, {A.data + i0 * A.row_stride, A.row_stride, A.col_stride},
                     {B.data + j0 * B.col_stride, B.row_stride, B.col_stride}, C + i0 * ldc + j0, ldc, accumulate, blk,
-                    bf16);
+                    bf16, pre ? &part : nullptr);
+      }
     }
   }
 #endif
@@ -694,7 +785,18 @@ inline void gemm_builtin(Eigen::Index M, Eigen::Index N, Eigen::Index K, Operand
 #undef PPRL_GEMM_ROWS
 #endif  // __AVX512F__
 
+// Whether a product of this shape goes to the built-in kernel (see gemm below).
+inline bool builtin_shape(Eigen::Index M, Eigen::Index N, Eigen::Index K) {
+  return M >= 8 && (N >= 16 || (K >= 1024 && M * N * K >= (Eigen::Index(1) << 18)));
+}
+
 }  // namespace detail
+
+inline detail::PackedWeight& InferencePack::packed() const {
+  if (!packed_) packed_ = std::make_shared<detail::PackedWeight>();
+  return *packed_;
+}
+
 }  // namespace pprl::nn
 
 #if defined(PPRL_HAVE_ONEDNN)
@@ -718,8 +820,8 @@ void gemm(Eigen::Index M, Eigen::Index N, Eigen::Index K, Operand<T> A, Operand<
     // work): thin shapes go to Eigen's matrix-vector and small-matrix kernels. A long reduction with few
     // columns (the weight gradient of a narrow input layer, K = every point of the batch) stays here: Eigen's
     // blocking buffers for it would come from the heap on every call, and the padding costs little beside K.
-    if (M >= 8 && (N >= 16 || (K >= 1024 && M * N * K >= (Eigen::Index(1) << 18)))) {
-      detail::gemm_builtin(M, N, K, A, B, C, ldc, accumulate, bf16);
+    if (detail::builtin_shape(M, N, K)) {
+      detail::gemm_builtin(M, N, K, A, B, C, ldc, accumulate, bf16, gemm_blocking());
       return;
     }
 #endif
@@ -773,6 +875,30 @@ void matmul_nt(const X& x, const W& w, Y& y, bool accumulate = false) {
   gemm<T>(x.rows(), w.rows(), x.cols(), {x.data(), x.outerStride(), 1}, {w.data(), 1, w.outerStride()}, y.data(),
           y.outerStride(), accumulate);
 }
+/// y = x W^T for a weight parameter W [N, K]: matmul_nt on its value, through its inference pack where that is
+/// on (nn::Frozen; the built-in backend, float): W is packed on first use (and again only when the blocking or
+/// the matmul precision has changed since), not on every call. Same products, same bits.
+template <class T, class X, class Y>
+void matmul_nt(const X& x, const Param<T>& w, Y& y) {
+#if defined(__AVX512F__)
+  if constexpr (std::is_same_v<T, float>) {
+    const Eigen::Index M = x.rows(), N = w.value.rows(), K = x.cols();
+    if (w.pack.enabled() && M > 0 && gemm_backend() == GemmBackend::builtin && detail::builtin_shape(M, N, K) &&
+        w.value.cols() == K) {
+      const bool bf16 = matmul_precision() == MatmulPrecision::bf16;
+      const GemmBlocking blk = gemm_blocking();
+      detail::PackedWeight& pw = w.pack.packed();
+      const float* wd = w.value.data();
+      if (!pw.matches(wd, N, K, w.value.outerStride(), blk, bf16)) pw.pack(wd, N, K, w.value.outerStride(), blk, bf16);
+      detail::gemm_builtin(M, N, K, {x.data(), x.outerStride(), 1}, {wd, 1, w.value.outerStride()}, y.data(),
+                           y.outerStride(), false, bf16, blk, &pw);
+      return;
+    }
+  }
+#endif
+  matmul_nt<T>(x, w.value, y);
+}
+
 /// y (=|+=) x W for row-major x [M, K], W [K, N].
 template <class T, class X, class W, class Y>
 void matmul_nn(const X& x, const W& w, Y& y, bool accumulate = false) {

@@ -55,7 +55,7 @@ struct Linear {
   void forward(In<T> x, Out<T> y) const {
     check_cols(x, In_, "Linear::forward input");
     check_shape(y, x.rows(), Out_, "Linear::forward output");
-    matmul_nt<T>(x, weight.value, y);
+    matmul_nt<T>(x, weight, y);  // through the inference pack where the model is an nn::Frozen's
     if constexpr (Bias)
       for_row_chunks(y.rows(), Out_, [&](Eigen::Index r0, Eigen::Index r1) {
         y.middleRows(r0, r1 - r0).rowwise() += bias.value.row(0);

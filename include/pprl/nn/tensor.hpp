@@ -7,6 +7,7 @@
 
 #include <algorithm>
 #include <cstdint>
+#include <memory>
 #include <string>
 #include <vector>
 
@@ -34,6 +35,41 @@ using Out = Eigen::Ref<Mat<T>>;
 /// Training (batch statistics, dropout) or evaluation (running statistics, no dropout).
 enum class Mode { train, eval };
 
+namespace detail {
+class PackedWeight;  // pprl/nn/gemm.hpp
+}
+
+/// A weight's packing for inference: off by default; nn::Frozen switches it on for the weights of the model it
+/// owns, and the layers' products then pack each weight into the GEMM's panel layout once (on first use, again
+/// only if the blocking or the matmul precision changes) instead of on every call. Copying or moving a Param
+/// never carries it: the copy starts off and unpacked, so a pack can only ever describe the weights of the
+/// model that made it (which nn::Frozen keeps out of reach of writers).
+class InferencePack {
+ public:
+  InferencePack() = default;
+  InferencePack(const InferencePack&) noexcept {}
+  InferencePack(InferencePack&&) noexcept {}
+  InferencePack& operator=(const InferencePack&) noexcept {
+    set_enabled(false);
+    return *this;
+  }
+  InferencePack& operator=(InferencePack&&) noexcept {
+    set_enabled(false);
+    return *this;
+  }
+  bool enabled() const { return enabled_; }
+  void set_enabled(bool on) {
+    enabled_ = on;
+    if (!on) packed_.reset();
+  }
+  /// The packed weight (created empty on first use; pprl/nn/gemm.hpp fills it).
+  detail::PackedWeight& packed() const;
+
+ private:
+  bool enabled_ = false;
+  mutable std::shared_ptr<detail::PackedWeight> packed_;  // shared_ptr: destructible where the type is incomplete
+};
+
 /// A trainable tensor: its value, its accumulated gradient and its PyTorch shape (a 1-D parameter of n values
 /// is stored as a 1 x n matrix and has shape {n}).
 template <class T>
@@ -41,6 +77,7 @@ struct Param {
   Mat<T> value;
   Mat<T> grad;
   std::vector<std::int64_t> shape;
+  InferencePack pack;  ///< off unless the model is an nn::Frozen's (never copied)
 
   Param() = default;
   Param(Eigen::Index rows, Eigen::Index cols, std::vector<std::int64_t> torch_shape)
