@@ -279,6 +279,53 @@ TEST_CASE("a weight's inference pack: the same bits as packing on every call, re
   CHECK(moved.value == w.value);
 }
 
+TEST_CASE("gemm's bias: the same bits as adding it to every row after the product, on every path") {
+  SettingsGuard guard;
+  const int saved_threads = threads_now();
+  Rng rng(12);
+  // built-in shapes (one and several passes over K, partial tiles, cut among threads), thin shapes (Eigen) and
+  // K = 0
+  const std::tuple<Eigen::Index, Eigen::Index, Eigen::Index> shapes[] = {
+      {50, 384, 384}, {29, 700, 300}, {337, 97, 601}, {13, 33, 47}, {3, 40, 20}, {60, 5, 30}, {20, 40, 0}};
+  for (const GemmBlocking blk : {GemmBlocking{14, 16, 64}, gemm_blocking_for(cpu::cache_sizes())}) {
+    set_gemm_blocking(blk);
+    for (const bool bf16 : {false, true}) {
+      set_matmul_precision(bf16 ? MatmulPrecision::bf16 : MatmulPrecision::fp32);
+      for (const auto& [M, N, K] : shapes) {
+        CAPTURE(M);
+        CAPTURE(N);
+        CAPTURE(K);
+        CAPTURE(bf16);
+        Mat<float> x(M, K), w(N, K), bias(1, N);
+        fill_normal(x, rng);
+        fill_normal(w, rng);
+        fill_normal(bias, rng);
+        Param<float> pw = Param<float>::matrix(N, K);
+        pw.value = w;
+        pw.pack.set_enabled(true);
+        for (const int threads : {1, 3}) {
+          set_threads(threads);
+          CAPTURE(threads);
+          Mat<float> separate(M, N), fused = Mat<float>::Constant(M, N, 7.0f), packed = Mat<float>::Constant(M, N, 7.0f);
+          matmul_nt<float>(x, w, separate);
+          separate.rowwise() += bias.row(0);
+          matmul_nt<float>(x, w, fused, false, bias.data());
+          REQUIRE(fused == separate);
+          matmul_nt<float>(x, pw, packed, bias.data());
+          REQUIRE(packed == separate);
+          // accumulate: (C + x W^T) + b
+          Mat<float> acc = Mat<float>::Constant(M, N, 0.5f), acc_ref = Mat<float>::Constant(M, N, 0.5f);
+          matmul_nt<float>(x, w, acc_ref, true);
+          acc_ref.rowwise() += bias.row(0);
+          matmul_nt<float>(x, w, acc, true, bias.data());
+          REQUIRE(acc == acc_ref);
+        }
+      }
+    }
+  }
+  set_threads(saved_threads);
+}
+
 TEST_CASE("bf16 matmul precision: operands rounded to nearest even bf16, float accumulation") {
   SettingsGuard guard;
   // rounding: ties to even, NaN and infinities kept

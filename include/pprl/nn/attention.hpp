@@ -71,10 +71,8 @@ struct MultiheadAttention {
     c.mask = mask;
     c.dropout_active = mode == Mode::train && dropout > 0.0;
     MatMap<T> qkv = c.qkv.view(N, 3 * D);
-    matmul_nt<T>(x, in_proj_weight, qkv);  // through the inference pack where the model is an nn::Frozen's
-    for_row_chunks(N, 3 * D, [&](Eigen::Index r0, Eigen::Index r1) {
-      qkv.middleRows(r0, r1 - r0).rowwise() += in_proj_bias.value.row(0);
-    });
+    // the bias added in the product's last store; the weight through its inference pack in an nn::Frozen
+    matmul_nt<T>(x, in_proj_weight, qkv, in_proj_bias.value.data());
     MatMap<T> heads = c.heads.view(N, D);
     T* probs = c.probs.data(static_cast<std::size_t>(batch * Heads * L * L));
     T* dropped = c.dropout_active ? c.dropped.data(static_cast<std::size_t>(batch * Heads * L * L)) : probs;

@@ -1,14 +1,15 @@
 #pragma once
 // nn::Frozen<Module>: an inference-only copy of a model (an encoder, or rl::InferencePolicy), for acting (a
-// robot's control loop, evaluation episodes). It owns a copy of the model's parameters and switches on their inference packs (Param::pack): the
-// layers' weight products (Linear, the attention's in-projection) then pack each weight into the built-in
-// GEMM's panel layout once, on the first forward, instead of on every call. At batch 1 those products have few
-// rows (50 tokens) and packing the weights on every call is a large part of the time. The results are the same
-// bits as the model's own forward.
+// robot's control loop, evaluation episodes). It owns a copy of the model's parameters and switches on their
+// inference packs (Param::pack): the layers' weight products (Linear, the attention's in-projection) then pack
+// each weight into the built-in GEMM's panel layout once, on the first forward, instead of on every call. At
+// batch 1 those products have few rows (50 tokens), and packing the weights on every call is a large part of
+// the time. The results are the same bits as the model's own forward.
 //
 // The copy is a snapshot: training the original afterwards does not change it (build a new Frozen to act with
 // newer weights). Nothing can write its weights (module() is const), so its packs never go stale; copying the
-// Frozen copies the weights and packs them again on the copy's first forward.
+// Frozen copies the weights and packs them again on the copy's first forward. Like the model, one Frozen serves
+// one thread at a time (its workspaces and packs are its own): give each acting thread its own copy.
 #include <string>
 #include <utility>
 

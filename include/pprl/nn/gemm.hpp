@@ -427,8 +427,14 @@ inline void prefetch_tile(const float* c, Eigen::Index ldc, int mr) {
   }
 }
 
-// Stores the mr x nr valid part of a 14 x 32 accumulator tile to C (adding C's values when load_c).
-inline void store_tile(__m512 (&acc)[kMR][2], float* c, Eigen::Index ldc, int mr, int nr, bool load_c) {
+// Stores the mr x nr valid part of a 14 x 32 accumulator tile to C (adding C's values when load_c), then adds
+// bias[j] to column j when bias is given (the last pass over K: (C + AB) + b, the order of a separate pass).
+inline void store_tile(__m512 (&acc)[kMR][2], float* c, Eigen::Index ldc, int mr, int nr, bool load_c,
+                       const float* bias) {
+  const __mmask16 m0 = static_cast<__mmask16>(nr >= 16 ? 0xFFFF : (1u << nr) - 1);
+  const __mmask16 m1 = static_cast<__mmask16>(nr >= 32 ? 0xFFFF : nr > 16 ? (1u << (nr - 16)) - 1 : 0);
+  const __m512 b0 = bias ? _mm512_maskz_loadu_ps(m0, bias) : _mm512_setzero_ps();
+  const __m512 b1 = bias ? _mm512_maskz_loadu_ps(m1, bias + 16) : _mm512_setzero_ps();
   if (mr == kMR && nr == kNR) {
     for (int i = 0; i < kMR; ++i) {
       float* row = c + i * ldc;
@@ -436,18 +442,24 @@ inline void store_tile(__m512 (&acc)[kMR][2], float* c, Eigen::Index ldc, int mr
         acc[i][0] = _mm512_add_ps(acc[i][0], _mm512_loadu_ps(row));
         acc[i][1] = _mm512_add_ps(acc[i][1], _mm512_loadu_ps(row + 16));
       }
+      if (bias) {
+        acc[i][0] = _mm512_add_ps(acc[i][0], b0);
+        acc[i][1] = _mm512_add_ps(acc[i][1], b1);
+      }
       _mm512_storeu_ps(row, acc[i][0]);
       _mm512_storeu_ps(row + 16, acc[i][1]);
     }
     return;
   }
-  const __mmask16 m0 = static_cast<__mmask16>(nr >= 16 ? 0xFFFF : (1u << nr) - 1);
-  const __mmask16 m1 = static_cast<__mmask16>(nr >= 32 ? 0xFFFF : nr > 16 ? (1u << (nr - 16)) - 1 : 0);
   for (int i = 0; i < mr; ++i) {
     float* row = c + i * ldc;
     if (load_c) {
       acc[i][0] = _mm512_add_ps(acc[i][0], _mm512_maskz_loadu_ps(m0, row));
       acc[i][1] = _mm512_add_ps(acc[i][1], _mm512_maskz_loadu_ps(m1, row + 16));
+    }
+    if (bias) {
+      acc[i][0] = _mm512_add_ps(acc[i][0], b0);
+      acc[i][1] = _mm512_add_ps(acc[i][1], b1);
     }
     _mm512_mask_storeu_ps(row, m0, acc[i][0]);
     _mm512_mask_storeu_ps(row + 16, m1, acc[i][1]);
@@ -459,7 +471,7 @@ inline void store_tile(__m512 (&acc)[kMR][2], float* c, Eigen::Index ldc, int mr
 
 // C tile (mr x nr valid of 14 x 32) (+)= Ap panel x Bp panel over kc.
 inline void micro_kernel(Eigen::Index kc, const float* __restrict ap, const float* __restrict bp, float* c,
-                         Eigen::Index ldc, int mr, int nr, bool load_c) {
+                         Eigen::Index ldc, int mr, int nr, bool load_c, const float* bias) {
   prefetch_tile(c, ldc, mr);
   __m512 acc[kMR][2];
   for (int i = 0; i < kMR; ++i) acc[i][0] = acc[i][1] = _mm512_setzero_ps();
@@ -476,7 +488,7 @@ inline void micro_kernel(Eigen::Index kc, const float* __restrict ap, const floa
     PPRL_GEMM_ROWS(PPRL_GEMM_ROW)
 #undef PPRL_GEMM_ROW
   }
-  store_tile(acc, c, ldc, mr, nr, load_c);
+  store_tile(acc, c, ldc, mr, nr, load_c, bias);
 }
 
 #if defined(__AVX512BF16__)
@@ -571,7 +583,7 @@ inline void pack_b_bf16(Operand<float> B, Eigen::Index k0, Eigen::Index kc, Eige
 
 // C tile (+)= Ap x Bp over kp pairs of k, with vdpbf16ps (two products of bf16 pairs into each float lane).
 inline void micro_kernel_bf16(Eigen::Index kp, const std::uint32_t* __restrict ap, const std::uint32_t* __restrict bp,
-                              float* c, Eigen::Index ldc, int mr, int nr, bool load_c) {
+                              float* c, Eigen::Index ldc, int mr, int nr, bool load_c, const float* bias) {
   prefetch_tile(c, ldc, mr);
   __m512 acc[kMR][2];
   for (int i = 0; i < kMR; ++i) acc[i][0] = acc[i][1] = _mm512_setzero_ps();
@@ -588,7 +600,7 @@ inline void micro_kernel_bf16(Eigen::Index kp, const std::uint32_t* __restrict a
     PPRL_GEMM_ROWS(PPRL_GEMM_ROW)
 #undef PPRL_GEMM_ROW
   }
-  store_tile(acc, c, ldc, mr, nr, load_c);
+  store_tile(acc, c, ldc, mr, nr, load_c, bias);
 }
 #endif  // __AVX512BF16__
 
@@ -614,7 +626,7 @@ inline Eigen::Index kc_pass_for(Eigen::Index K, const GemmBlocking& blk, bool pa
 // ahead, with the same blocking and precision).
 inline void gemm_region(Eigen::Index M, Eigen::Index N, Eigen::Index K, Operand<float> A, Operand<float> B, float* C,
                         Eigen::Index ldc, bool accumulate, const GemmBlocking& blk, bool bf16,
-                        const PrepackedB* pre = nullptr) {
+                        const PrepackedB* pre = nullptr, const float* bias = nullptr) {
   AlignedBuffer& abuf = pack_buffer(0);
   AlignedBuffer& bbuf = pack_buffer(1);
   // sized by the blocking, not by the shape, so that a thread's buffers never grow again in steady state
@@ -627,6 +639,7 @@ inline void gemm_region(Eigen::Index M, Eigen::Index N, Eigen::Index K, Operand<
     for (Eigen::Index pc = 0; pc < K; pc += kc_pass) {
       const Eigen::Index kc = std::min(kc_pass, K - pc);
       const bool load_c = accumulate || pc > 0;
+      const float* pass_bias = bias && pc + kc >= K ? bias + jc : nullptr;  // added on the last pass only
       const std::uint32_t* bwords = bbuf.words();
       if (pre) {
         const Eigen::Index depth = dot ? (kc + 1) / 2 : kc;
@@ -659,11 +672,11 @@ inline void gemm_region(Eigen::Index M, Eigen::Index N, Eigen::Index K, Operand<
             if (dot) {
 #if defined(__AVX512BF16__)
               micro_kernel_bf16(kdepth, abuf.words() + (ir / kMR) * kdepth * kMR, bwords + (jr / kNR) * kdepth * kNR,
-                                c, ldc, mr, nr, load_c);
+                                c, ldc, mr, nr, load_c, pass_bias ? pass_bias + jr : nullptr);
 #endif
             } else {
               micro_kernel(kdepth, abuf.floats() + (ir / kMR) * kdepth * kMR, bfloats + (jr / kNR) * kdepth * kNR,
-                           c, ldc, mr, nr, load_c);
+                           c, ldc, mr, nr, load_c, pass_bias ? pass_bias + jr : nullptr);
             }
           }
         }
@@ -743,10 +756,10 @@ inline void PackedWeight::pack(const float* w, Eigen::Index n, Eigen::Index k, E
 // already packed for this blocking and precision (a weight's inference pack).
 inline void gemm_builtin(Eigen::Index M, Eigen::Index N, Eigen::Index K, Operand<float> A, Operand<float> B, float* C,
                          Eigen::Index ldc, bool accumulate, bool bf16, const GemmBlocking& blk,
-                         const PackedWeight* pre = nullptr) {
+                         const PackedWeight* pre = nullptr, const float* bias = nullptr) {
   if (K == 0) {
-    if (!accumulate)
-      for (Eigen::Index i = 0; i < M; ++i) std::fill(C + i * ldc, C + i * ldc + N, 0.0f);
+    for (Eigen::Index i = 0; i < M; ++i)
+      for (Eigen::Index j = 0; j < N; ++j) C[i * ldc + j] = (accumulate ? C[i * ldc + j] : 0.0f) + (bias ? bias[j] : 0.0f);
     return;
   }
   [[maybe_unused]] int threads = 1;
@@ -758,7 +771,7 @@ inline void gemm_builtin(Eigen::Index M, Eigen::Index N, Eigen::Index K, Operand
   const ThreadGrid grid = thread_grid(M, N, threads);
   if (grid.tm * grid.tn == 1) {
     const PrepackedB whole = pre ? pre->at_panel(0) : PrepackedB{};
-    gemm_region(M, N, K, A, B, C, ldc, accumulate, blk, bf16, pre ? &whole : nullptr);
+    gemm_region(M, N, K, A, B, C, ldc, accumulate, blk, bf16, pre ? &whole : nullptr, bias);
     return;
   }
 #if defined(PPRL_HAVE_OPENMP) && defined(_OPENMP)
@@ -776,7 +789,7 @@ inline void gemm_builtin(Eigen::Index M, Eigen::Index N, Eigen::Index K, Operand
         const PrepackedB part = pre ? pre->at_panel(j0 / kNR) : PrepackedB{};  // bands start at multiples of NR
         gemm_region(i1 - i0, j1 - j0, K, {A.data + i0 * A.row_stride, A.row_stride, A.col_stride},
                     {B.data + j0 * B.col_stride, B.row_stride, B.col_stride}, C + i0 * ldc + j0, ldc, accumulate, blk,
-                    bf16, pre ? &part : nullptr);
+                    bf16, pre ? &part : nullptr, bias ? bias + j0 : nullptr);
       }
     }
   }
@@ -784,6 +797,15 @@ inline void gemm_builtin(Eigen::Index M, Eigen::Index N, Eigen::Index K, Operand
 }
 #undef PPRL_GEMM_ROWS
 #endif  // __AVX512F__
+
+// C[i, :] += bias for every row, cut by rows among the threads (the pass a fused bias replaces).
+template <class T>
+void add_bias_rows(Eigen::Index M, Eigen::Index N, T* C, Eigen::Index ldc, const T* bias) {
+  using OS = Eigen::OuterStride<>;
+  Eigen::Map<Mat<T>, 0, OS> c(C, M, N, OS(ldc));
+  const Eigen::Map<const Eigen::Matrix<T, 1, Eigen::Dynamic>> b(bias, N);
+  for_row_chunks(M, N, [&](Eigen::Index r0, Eigen::Index r1) { c.middleRows(r0, r1 - r0).rowwise() += b; });
+}
 
 // Whether a product of this shape goes to the built-in kernel (see gemm below).
 inline bool builtin_shape(Eigen::Index M, Eigen::Index N, Eigen::Index K) {
@@ -805,15 +827,19 @@ inline detail::PackedWeight& InferencePack::packed() const {
 
 namespace pprl::nn {
 
-/// C[M,N] (row-major with row stride ldc) = A B, or C += A B when accumulate.
+/// C[M,N] (row-major with row stride ldc) = A B, or C += A B when accumulate; then, when bias (N values) is
+/// given, C += bias on every row (fused into the built-in kernel's last store: the same bits as a separate pass).
 template <class T>
 void gemm(Eigen::Index M, Eigen::Index N, Eigen::Index K, Operand<T> A, Operand<T> B, T* C, Eigen::Index ldc,
-          bool accumulate) {
+          bool accumulate, const T* bias = nullptr) {
   if (M == 0 || N == 0) return;
   if constexpr (std::is_same_v<T, float>) {
     const bool bf16 = matmul_precision() == MatmulPrecision::bf16;
 #if defined(PPRL_HAVE_ONEDNN)
-    if (gemm_backend() == GemmBackend::onednn && detail::onednn_gemm(M, N, K, A, B, C, ldc, accumulate, bf16)) return;
+    if (gemm_backend() == GemmBackend::onednn && detail::onednn_gemm(M, N, K, A, B, C, ldc, accumulate, bf16)) {
+      if (bias) detail::add_bias_rows(M, N, C, ldc, bias);
+      return;
+    }
 #endif
 #if defined(__AVX512F__)
     // the 14 x 32 micro-kernel pads a thin product to whole tiles (an N = 1 output layer would do 32 times its
@@ -821,7 +847,7 @@ void gemm(Eigen::Index M, Eigen::Index N, Eigen::Index K, Operand<T> A, Operand<
     // columns (the weight gradient of a narrow input layer, K = every point of the batch) stays here: Eigen's
     // blocking buffers for it would come from the heap on every call, and the padding costs little beside K.
     if (detail::builtin_shape(M, N, K)) {
-      detail::gemm_builtin(M, N, K, A, B, C, ldc, accumulate, bf16, gemm_blocking());
+      detail::gemm_builtin(M, N, K, A, B, C, ldc, accumulate, bf16, gemm_blocking(), nullptr, bias);
       return;
     }
 #endif
@@ -867,36 +893,38 @@ void gemm(Eigen::Index M, Eigen::Index N, Eigen::Index K, Operand<T> A, Operand<
     with_b(Eigen::Map<const CMat, 0, OS>(A.data, M, K, OS(A.col_stride)));
   else
     with_b(RMat::NullaryExpr(M, K, [&](Eigen::Index i, Eigen::Index j) { return A(i, j); }).eval());
+  if (bias) detail::add_bias_rows(M, N, C, ldc, bias);
 }
 
-/// y (=|+=) x W^T for row-major x [M, K], W [N, K] (any Eigen expression with data() and outerStride()).
+/// y (=|+=) x W^T (+ bias, N values, when given) for row-major x [M, K], W [N, K] (any Eigen expression with
+/// data() and outerStride()).
 template <class T, class X, class W, class Y>
-void matmul_nt(const X& x, const W& w, Y& y, bool accumulate = false) {
+void matmul_nt(const X& x, const W& w, Y& y, bool accumulate = false, const T* bias = nullptr) {
   gemm<T>(x.rows(), w.rows(), x.cols(), {x.data(), x.outerStride(), 1}, {w.data(), 1, w.outerStride()}, y.data(),
-          y.outerStride(), accumulate);
+          y.outerStride(), accumulate, bias);
 }
 /// y = x W^T for a weight parameter W [N, K]: matmul_nt on its value, through its inference pack where that is
 /// on (nn::Frozen; the built-in backend, float): W is packed on first use (and again only when the blocking or
 /// the matmul precision has changed since), not on every call. Same products, same bits.
 template <class T, class X, class Y>
-void matmul_nt(const X& x, const Param<T>& w, Y& y) {
+void matmul_nt(const X& x, const Param<T>& w, Y& y, const T* bias = nullptr) {
 #if defined(__AVX512F__)
   if constexpr (std::is_same_v<T, float>) {
     const Eigen::Index M = x.rows(), N = w.value.rows(), K = x.cols();
-    if (w.pack.enabled() && M > 0 && gemm_backend() == GemmBackend::builtin && detail::builtin_shape(M, N, K) &&
-        w.value.cols() == K) {
+    if (w.pack.enabled() && M > 0 && K > 0 && w.value.cols() == K && gemm_backend() == GemmBackend::builtin &&
+        detail::builtin_shape(M, N, K)) {
       const bool bf16 = matmul_precision() == MatmulPrecision::bf16;
       const GemmBlocking blk = gemm_blocking();
       detail::PackedWeight& pw = w.pack.packed();
       const float* wd = w.value.data();
       if (!pw.matches(wd, N, K, w.value.outerStride(), blk, bf16)) pw.pack(wd, N, K, w.value.outerStride(), blk, bf16);
       detail::gemm_builtin(M, N, K, {x.data(), x.outerStride(), 1}, {wd, 1, w.value.outerStride()}, y.data(),
-                           y.outerStride(), false, bf16, blk, &pw);
+                           y.outerStride(), false, bf16, blk, &pw, bias);
       return;
     }
   }
 #endif
-  matmul_nt<T>(x, w.value, y);
+  matmul_nt<T>(x, w.value, y, false, bias);
 }
 
 /// y (=|+=) x W for row-major x [M, K], W [K, N].

@@ -55,11 +55,8 @@ struct Linear {
   void forward(In<T> x, Out<T> y) const {
     check_cols(x, In_, "Linear::forward input");
     check_shape(y, x.rows(), Out_, "Linear::forward output");
-    matmul_nt<T>(x, weight, y);  // through the inference pack where the model is an nn::Frozen's
-    if constexpr (Bias)
-      for_row_chunks(y.rows(), Out_, [&](Eigen::Index r0, Eigen::Index r1) {
-        y.middleRows(r0, r1 - r0).rowwise() += bias.value.row(0);
-      });
+    // the bias added in the product's last store; the weight through its inference pack in an nn::Frozen
+    matmul_nt<T>(x, weight, y, Bias ? bias.value.data() : nullptr);
   }
 
   /// Accumulates dW += dy^T x and db += sum_rows(dy) (unless param_grads is false: the input gradient only, for
