@@ -17,8 +17,10 @@ echo "== DART examples: a short smoke run of each task, resume, evaluate, look"
 bash scripts/smoke_dart.sh build/release
 
 echo "== AddressSanitizer + UndefinedBehaviorSanitizer"
-cmake -S . -B build/asan -DCMAKE_BUILD_TYPE=RelWithDebInfo -DPPRL_SANITIZE="address;undefined" \
-  -DPPRL_BUILD_BENCHMARKS=OFF -DPPRL_BUILD_EXAMPLES=OFF -DPPRL_OPENMP=OFF
+# -g1: line tables only (a sanitizer report still names file and line): a third less compile time and 40 % less
+# compiler memory than -g on the heaviest tests (test_encoder.cpp: 131 against 196 s, 2.6 against 4.4 GB)
+cmake -S . -B build/asan -DCMAKE_BUILD_TYPE=RelWithDebInfo -DCMAKE_CXX_FLAGS_RELWITHDEBINFO="-O2 -g1 -DNDEBUG" \
+  -DPPRL_SANITIZE="address;undefined" -DPPRL_BUILD_BENCHMARKS=OFF -DPPRL_BUILD_EXAMPLES=OFF -DPPRL_OPENMP=OFF
 cmake --build build/asan -j"$jobs"
 ASAN_OPTIONS=detect_leaks=1 UBSAN_OPTIONS=print_stacktrace=1 ctest --test-dir build/asan --output-on-failure -j"$jobs"
 
