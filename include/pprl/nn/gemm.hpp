@@ -514,16 +514,36 @@ inline void pack_pairs_interleaved(const float* r0, const float* r1, int valid, 
       _mm512_mask_storeu_epi32(dst + c, static_cast<__mmask16>((1u << (width - c)) - 1), v);
   }
 }
-// dst[kp * stride] = pair(src[2 kp], src[2 kp + 1]) for the kc contiguous values of src (odd kc: zero last).
-inline void pack_pairs_contiguous(const float* src, Eigen::Index kc, std::uint32_t* dst, Eigen::Index stride) {
+// For up to 16 runs of contiguous floats (run c at src + c * run_stride, `lines` of them real, the rest zero):
+// dst[q * dst_stride + c] = pair(run_c[2q], run_c[2q + 1]) for q < ceil(kc / 2) and c < width (an odd kc pairs
+// the last k with a zero). 32 k at a time: each run's 32 values become 16 pairs in a register, and a 16 x 16
+// transpose turns the runs' registers into one register per pair of k (a row of the panel), stored whole; the
+// k tail goes value by value.
+inline void pack_pairs_runs(const float* src, Eigen::Index run_stride, int lines, Eigen::Index kc, std::uint32_t* dst,
+                            Eigen::Index dst_stride, int width) {
+  const __mmask16 wm = static_cast<__mmask16>(width >= 16 ? 0xFFFF : (1u << width) - 1);
   Eigen::Index k = 0;
-  alignas(64) std::uint32_t words[16];
   for (; k + 32 <= kc; k += 32) {
-    const __m512bh v = _mm512_cvtne2ps_pbh(_mm512_loadu_ps(src + k + 16), _mm512_loadu_ps(src + k));
-    _mm512_store_si512(words, reinterpret_cast<__m512i>(v));
-    for (int w = 0; w < 16; ++w) dst[(k / 2 + w) * stride] = words[w];
+    __m512 r[16];
+    for (int c = 0; c < lines; ++c)  // as transpose_runs: each strided stream asked for 256 bytes ahead
+      _mm_prefetch(reinterpret_cast<const char*>(reinterpret_cast<std::uintptr_t>(src + c * run_stride + k) + 256),
+                   _MM_HINT_T0);
+    for (int c = 0; c < 16; ++c) {
+      if (c < lines) {
+        const float* run = src + c * run_stride + k;
+        r[c] = reinterpret_cast<__m512>(_mm512_cvtne2ps_pbh(_mm512_loadu_ps(run + 16), _mm512_loadu_ps(run)));
+      } else {
+        r[c] = _mm512_setzero_ps();
+      }
+    }
+    transpose16(r);
+    for (int w = 0; w < 16; ++w)
+      _mm512_mask_storeu_ps(reinterpret_cast<float*>(dst + (k / 2 + w) * dst_stride), wm, r[w]);
   }
-  for (; k < kc; k += 2) dst[(k / 2) * stride] = bf16_pair(src[k], k + 1 < kc ? src[k + 1] : 0.0f);
+  for (; k < kc; k += 2)
+    for (int c = 0; c < width; ++c)
+      dst[(k / 2) * dst_stride + c] =
+          c < lines ? bf16_pair(src[c * run_stride + k], k + 1 < kc ? src[c * run_stride + k + 1] : 0.0f) : 0u;
 }
 
 inline void pack_a_bf16(Operand<float> A, Eigen::Index i0, Eigen::Index mc, Eigen::Index k0, Eigen::Index kc,
@@ -532,10 +552,8 @@ inline void pack_a_bf16(Operand<float> A, Eigen::Index i0, Eigen::Index mc, Eige
   for (Eigen::Index p = 0; p < mc; p += kMR) {
     const int rows = static_cast<int>(std::min<Eigen::Index>(kMR, mc - p));
     std::uint32_t* panel = out + (p / kMR) * kp * kMR;
-    if (A.col_stride == 1) {
-      for (int r = 0; r < rows; ++r) pack_pairs_contiguous(A.data + (i0 + p + r) * A.row_stride + k0, kc, panel + r, kMR);
-      for (int r = rows; r < kMR; ++r)
-        for (Eigen::Index q = 0; q < kp; ++q) panel[q * kMR + r] = 0;
+    if (A.col_stride == 1) {  // rows contiguous along k
+      pack_pairs_runs(A.data + (i0 + p) * A.row_stride + k0, A.row_stride, rows, kc, panel, kMR, kMR);
     } else if (A.row_stride == 1) {
       alignas(64) std::uint32_t tmp[16];
       for (Eigen::Index q = 0; q < kp; ++q) {
@@ -566,10 +584,10 @@ inline void pack_b_bf16(Operand<float> B, Eigen::Index k0, Eigen::Index kc, Eige
         const float* r0 = B.data + (k0 + 2 * q) * B.row_stride + j0 + q0;
         pack_pairs_interleaved(r0, 2 * q + 1 < kc ? r0 + B.row_stride : nullptr, cols, kNR, panel + q * kNR);
       }
-    } else if (B.row_stride == 1) {
-      for (int c = 0; c < cols; ++c) pack_pairs_contiguous(B.data + k0 + (j0 + q0 + c) * B.col_stride, kc, panel + c, kNR);
-      for (int c = cols; c < kNR; ++c)
-        for (Eigen::Index q = 0; q < kp; ++q) panel[q * kNR + c] = 0;
+    } else if (B.row_stride == 1) {  // B transposed in memory (a weight W^T): columns contiguous along k
+      for (int half = 0; half < 2; ++half)
+        pack_pairs_runs(B.data + k0 + (j0 + q0 + 16 * half) * B.col_stride, B.col_stride,
+                        std::clamp(cols - 16 * half, 0, 16), kc, panel + 16 * half, kNR, 16);
     } else {
       for (Eigen::Index q = 0; q < kp; ++q)
         for (int c = 0; c < kNR; ++c) {
@@ -757,9 +775,12 @@ inline void PackedWeight::pack(const float* w, Eigen::Index n, Eigen::Index k, E
 inline void gemm_builtin(Eigen::Index M, Eigen::Index N, Eigen::Index K, Operand<float> A, Operand<float> B, float* C,
                          Eigen::Index ldc, bool accumulate, bool bf16, const GemmBlocking& blk,
                          const PackedWeight* pre = nullptr, const float* bias = nullptr) {
-  if (K == 0) {
+  if (K == 0) {  // C = (accumulate ? C : 0) (+ bias)
     for (Eigen::Index i = 0; i < M; ++i)
-      for (Eigen::Index j = 0; j < N; ++j) C[i * ldc + j] = (accumulate ? C[i * ldc + j] : 0.0f) + (bias ? bias[j] : 0.0f);
+      for (Eigen::Index j = 0; j < N; ++j) {
+        const float c = accumulate ? C[i * ldc + j] : 0.0f;
+        C[i * ldc + j] = bias ? c + bias[j] : c;
+      }
     return;
   }
   [[maybe_unused]] int threads = 1;
@@ -903,9 +924,9 @@ void matmul_nt(const X& x, const W& w, Y& y, bool accumulate = false, const T* b
   gemm<T>(x.rows(), w.rows(), x.cols(), {x.data(), x.outerStride(), 1}, {w.data(), 1, w.outerStride()}, y.data(),
           y.outerStride(), accumulate, bias);
 }
-/// y = x W^T for a weight parameter W [N, K]: matmul_nt on its value, through its inference pack where that is
-/// on (nn::Frozen; the built-in backend, float): W is packed on first use (and again only when the blocking or
-/// the matmul precision has changed since), not on every call. Same products, same bits.
+/// y = x W^T (+ bias) for a weight parameter W [N, K]: matmul_nt on its value, through its inference pack where
+/// that is on (nn::Frozen; the built-in backend, float): W is packed on first use (and again only when the
+/// blocking or the matmul precision has changed since), not on every call. Same products, same bits.
 template <class T, class X, class Y>
 void matmul_nt(const X& x, const Param<T>& w, Y& y, const T* bias = nullptr) {
 #if defined(__AVX512F__)
