@@ -22,7 +22,7 @@ namespace {
 std::map<std::string, std::string> read_conf(const std::filesystem::path& dir) {
   const auto path = dir / "run.conf";
   std::ifstream f(path);
-  require<IoError>(f.good(), "evaluate: cannot read ", path.string(), " (is ", dir.string(), " a run of train?)");
+  require<IoError>(f.good(), "cannot read ", path.string(), " (is ", dir.string(), " a run of train?)");
   std::map<std::string, std::string> kv;
   std::string line;
   while (std::getline(f, line)) {
@@ -30,7 +30,7 @@ std::map<std::string, std::string> read_conf(const std::filesystem::path& dir) {
     if (eq != std::string::npos) kv[line.substr(0, eq)] = line.substr(eq + 1);
   }
   for (const char* key : {"task", "encoder", "camera", "max_points"})
-    require<IoError>(kv.count(key), "evaluate: ", path.string(), " has no '", key, "'");
+    require<IoError>(kv.count(key), path.string(), " has no '", key, "'");
   return kv;
 }
 
@@ -45,7 +45,7 @@ int main(int argc, char** argv) try {
   for (int i = 1; i < argc; ++i) {
     const std::string k = argv[i];
     auto value = [&]() -> std::string {
-      require(i + 1 < argc, "evaluate: ", k, " needs a value");
+      require(i + 1 < argc, k, " needs a value");
       return argv[++i];
     };
     if (k == "--geometry") geometry = parse_geometry(value());
@@ -58,13 +58,13 @@ int main(int argc, char** argv) try {
       return k == "--help" || k == "-h" ? 0 : 2;
     } else runs.emplace_back(k);
   }
-  require(!runs.empty(), "evaluate: give at least one run directory");
+  require(!runs.empty(), "give at least one run directory");
   std::vector<double> returns, successes;
   std::string task;
   for (const auto& dir : runs) {
     const auto conf = read_conf(dir);
     if (task.empty()) task = conf.at("task");
-    require(conf.at("task") == task, "evaluate: ", dir.string(), " is a run of ", conf.at("task"), ", not ", task);
+    require(conf.at("task") == task, dir.string(), " is a run of ", conf.at("task"), ", not ", task);
     EnvOptions opt;
     opt.task = parse_task(conf.at("task"));
     opt.geometry = geometry;

@@ -75,7 +75,7 @@ Args parse(int argc, char** argv) {
     }
   }
   if (a.out.empty()) a.out = "runs/" + a.task + "-" + a.encoder + "-s" + std::to_string(a.seed);
-  require(a.envs >= 1, "train: --envs must be >= 1");
+  require(a.envs >= 1, "--envs must be >= 1");
   return a;
 }
 
@@ -83,7 +83,7 @@ Args parse(int argc, char** argv) {
 void write_run_conf(const Args& a, const EnvOptions& o) {
   const auto path = std::filesystem::path(a.out) / "run.conf";
   std::ofstream f(path);
-  require<IoError>(f.good(), "train: cannot write ", path.string());
+  require<IoError>(f.good(), "cannot write ", path.string());
   f << "task=" << task_name(o.task) << "\nencoder=" << a.encoder << "\ncamera=" << o.camera_width
     << "\nmax_points=" << o.max_points << "\nframe=" << frame_name(o.frame) << "\nseed=" << a.seed << "\n";
 }
@@ -114,7 +114,7 @@ int run(const Args& a, const EnvOptions& opt, MakeEnc&& make_encoder) {
   Trainer<Agent<Enc>, DartEnv, Replay> trainer(tc, sac, venv, replay, make_env);
   const auto state = std::filesystem::path(a.out) / "training_state.safetensors";
   if (a.resume) {
-    require<IoError>(std::filesystem::exists(state), "train: --resume but ", state.string(), " does not exist");
+    require<IoError>(std::filesystem::exists(state), "--resume but ", state.string(), " does not exist");
     trainer.load_state(state);
     std::printf("resumed from %s at %lld steps, %lld updates\n", state.c_str(),
                 static_cast<long long>(trainer.env_steps), static_cast<long long>(sac.updates));
