@@ -89,8 +89,8 @@ struct MultiheadAttention {
     const T scale = T(1) / std::sqrt(static_cast<T>(head_dim));
     // the fast path's K^T of one head, a head_dim x Lp block per thread of the team
     const Eigen::Index Lp = (L + 15) / 16 * 16;
-    T* kt_all = fast_heads ? work_t_.data(static_cast<std::size_t>(parallel_team(batch * Heads) * head_dim * Lp))
-                           : nullptr;
+    [[maybe_unused]] T* kt_all =
+        fast_heads ? work_t_.data(static_cast<std::size_t>(parallel_team(batch * Heads) * head_dim * Lp)) : nullptr;
     parallel_for(batch * Heads, 0, [&](std::int64_t bh) {
       const Eigen::Index b = bh / Heads, h = bh % Heads;
       const auto q = qkv.block(b * L, h * head_dim, L, head_dim);
