@@ -38,6 +38,9 @@ void small_gemm_reference(int m, int n, int kk, const T* a, Eigen::Index ars, Ei
 
 #if defined(__AVX512F__)
 
+/// The first min(n, 16) lanes (n >= 1).
+inline __mmask16 lanes_mask(int n) { return static_cast<__mmask16>(n >= 16 ? 0xFFFF : (1u << n) - 1); }
+
 inline constexpr int kSmallMR = 6;  // rows of a tile: 6 x 4 accumulators, 4 rows of B and a broadcast in 32 zmm
 inline constexpr int kSmallNV = 4;  // 16-float vectors of a tile's row (64 columns)
 
@@ -86,7 +89,7 @@ inline void small_gemm(int m, int n, int kk, const float* a, Eigen::Index ars, E
   static constexpr auto table = small_tile_table(std::make_integer_sequence<int, kSmallMR * kSmallNV>{});
   for (int j0 = 0; j0 < n; j0 += 16 * kSmallNV) {
     const int nn = std::min(16 * kSmallNV, n - j0), nv = (nn + 15) / 16;
-    const __mmask16 last = static_cast<__mmask16>(nn % 16 == 0 ? 0xFFFF : (1u << (nn % 16)) - 1);
+    const __mmask16 last = lanes_mask(nn - 16 * (nv - 1));
     for (int i0 = 0; i0 < m; i0 += kSmallMR) {
       const int mr = std::min(kSmallMR, m - i0);
       table[(mr - 1) * kSmallNV + (nv - 1)](kk, a + i0 * ars, ars, acs, b + j0, ldb, c + i0 * ldc + j0, ldc, last,
@@ -111,7 +114,7 @@ inline bool softmax_row(float* p, int n) {
   const __m512 ninf = _mm512_set1_ps(-std::numeric_limits<float>::infinity());
   __m512 mx = ninf;
   for (int j = 0; j < n; j += 16) {
-    const __mmask16 m = static_cast<__mmask16>(n - j >= 16 ? 0xFFFF : (1u << (n - j)) - 1);
+    const __mmask16 m = lanes_mask(n - j);
     mx = _mm512_max_ps(mx, _mm512_mask_loadu_ps(ninf, m, p + j));
   }
   const float row_max = _mm512_reduce_max_ps(mx);
@@ -119,7 +122,7 @@ inline bool softmax_row(float* p, int n) {
   const __m512 vmax = _mm512_set1_ps(row_max);
   __m512 sum = _mm512_setzero_ps();
   for (int j = 0; j < n; j += 16) {
-    const __mmask16 m = static_cast<__mmask16>(n - j >= 16 ? 0xFFFF : (1u << (n - j)) - 1);
+    const __mmask16 m = lanes_mask(n - j);
     const __m512 x = _mm512_maskz_loadu_ps(m, p + j);
     const __mmask16 live = _mm512_mask_cmp_ps_mask(m, x, ninf, _CMP_NEQ_OQ);
     const __m512 e = _mm512_maskz_mov_ps(live, static_cast<__m512>(xsimd::exp(V(_mm512_sub_ps(x, vmax)))));
@@ -128,7 +131,7 @@ inline bool softmax_row(float* p, int n) {
   }
   const __m512 vsum = _mm512_set1_ps(_mm512_reduce_add_ps(sum));
   for (int j = 0; j < n; j += 16) {
-    const __mmask16 m = static_cast<__mmask16>(n - j >= 16 ? 0xFFFF : (1u << (n - j)) - 1);
+    const __mmask16 m = lanes_mask(n - j);
     _mm512_mask_storeu_ps(p + j, m, _mm512_div_ps(_mm512_maskz_loadu_ps(m, p + j), vsum));
   }
   return true;
@@ -141,7 +144,7 @@ inline void softmax_backward_row(float* dp, const float* p, const float* dropped
   __m512 dot = _mm512_setzero_ps();
   const __m512 ks = _mm512_set1_ps(keep_scale);
   for (int j = 0; j < n; j += 16) {
-    const __mmask16 m = static_cast<__mmask16>(n - j >= 16 ? 0xFFFF : (1u << (n - j)) - 1);
+    const __mmask16 m = lanes_mask(n - j);
     __m512 g = _mm512_maskz_loadu_ps(m, dp + j);
     if (dropped) {
       const __mmask16 kept =
@@ -153,7 +156,7 @@ inline void softmax_backward_row(float* dp, const float* p, const float* dropped
   }
   const __m512 vdot = _mm512_set1_ps(_mm512_reduce_add_ps(dot)), vs = _mm512_set1_ps(scale);
   for (int j = 0; j < n; j += 16) {
-    const __mmask16 m = static_cast<__mmask16>(n - j >= 16 ? 0xFFFF : (1u << (n - j)) - 1);
+    const __mmask16 m = lanes_mask(n - j);
     const __m512 g = _mm512_maskz_loadu_ps(m, dp + j), pj = _mm512_maskz_loadu_ps(m, p + j);
     _mm512_mask_storeu_ps(dp + j, m, _mm512_mul_ps(_mm512_mul_ps(pj, _mm512_sub_ps(g, vdot)), vs));
   }
