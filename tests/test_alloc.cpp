@@ -7,6 +7,13 @@
 // through the shared encoder, then both backward) allocates nothing after the first, nor an nn::Frozen
 // encoder's batch-1 forward once it has packed its weights.
 //
+// Which OpenMP thread runs which work item depends on timing (dynamic schedules), so a buffer that a thread
+// grows lazily on its first item allocates later if that thread happened to get no item while warming up: on
+// an idle machine this almost never shows, on a busy one it does. Every check here therefore runs while
+// BusyCores keeps every core busy with spinning threads of its own, warm-up and counted passes alike, with the
+// default team and teams of 4 and 8, and the counted passes are repeated; and the positive controls show that
+// allocations on the OpenMP workers are counted, not only the main thread's.
+//
 // Under AddressSanitizer (scripts/test.sh builds the tests with -fsanitize=address,undefined) the sanitizer owns
 // malloc and operator new: nothing is replaced there and the counting checks are skipped (the passes still run).
 #include <doctest/doctest.h>
@@ -16,7 +23,12 @@
 #include <cerrno>
 #include <cstddef>
 #include <cstdlib>
+#include <execinfo.h>
+#include <unistd.h>
 #include <new>
+#include <thread>
+#include <algorithm>
+#include <cstdint>
 #include <vector>
 
 #include "cloud_gen.hpp"
@@ -39,20 +51,82 @@
 namespace {
 
 std::atomic<long> g_allocations{0};
+std::atomic<long> g_worker_allocations{0};  // those made on a thread other than the one that runs the tests
 std::atomic<bool> g_counting{false};
+thread_local bool t_main_thread = false;
+
+// PPRL_ALLOC_TRACE=1: each counted allocation prints its call stack to stderr (to find which code allocated)
+const bool g_trace = std::getenv("PPRL_ALLOC_TRACE") != nullptr;
+thread_local bool t_in_trace = false;
 
 inline void count_one() {
-  if (g_counting.load(std::memory_order_relaxed)) g_allocations.fetch_add(1, std::memory_order_relaxed);
+  if (!g_counting.load(std::memory_order_relaxed)) return;
+  g_allocations.fetch_add(1, std::memory_order_relaxed);
+  if (!t_main_thread) g_worker_allocations.fetch_add(1, std::memory_order_relaxed);
+  if (g_trace && !t_in_trace) {
+    t_in_trace = true;  // backtrace itself may allocate on its first use
+    void* frames[32];
+    const int n = backtrace(frames, 32);
+    backtrace_symbols_fd(frames, n, 2);
+    static const char sep[] = "----\n";
+    (void)!write(2, sep, sizeof(sep) - 1);
+    t_in_trace = false;
+  }
 }
 
 /// Allocations made (on any thread) while f runs.
 template <class F>
 long allocations_in(F&& f) {
+  t_main_thread = true;
   g_allocations.store(0);
+  g_worker_allocations.store(0);
   g_counting.store(true);
   f();
   g_counting.store(false);
   return g_allocations.load();
+}
+
+/// Keeps every core busy while it lives: one spinning thread per hardware thread, so that the OpenMP workers
+/// are descheduled at arbitrary points and the work items of a dynamic schedule land on threads in ever other
+/// orders (what a loaded machine does). The threads are started and joined outside the counted windows.
+class BusyCores {
+ public:
+  BusyCores() {
+    const unsigned n = std::max(2u, std::thread::hardware_concurrency());
+    for (unsigned i = 0; i < n; ++i)
+      threads_.emplace_back([this] {
+        std::uint64_t x = 1;
+        while (!stop_.load(std::memory_order_relaxed)) x = x * 6364136223846793005ull + 1;
+        sink_.fetch_add(x, std::memory_order_relaxed);
+      });
+  }
+  BusyCores(const BusyCores&) = delete;
+  BusyCores& operator=(const BusyCores&) = delete;
+  ~BusyCores() {
+    stop_.store(true);
+    for (auto& t : threads_) t.join();
+  }
+
+ private:
+  std::atomic<bool> stop_{false};
+  std::atomic<std::uint64_t> sink_{0};
+  std::vector<std::thread> threads_;
+};
+
+/// Runs f under the default OpenMP team and, where that is smaller, under teams of 4 and 8 (more threads than a
+/// small machine's cores: workers that miss whole regions, more ways for items to land), restoring the default.
+template <class F>
+void for_each_team(F&& f) {
+  f("default");
+#if defined(PPRL_HAVE_OPENMP) && defined(_OPENMP)
+  const int saved = omp_get_max_threads();
+  for (const int team : {4, 8})
+    if (saved < team) {
+      omp_set_num_threads(team);
+      f(team == 4 ? "4 threads" : "8 threads");
+    }
+  omp_set_num_threads(saved);
+#endif
 }
 
 }  // namespace
@@ -211,19 +285,12 @@ void check_encoder_steady_state(PaperEncoder& enc, const char* team) {
 
 }  // namespace
 
-TEST_CASE("the paper's encoder allocates nothing in steady state (acting and training)") {
+TEST_CASE("the paper's encoder allocates nothing in steady state (acting and training), on a busy machine") {
   Rng init(0);
   PaperEncoder enc(init, /*sampling seed*/ 1);
-  check_encoder_steady_state(enc, "default");
-#if defined(PPRL_HAVE_OPENMP) && defined(_OPENMP)
-  // a machine with one or two cores opens few or no parallel regions: exercise a team of 4 as well
-  const int saved = omp_get_max_threads();
-  if (saved < 4) {
-    omp_set_num_threads(4);
-    check_encoder_steady_state(enc, "4 threads");
-    omp_set_num_threads(saved);
-  }
-#endif
+  BusyCores load;
+  // a machine with one or two cores opens few or no parallel regions: a team of 4 as well
+  for_each_team([&](const char* team) { check_encoder_steady_state(enc, team); });
   // bf16 matmul precision: the same packing buffers, so the same guarantee (the built-in backend; oneDNN's
   // primitives manage their own memory)
   if (nn::gemm_backend() == nn::GemmBackend::builtin) {
@@ -246,7 +313,7 @@ TEST_CASE("a frozen encoder (packed weights) acts without allocating after its f
   CHECK(out.allFinite());
 }
 
-TEST_CASE("a PPRL+Aux training step allocates nothing after the first") {
+TEST_CASE("a PPRL+Aux training step allocates nothing after the first, on a busy machine") {
   Rng init(3);
   aux::AuxPointPatchEncoder<PaperEncoder> model(init, /*seed*/ 2);  // dropout 0.1 everywhere, as the reference
   using Model = decltype(model);
@@ -264,14 +331,22 @@ TEST_CASE("a PPRL+Aux training step allocates nothing after the first") {
     model.encoder.backward(dout, ec);
     model.aux.backward(model.encoder, ac);
   };
-  step(a);
-  step(b);
-  const long n = allocations_in([&] {
+  BusyCores load;
+  for_each_team([&](const char* team) {
+    INFO("OpenMP team: ", team);
     step(a);
     step(b);
-    step(a);
+    // repeated: under load, each round deals the Chamfer groups and the attention heads to the threads anew
+    for (int round = 0; round < 4; ++round) {
+      CAPTURE(round);
+      const long n = allocations_in([&] {
+        step(a);
+        step(b);
+        step(a);
+      });
+      check_zero(n, "PPRL+Aux train step");
+    }
   });
-  check_zero(n, "PPRL+Aux train step");
   CHECK(std::isfinite(loss));
   CHECK(out.allFinite());
 }
@@ -284,8 +359,42 @@ TEST_CASE("the counter sees an allocation") {
     delete sink;
     sink = nullptr;
   });
-  if (kCounting)
+  if (kCounting) {
     CHECK(n >= 2);
-  else
+    CHECK(g_worker_allocations.load() == 0);  // all on the main thread
+  } else {
     MESSAGE("AddressSanitizer build: allocation counting skipped");
+  }
 }
+
+#if defined(PPRL_HAVE_OPENMP) && defined(_OPENMP)
+TEST_CASE("the counter sees allocations on the OpenMP workers") {
+  // every worker of the default team (and of a team of 4) allocates once, the main thread not at all: a lazily
+  // grown per-thread buffer on a worker, the failure this file guards against, would be counted
+  for_each_team([](const char* team) {
+    INFO("OpenMP team: ", team);
+    const int threads = omp_get_max_threads();
+    std::atomic<int> workers{0};
+    auto region = [&] {
+#pragma omp parallel num_threads(threads)
+      {
+        if (omp_get_thread_num() != 0) {
+          auto* volatile p = new std::vector<int>(8);  // volatile: the pair cannot be elided
+          delete p;
+          workers.fetch_add(1);
+        }
+      }
+    };
+    region();  // the team's threads exist before the count (starting them allocates on the main thread)
+    workers.store(0);
+    const long n = allocations_in(region);
+    if (kCounting) {
+      CHECK(workers.load() == threads - 1);
+      CHECK(g_worker_allocations.load() >= 2 * (threads - 1));  // the vector and its storage, per worker
+      CHECK(n == g_worker_allocations.load());
+    } else {
+      MESSAGE("AddressSanitizer build: allocation counting skipped");
+    }
+  });
+}
+#endif

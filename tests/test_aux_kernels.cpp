@@ -80,9 +80,25 @@ TEST_CASE_TEMPLATE("Chamfer nearest neighbours match the plain scan, with ties t
         CAPTURE(nb);
         REQUIRE(d == rd);
         REQUIRE(i == ri);
+        // the caller-scratch overload (what the loss uses): the same results, scratch left with garbage first
+        kernels::AlignedVector<T> scratch(static_cast<std::size_t>(kernels::nearest_scratch_size<T>(nb)), T(-7));
+        std::vector<T> d2(static_cast<std::size_t>(na));
+        std::vector<Index> i2(static_cast<std::size_t>(na));
+        kernels::nearest_neighbours<T>(a.data(), na, 6, b.data(), nb, 6, d2.data(), i2.data(), scratch.data());
+        REQUIRE(d2 == rd);
+        REQUIRE(i2 == ri);
       }
     }
   }
+}
+
+TEST_CASE("Chamfer nearest neighbours refuse a misaligned scratch buffer") {
+  const std::vector<float> a{0, 0, 0}, b{0, 0, 1};
+  kernels::AlignedVector<float> scratch(static_cast<std::size_t>(kernels::nearest_scratch_size<float>(1) + 1));
+  float d[1];
+  Index i[1];
+  CHECK_THROWS_AS(kernels::nearest_neighbours<float>(a.data(), 1, 3, b.data(), 1, 3, d, i, scratch.data() + 1),
+                  InvalidArgument);
 }
 
 TEST_CASE("Chamfer distance of hand-made sets") {

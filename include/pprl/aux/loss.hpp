@@ -49,8 +49,10 @@ struct ChamferColourLoss {
       const T* q = target.data() + g * K * P;
       T d_pq[K], d_qp[K];
       Index i_pq[K], i_qp[K];
-      kernels::nearest_neighbours<T>(p, K, P, q, K, P, d_pq, i_pq);
-      kernels::nearest_neighbours<T>(q, K, P, p, K, P, d_qp, i_qp);
+      // the kernel's scratch on this thread's stack: nothing allocated, whichever thread runs which group
+      alignas(64) T scratch[kernels::nearest_scratch_size<T>(K)];
+      kernels::nearest_neighbours<T>(p, K, P, q, K, P, d_pq, i_pq, scratch);
+      kernels::nearest_neighbours<T>(q, K, P, p, K, P, d_qp, i_qp, scratch);
       double cd = 0, rgb = 0;
       for (int i = 0; i < K; ++i) {
         cd += d_pq[i] + d_qp[i];
