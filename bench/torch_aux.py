@@ -18,7 +18,7 @@ timed region, in torch, as the reference does. The weights are torch's default i
 Prints each repetition and the median over --reps (after one warm-up iteration), then a parseable line
 `torch_aux B=<batch> threads=<threads> aux_only=<0|1> median_s=<seconds>`.
 
-    OPENBLAS_CORETYPE=Cooperlake /usr/bin/python3 bench/torch_aux.py --threads 1 --reps 3
+    env -u OPENBLAS_L2_SIZE OPENBLAS_CORETYPE=Cooperlake OPENBLAS_NUM_THREADS=1 OMP_NUM_THREADS=1 /usr/bin/python3 bench/torch_aux.py --threads 1 --reps 3
 """
 import argparse
 import contextlib
@@ -26,6 +26,11 @@ import os
 import statistics
 import sys
 import time
+
+sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
+import torch_threads  # noqa: E402
+
+THREADS = torch_threads.pin_threads(torch_threads.threads_from_argv())  # before torch loads OpenBLAS
 
 import torch
 
@@ -45,7 +50,7 @@ def main():
     ap.add_argument("--bf16", action="store_true", help="torch.autocast(cpu, bfloat16) around the forwards")
     args = ap.parse_args()
     prec = (lambda: torch.autocast("cpu", dtype=torch.bfloat16)) if args.bf16 else contextlib.nullcontext
-    torch.set_num_threads(args.threads)
+    pinned = torch_threads.check(torch, args.threads)
     torch.manual_seed(0)
     B = args.batch
     model = aux.AuxModel(6, 47, dropout=0.1)
@@ -57,6 +62,7 @@ def main():
     print(f"torch {torch.__version__}, threads {torch.get_num_threads()}, B {B}, params {n_params}, "
           f"patches {len(centres)} ({len(centres) // B} per cloud), dropout 0.1, train mode, "
           f"{'bf16 autocast' if args.bf16 else 'fp32'}")
+    print(pinned)
 
     def step():
         model.zero_grad(set_to_none=False)

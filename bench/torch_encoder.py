@@ -5,7 +5,7 @@ model: PyG-equivalent tokenizer, 3 reference blocks, sequence pooling, state pro
 (train). The patches (FPS + kNN) are computed beforehand in numpy and NOT timed, which favours PyTorch (pprl's
 figures include its FPS and kNN). Medians.
 
-    OPENBLAS_CORETYPE=Cooperlake /usr/bin/python3 bench/torch_encoder.py --threads 1
+    env -u OPENBLAS_L2_SIZE OPENBLAS_CORETYPE=Cooperlake OPENBLAS_NUM_THREADS=1 OMP_NUM_THREADS=1 /usr/bin/python3 bench/torch_encoder.py --threads 1
 """
 import argparse
 import contextlib
@@ -13,6 +13,11 @@ import os
 import statistics
 import sys
 import time
+
+sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
+import torch_threads  # noqa: E402
+
+THREADS = torch_threads.pin_threads(torch_threads.threads_from_argv())  # before torch loads OpenBLAS
 
 import numpy as np
 import torch
@@ -54,10 +59,11 @@ def main():
     def prec():
         return torch.autocast("cpu", dtype=torch.bfloat16) if args.bf16 else contextlib.nullcontext()
 
-    torch.set_num_threads(args.threads)
+    pinned = torch_threads.check(torch, args.threads)
     torch.manual_seed(0)
     model = ref.Encoder(6, 47)
     print(f"torch {torch.__version__}, threads {torch.get_num_threads()}, {'bf16 autocast' if args.bf16 else 'fp32'}")
+    print(pinned)
     inp = make_inputs(1, 1)
     model.eval()
     # eval + no_grad takes nn.MultiheadAttention's fused fast path, which fails under autocast in torch 1.13

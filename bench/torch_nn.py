@@ -4,14 +4,21 @@ exact GELU) forward and forward+backward on B x 50 tokens, and Linear(512 -> 512
 with the same FLOP counts as the C++ benchmark. Medians over repetitions.
 
 Run with Debian's torch and its fastest OpenBLAS kernels on this CPU, for this command alone:
-    OPENBLAS_CORETYPE=Cooperlake /usr/bin/python3 bench/torch_nn.py --threads 1
+    env -u OPENBLAS_L2_SIZE OPENBLAS_CORETYPE=Cooperlake OPENBLAS_NUM_THREADS=1 OMP_NUM_THREADS=1 /usr/bin/python3 bench/torch_nn.py --threads 1
 --bf16: PyTorch's own mixed precision, torch.autocast("cpu", dtype=torch.bfloat16), around every forward (the
 peer of pprl's bf16 matmul precision).
 """
 import argparse
+import sys
+import os
 import contextlib
 import statistics
 import time
+
+sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
+import torch_threads  # noqa: E402
+
+THREADS = torch_threads.pin_threads(torch_threads.threads_from_argv())  # before torch loads OpenBLAS
 
 import torch
 import torch.nn as nn
@@ -63,10 +70,11 @@ def main():
     def prec():
         return torch.autocast("cpu", dtype=torch.bfloat16) if args.bf16 else contextlib.nullcontext()
 
-    torch.set_num_threads(args.threads)
+    pinned = torch_threads.check(torch, args.threads)
     torch.manual_seed(0)
     block = Block()
     print(f"torch {torch.__version__}, threads {torch.get_num_threads()}, {'bf16 autocast' if args.bf16 else 'fp32'}")
+    print(pinned)
     for B in (128, 512):
         x = torch.randn(B, L, D)
         dy = torch.randn(B, L, D)

@@ -26,12 +26,16 @@ echo "== encoder batch 1, encoder fwd+bwd batch 128, PPRL+Aux step batch 128"
   --benchmark_repetitions=2 --benchmark_report_aggregates_only=true | tee "$out/bench_encoder.txt"
 
 if [ "${PPRL_BENCH_SKIP_TORCH:-0}" != 1 ]; then
-  # PyTorch's fastest FP32 setting on Zen 5 is OpenBLAS's Cooper Lake kernels (for these commands only)
-  torch_env=()
-  if lscpu | grep -q "AuthenticAMD" && [ -z "${OPENBLAS_CORETYPE:-}" ]; then torch_env=(OPENBLAS_CORETYPE=Cooperlake); fi
+  # The peers on one thread: PyTorch's pool, OpenMP's and OpenBLAS's own (torch.set_num_threads alone leaves
+  # OpenBLAS on every core); each peer also checks the counts it runs with and prints them (bench/torch_threads.py).
+  # PyTorch's fastest FP32 setting on a CPU with AVX512-BF16 (Zen 4/5, Cooper Lake, Sapphire Rapids) is OpenBLAS's
+  # Cooper Lake kernels: set for these commands alone, with a preset OPENBLAS_L2_SIZE dropped with it (the machine
+  # may preset both for its own reasons; they stay as they are for everything else).
+  torch_env=(OPENBLAS_NUM_THREADS=1 OMP_NUM_THREADS=1 MKL_NUM_THREADS=1)
+  if grep -qw avx512_bf16 /proc/cpuinfo; then torch_env=(-u OPENBLAS_L2_SIZE "${torch_env[@]}" OPENBLAS_CORETYPE=Cooperlake); fi
   for prec in "" --bf16; do
     tag=${prec:+-bf16}
-    echo "== PyTorch peers ${prec:-fp32}"
+    echo "== PyTorch peers ${prec:-fp32} (env ${torch_env[*]})"
     env "${torch_env[@]}" /usr/bin/python3 bench/torch_nn.py --threads 1 $prec | tee "$out/torch_nn$tag.txt"
     env "${torch_env[@]}" /usr/bin/python3 bench/torch_encoder.py --threads 1 --batches 128 $prec | tee "$out/torch_encoder$tag.txt"
     env "${torch_env[@]}" /usr/bin/python3 bench/torch_aux.py --threads 1 --reps 2 $prec | tee "$out/torch_aux$tag.txt"
