@@ -3,7 +3,7 @@
 // nn::Frozen copy with its weights packed once), and forward+backward of the RL
 // embedding at batch 128 and 512 in training mode. GFLOP/s counts the matrix products our algorithm performs
 // (1.62 GFLOP per sample forward with the patch-max split; the reference's 2.0 GFLOP without it is the "floor"
-// figure of spec/performance.md), backward twice the forward. The PyTorch peer is bench/torch_encoder.py.
+// figure of docs/performance.md section 3), backward twice the forward. The PyTorch peer is bench/torch_encoder.py.
 // PPRL+Aux at batch 128: the RL embedding and the masked reconstruction (its own patching and tokenizer pass,
 // the 3 shared blocks masked, 3 decoder blocks, head, Chamfer + colour loss), dropout 0.1, both backwards; its
 // peer is bench/torch_aux.py.

@@ -1,8 +1,8 @@
 // PPRL+Aux against a PyTorch model of the reference (tools/gen_aux_fixtures.py: torch.nn modules as
-// reference.md 5 describes them, FPS started at index 0, dropout 0, train mode). Both sides fill the parameters
-// with the same closed-form values. The fixture records the random masks it drew; the C++ side replays them.
-// Checked: the patches, the Morton order, the tokens, the encoder output (after gpt_encoder.norm), the head's
-// prediction, the loss and its parts, the BatchNorm statistics, and the gradient of every parameter on the
+// docs/reference.md section 5 describes them, FPS started at index 0, dropout 0, train mode). Both sides fill the
+// parameters with the same closed-form values. The fixture records the random masks it drew; the C++ side replays
+// them. Checked: the patches, the Morton order, the tokens, the encoder output (after gpt_encoder.norm), the
+// head's prediction, the loss and its parts, the BatchNorm statistics, and the gradient of every parameter on the
 // reconstruction path. Tolerances as in test_encoder_torch.cpp (1e-4 relative; 5e-3 for the tokenizer, whose
 // BatchNorm-cancelled gradients float32 cannot pin down tighter).
 #include <doctest/doctest.h>

@@ -1,9 +1,9 @@
 // The encoder against a PyTorch model of the reference (tools/gen_encoder_fixtures.py: torch.nn modules as
-// reference.md describes them, FPS started at index 0, reference padding 0 without masks). Both sides fill the
-// parameters with the same closed-form values (deterministic_value below, as in the script), so the fixtures
-// need not store 5 M weights. Checked: the patch indices, the tokens, the train-mode embedding, the BatchNorm
-// running statistics, the eval-mode embedding, and the gradient of every parameter (in full for small ones; a
-// strided sample of 512 entries plus the Frobenius norm for large ones).
+// docs/reference.md sections 1-4 describe them, FPS started at index 0, reference padding 0 without masks). Both
+// sides fill the parameters with the same closed-form values (deterministic_value below, as in the script), so the
+// fixtures need not store 5 M weights. Checked: the patch indices, the tokens, the train-mode embedding, the
+// BatchNorm running statistics, the eval-mode embedding, and the gradient of every parameter (in full for small
+// ones; a strided sample of 512 entries plus the Frobenius norm for large ones).
 //
 // Tolerances (relative to each tensor's largest value): 1e-4 for embeddings, tokens, statistics and the
 // transformer, pooling and state gradients; 5e-3 for tokenizer gradients, which float32 cannot pin down

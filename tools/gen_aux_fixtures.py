@@ -1,7 +1,7 @@
 #!/usr/bin/env python3
 """Generate golden fixtures for pprl's PPRL+Aux masked reconstruction loss (reference behaviour).
 
-The PPRL+Aux model (spec/reference.md section 5) is built from torch.nn modules (float32, CPU,
+The PPRL+Aux model (docs/reference.md section 5) is built from torch.nn modules (float32, CPU,
 train mode: BN batch statistics; dropout 0) on top of tools/gen_encoder_fixtures.py's encoder
 (imported, not copied), so that model.state_dict() uses the names the C++ side uses:
     tokenizer.*, transformer_encoder.blocks.{0,1,2}.*, pooling.*, state_embedder.*  (the encoder fixture's)
@@ -25,7 +25,7 @@ Forward (per batch of B clouds; S = sumG patches, L = max_b G_b; "slot" = sequen
  1. feats [S, 32, P] = [xyz - centre, rgb] per patch point (P = 6) or xyz - centre (P = 3);
     tokens [S, 384] = tokenizer(feats) (train-mode BN over all S*32 rows).
  2. Morton code per centre from its float32 xyz: q = int32(round_half_even(float32(p + 1) * 2^20))
-    & 0x1FFFFF per coordinate, spread with the magic numbers of reference.md 5.1,
+    & 0x1FFFFF per coordinate, spread with the magic numbers of docs/reference.md section 5.1,
     code = S(qx) | S(qy) << 1 | S(qz) << 2. Per cloud: order = descending code, ties -> lower index.
  3. tokens, centres, feats of each cloud reordered by order, padded to L with -1.
     key_padding[b, t] = t >= G_b.
@@ -103,7 +103,7 @@ PADDING = -1.0  # GPTTokenizer
 SOS_VALUE = 1.0  # constant start token and its positional embedding
 MASK_RATIO, KEEP_FIRST = np.float32(0.7), np.float32(0.15)
 CHAMFER_COEFF, COLOUR_COEFF = 0.5, 0.1
-PAPER_PARAMS_AUX = 9465665  # P = 6, state 47 (spec section 8.2)
+PAPER_PARAMS_AUX = 9465665  # P = 6, state 47 (docs/reference.md section 8.2)
 AUX_PREFIXES = ("tokenizer.", "transformer_encoder.", "gpt_encoder.", "gpt_decoder.", "prediction_head.")
 CHAMFER_TIE_REL = 1e-6
 MAX_FILE_BYTES = 3_000_000
@@ -164,7 +164,7 @@ def expected_param_count(point_dim, state_dim):
 # --------------------------------------------------------------------------- #
 
 def _spread(x):
-    """Spread the low 21 bits of int64 x to every third bit (reference.md 5.1 magic numbers)."""
+    """Spread the low 21 bits of int64 x to every third bit (docs/reference.md section 5.1 magic numbers)."""
     x = (x | (x << 32)) & 0x1F00000000FFFF
     x = (x | (x << 16)) & 0x1F0000FF0000FF
     x = (x | (x << 8)) & 0x100F00F00F00F00F
@@ -198,7 +198,7 @@ def mask_counts(n):
 
 
 def random_mask_numpy(counts, L, rs):
-    """[B, L] bool rows of reference.md 5.2, shuffled with the NumPy RandomState rs."""
+    """[B, L] bool rows of docs/reference.md section 5.2, shuffled with the NumPy RandomState rs."""
     km = [mask_counts(n) for n in counts]
     m_max = max(m for _, m in km)
     rows = []

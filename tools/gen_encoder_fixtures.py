@@ -1,7 +1,7 @@
 #!/usr/bin/env python3
 """Generate golden fixtures for pprl's whole PointPatchRL encoder (reference behaviour).
 
-The reference encoder (spec/reference.md sections 1-4) is built from torch.nn
+The reference encoder (docs/reference.md sections 1-4) is built from torch.nn
 modules (float32, CPU) so that model.state_dict() uses the names the C++ side
 uses (tokenizer.*, transformer_encoder.blocks.i.*, pooling.*, state_embedder.*).
 Patching (FPS + kNN) is done deterministically in NumPy float64 outside
@@ -76,7 +76,7 @@ GROUP_SIZE = 32
 RATIO = np.float32(1.0 / 16.0)
 BN_EPS, BN_MOMENTUM, LN_EPS = 1e-5, 0.1, 1e-5
 PE_TEMPERATURE = 10000.0
-PAPER_PARAMS = 4951937  # P = 6, state 47 (spec section 8.2)
+PAPER_PARAMS = 4951937  # P = 6, state 47 (docs/reference.md section 8.2)
 GRAD_FULL_MAX = 4096  # gradients of parameters with more elements are sampled
 GRAD_SAMPLES = 512  # stride s = n // GRAD_SAMPLES
 

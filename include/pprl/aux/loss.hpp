@@ -1,5 +1,5 @@
 #pragma once
-// The PPRL+Aux reconstruction loss (reference.md 5.5), a policy of MaskedReconstruction:
+// The PPRL+Aux reconstruction loss (docs/reference.md section 5.5), a policy of MaskedReconstruction:
 //   chamfer_weight * CD + colour_weight * MSE_rgb,
 // CD = mean over all groups of [mean_i min_j |p_i - g_j|^2 + mean_j min_i |g_j - p_i|^2] on xyz (squared L2,
 // as PyTorch3D's knn_points), MSE_rgb = mean over all groups, points and channels of (p_rgb_i - g_rgb_nn(i))^2

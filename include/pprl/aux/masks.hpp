@@ -1,8 +1,8 @@
 #pragma once
-// The attention masks of the PPRL+Aux masked autoregressive reconstruction (reference.md 5.2): a causal mask,
-// plus per sample a random 70 % of the real tokens after the first floor(0.15 N), which are never masked; a
-// masked token is hidden as a key from every other query but still sees itself; padding is excluded from the
-// counts and hidden by the key-padding mask. The same masks serve the encoder and the decoder.
+// The attention masks of the PPRL+Aux masked autoregressive reconstruction (docs/reference.md section 5.2): a
+// causal mask, plus per sample a random 70 % of the real tokens after the first floor(0.15 N), which are never
+// masked; a masked token is hidden as a key from every other query but still sees itself; padding is excluded from
+// the counts and hidden by the key-padding mask. The same masks serve the encoder and the decoder.
 #include <algorithm>
 #include <memory>
 #include <vector>

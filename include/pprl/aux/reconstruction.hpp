@@ -1,6 +1,7 @@
 #pragma once
 // PPRL+Aux: PointGPT-style masked autoregressive reconstruction of the patches as an auxiliary loss on the
-// shared tokenizer and transformer of a PointPatchEncoder (Gyenes et al., CoRL 2024, sec. 3.3; reference.md 5).
+// shared tokenizer and transformer of a PointPatchEncoder (Gyenes et al., CoRL 2024, sec. 3.2;
+// docs/reference.md section 5).
 //
 //   patches (own FPS/kNN call) -> tokenizer -> Morton order per cloud (descending code, padding last)
 //   encoder input  [SOS, x_0 .. x_{G-2}], positions [SOS_pos, PE(c_0) .. PE(c_{G-2})]  (SOS = SOS_pos = 1.0)

@@ -1,9 +1,9 @@
 #pragma once
-// Morton (z-order) codes of patch centres as the PointPatchRL+Aux reference computes them (reference.md 5.1):
-// each coordinate is quantised in float32 to q = int32(round_half_even(2^20 * (p + 1))), masked to 21 bits
-// (values outside [-1, 1) wrap, as in the reference), and the bits are interleaved with x least significant:
-// code = S(qx) | S(qy) << 1 | S(qz) << 2. Patches are ordered by descending code; ties (equal codes) keep the
-// lower index first (the reference's argsort leaves them arbitrary).
+// Morton (z-order) codes of patch centres as the PointPatchRL+Aux reference computes them (docs/reference.md
+// section 5.1): each coordinate is quantised in float32 to q = int32(round_half_even(2^20 * (p + 1))), masked to
+// 21 bits (values outside [-1, 1) wrap, as in the reference), and the bits are interleaved with x least
+// significant: code = S(qx) | S(qy) << 1 | S(qz) << 2. Patches are ordered by descending code; ties (equal codes)
+// keep the lower index first (the reference's argsort leaves them arbitrary).
 #include <algorithm>
 #include <cfenv>
 #include <cmath>

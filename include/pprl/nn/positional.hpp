@@ -1,5 +1,5 @@
 #pragma once
-// The parameter-free sinusoidal embedding of 3-D points used by PointPatchRL (reference.md section 2):
+// The parameter-free sinusoidal embedding of 3-D points used by PointPatchRL (docs/reference.md section 2):
 // F = (D / 3 / 2) * 2 features per coordinate, F/2 frequencies w_k = T^(-2k/F), u_c = scale * 2 pi * p_c, and
 // output d = 2 (F/2 c + k) = sin(u_c w_k), d + 1 = cos(u_c w_k) (coordinate-major, interleaved); columns past
 // 3F are zero.

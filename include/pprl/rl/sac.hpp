@@ -1,6 +1,6 @@
 #pragma once
-// Soft Actor-Critic (Haarnoja et al. 2018) as the PointPatchRL reference runs it (parllel's SAC, spec
-// reference.md section 6), composed by policies: the observation encoder (RlEncoder), the actor head and the
+// Soft Actor-Critic (Haarnoja et al. 2018) as the PointPatchRL reference runs it (parllel's SAC,
+// docs/reference.md section 6), composed by policies: the observation encoder (RlEncoder), the actor head and the
 // critic head (MLPs with compile-time hidden widths). One update on a sampled batch:
 //   critic step   no gradient: a', log pi(a'|s') from the actor on enc(s') (the online encoder), Q1', Q2' on
 //                 [enc'(s') ; a'] (the target encoder and target critics, train mode as the reference);
@@ -35,7 +35,7 @@ struct MlpHead {
 /// The paper's heads: three hidden layers of 1024 with ELU.
 using PaperHead = MlpHead<nn::ELU, 1024, 1024, 1024>;
 
-/// The SAC hyperparameters; the defaults are the reference's (section 6).
+/// The SAC hyperparameters; the defaults are the reference's (docs/reference.md section 6).
 struct SacConfig {
   double gamma = 0.99;
   double tau = 0.01;
