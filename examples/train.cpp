@@ -130,10 +130,11 @@ int run(const Args& a, const EnvOptions& opt, MakeEnc&& make_encoder) {
   const double secs = std::chrono::duration<double>(std::chrono::steady_clock::now() - t0).count();
   const auto svg = std::filesystem::path(a.out) / "curve.svg";
   write_learning_curve(tc.eval_csv, svg,
-                       std::string(task_name(opt.task)) + ", " + a.encoder + ", seed " + std::to_string(a.seed));
+                       std::string(task_name(opt.task)) + ", " + a.encoder + ", seed " + std::to_string(a.seed),
+                       tc.loss_csv);
   const auto& e = *trainer.last_eval;
-  std::printf("final: %lld steps, %lld updates in %.0f s (%.1f steps/s); success rate %.0f%% [95%% CI %.0f, %.0f], "
-              "mean return %.1f [%.1f, %.1f] over %zu deterministic episodes; curve %s\n",
+  std::printf("final: %lld steps, %lld updates in %.0f s (%.1f steps/s); success rate %.0f%% [95%% Wilson %.0f, %.0f], "
+              "mean return %.1f [95%% bootstrap %.1f, %.1f] over %zu deterministic episodes; curve %s\n",
               static_cast<long long>(trainer.env_steps), static_cast<long long>(sac.updates), secs,
               static_cast<double>(trainer.env_steps - steps0) / secs, 100 * e.success.mean, 100 * e.success.low,
               100 * e.success.high, e.ret.mean, e.ret.low, e.ret.high, e.returns.size(), svg.c_str());

@@ -2,8 +2,10 @@
 # The learning runs behind bench/RESULTS.md's DART figures: SAC with a point-cloud encoder on a DART task,
 # over seeds, one core per run, PPRL_PARALLEL runs at a time (default 2). A run whose eval.csv already reaches
 # its budget is skipped, so the script can be restarted. Results go to runs/<task>/<encoder>_s<seed>/ (eval.csv,
-# losses.csv, curve.svg, checkpoints, log.txt); then each run's policy is evaluated on the held-out geometries
-# (examples/evaluate) and tools/summarize_runs.py can tabulate the runs.
+# losses.csv, curve.svg, checkpoints, log.txt), with an evaluation every EVAL_EVERY steps (default 1,000) of
+# CURVE_EPISODES episodes (default 10); then each run's policy is evaluated on the training and held-out
+# geometries (examples/evaluate, EVAL_EPISODES episodes per run, default 50, each run on episodes of its own) and
+# tools/summarize_runs.py tabulates the runs and draws the curves (mean over runs, 95 % band).
 # Usage: scripts/learn_dart.sh TASK [ENCODER...] (default encoders: pprl), with SEEDS="0 1 2" and STEPS=N (default:
 # the task's budget) in the environment. Needs scripts/setup.sh --with-dart.
 set -euo pipefail
@@ -36,7 +38,7 @@ run_one() {
   mkdir -p "$out"
   echo "== $out: started $(date +%T)"
   OMP_NUM_THREADS=1 "$bin/train" --task "$task" --encoder "$enc" --seed "$seed" "${steps_arg[@]}" --out "$out" \
-    --quiet > "$out/log.txt" 2>&1 || { echo "== $out: FAILED (see $out/log.txt)"; return 1; }
+    --eval-every "${EVAL_EVERY:-1000}" --eval-episodes "${CURVE_EPISODES:-10}" --quiet > "$out/log.txt" 2>&1 || { echo "== $out: FAILED (see $out/log.txt)"; return 1; }
   echo "== $out: $(grep '^final:' "$out/log.txt")"
 }
 export -f run_one
@@ -48,6 +50,10 @@ for enc in "${encoders[@]}"; do
   runs=()
   for seed in $seeds; do runs+=("runs/$task/${enc}_s${seed}"); done
   for geo in train held_out; do
-    OMP_NUM_THREADS=1 "$bin/evaluate" --geometry "$geo" --episodes "${EVAL_EPISODES:-50}" "${runs[@]}" | tee "runs/$task/${enc}_eval_${geo}.txt"
+    OMP_NUM_THREADS=1 "$bin/evaluate" --geometry "$geo" --episodes "${EVAL_EPISODES:-50}" \
+      --csv "runs/$task/${enc}_eval_${geo}.csv" "${runs[@]}" | tee "runs/$task/${enc}_eval_${geo}.txt"
   done
 done
+echo "== curves: the mean over runs with its 95 % interval as a band (tools/summarize_runs.py)"
+/usr/bin/python3 tools/summarize_runs.py "runs/$task" --metric success --svg "runs/$task/curves.svg" \
+  | tee "runs/$task/summary.md"

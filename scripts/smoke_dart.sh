@@ -12,7 +12,11 @@ for task in reach push open_drawer; do
   OMP_NUM_THREADS=1 "$bin/train" --task "$task" --steps 240 --warmup 120 --eval-every 0 --eval-episodes 2 \
     --camera 24 --checkpoint-every 120 --out "$out/$task" --quiet
   test -s "$out/$task/policy.safetensors" && test -s "$out/$task/training_state.safetensors" && test -s "$out/$task/curve.svg"
-  OMP_NUM_THREADS=1 "$bin/evaluate" --geometry held_out --episodes 2 "$out/$task"
+  OMP_NUM_THREADS=1 "$bin/evaluate" --geometry held_out --episodes 2 --csv "$out/$task/eval.csv" "$out/$task"
+  test "$(wc -l < "$out/$task/eval.csv")" = 2
+  OMP_NUM_THREADS=1 "$bin/evaluate" --policy random --task "$task" --runs 2 --episodes 2 --camera 24 \
+    | tee "$out/$task/random.txt"
+  grep -q "2 runs x 2 stochastic episodes (4 distinct start states)" "$out/$task/random.txt"
   "$bin/look" --task "$task" --steps 3 --camera 24 --out "$out/$task/look"
   test -s "$out/$task/look_obs.ply" && test -s "$out/$task/look_obs.png"
 done
@@ -21,3 +25,6 @@ OMP_NUM_THREADS=1 "$bin/train" --task reach --steps 300 --warmup 120 --eval-ever
   --out "$out/reach" --resume --quiet | tee "$out/resume.log"
 grep -q "resumed from" "$out/resume.log"
 grep -q "^final: 300 steps" "$out/resume.log"
+echo "-- bad values name their option"
+if "$bin/evaluate" --policy random --task reach --episodes x 2> "$out/bad.txt"; then exit 1; fi
+grep -q -- "--episodes: 'x' is not a valid value" "$out/bad.txt"

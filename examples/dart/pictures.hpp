@@ -152,60 +152,169 @@ inline std::vector<unsigned char> render_cloud(const float* points, std::size_t 
   return img;
 }
 
-/// Plots the success rate and the mean return of eval.csv (the trainer's evaluation log) against environment
-/// steps as an SVG. Returns false when the file has no evaluation rows yet.
-inline bool write_learning_curve(const std::filesystem::path& eval_csv, const std::filesystem::path& svg,
-                                 const std::string& title) {
-  std::ifstream in(eval_csv);
-  if (!in.good()) return false;
+namespace detail {
+// Reads a CSV file with a header into columns by name; rows with fewer cells than the header are skipped.
+inline std::vector<std::vector<double>> read_csv_columns(const std::filesystem::path& path,
+                                                          const std::vector<std::string>& names) {
+  std::vector<std::vector<double>> out(names.size());
+  std::ifstream in(path);
+  if (!in.good()) return out;
   std::string line;
-  std::getline(in, line);  // header
-  std::vector<double> steps, ret, succ;
+  std::getline(in, line);
+  std::vector<std::string> header;
+  {
+    std::stringstream ss(line);
+    std::string cell;
+    while (std::getline(ss, cell, ',')) header.push_back(cell);
+  }
+  std::vector<int> index(names.size(), -1);
+  for (std::size_t k = 0; k < names.size(); ++k)
+    for (std::size_t j = 0; j < header.size(); ++j)
+      if (header[j] == names[k]) index[k] = static_cast<int>(j);
   while (std::getline(in, line)) {
     std::vector<double> v;
     std::stringstream ss(line);
     std::string cell;
-    while (std::getline(ss, cell, ',')) v.push_back(std::atof(cell.c_str()));
-    if (v.size() < 7) continue;
-    steps.push_back(v[0]);
-    ret.push_back(v[3]);
-    succ.push_back(v[6]);
+    while (std::getline(ss, cell, ',')) v.push_back(cell.empty() ? std::nan("") : std::atof(cell.c_str()));
+    if (v.size() < header.size()) continue;
+    for (std::size_t k = 0; k < names.size(); ++k)
+      out[k].push_back(index[k] >= 0 ? v[static_cast<std::size_t>(index[k])] : std::nan(""));
   }
+  return out;
+}
+
+/// Axis ticks at 1, 2 or 5 times a power of ten covering [lo, hi], about `want` of them, each label written with
+/// as many decimals as the step needs, so that no two labels read the same.
+struct Ticks {
+  std::vector<double> values;
+  int decimals = 0;
+  double lo = 0, hi = 1;  // the axis range: the outer ticks
+  std::string label(double v) const {
+    std::ostringstream o;
+    o.setf(std::ios::fixed);
+    o.precision(decimals);
+    o << (std::abs(v) < 1e-12 ? 0.0 : v);
+    return o.str();
+  }
+};
+inline Ticks nice_ticks(double lo, double hi, int want = 5) {
+  if (!(hi > lo)) {
+    const double pad = std::max(1e-3, 0.05 * std::abs(lo));
+    lo -= pad;
+    hi += pad;
+  }
+  const double raw = (hi - lo) / std::max(1, want - 1);
+  const double mag = std::pow(10.0, std::floor(std::log10(raw)));
+  double step = 10 * mag;
+  for (double m : {1.0, 2.0, 5.0, 10.0})
+    if (m * mag >= raw) {
+      step = m * mag;
+      break;
+    }
+  Ticks t;
+  t.lo = std::floor(lo / step + 1e-9) * step;
+  t.hi = std::ceil(hi / step - 1e-9) * step;
+  for (double v = t.lo; v <= t.hi + 0.5 * step; v += step) t.values.push_back(v);
+  t.decimals = std::max(0, static_cast<int>(-std::floor(std::log10(step) + 1e-9)));
+  return t;
+}
+}  // namespace detail
+
+/// Writes the learning curve of a run as SVG: from the trainer's eval.csv, the evaluation success rate (left axis)
+/// with its per-evaluation 95 % interval as a band, and the evaluation mean return (right axis) with its band;
+/// from losses.csv (if given and present), the mean return of the recent training episodes beside them. Returns
+/// false when eval.csv has no rows.
+inline bool write_learning_curve(const std::filesystem::path& eval_csv, const std::filesystem::path& svg,
+                                 const std::string& title, const std::filesystem::path& loss_csv = {}) {
+  auto ev = detail::read_csv_columns(eval_csv, {"env_steps", "mean_return", "return_ci_low", "return_ci_high",
+                                                "success_rate", "success_ci_low", "success_ci_high"});
+  const auto& steps = ev[0];
   if (steps.empty()) return false;
-  const double w = 640, h = 360, l = 60, r = 60, t = 40, b = 50;
-  const double xmax = std::max(1.0, *std::max_element(steps.begin(), steps.end()));
-  double rmin = *std::min_element(ret.begin(), ret.end()), rmax = *std::max_element(ret.begin(), ret.end());
-  if (rmax - rmin < 1e-9) rmin -= 1, rmax += 1;
-  auto X = [&](double s) { return l + (w - l - r) * s / xmax; };
+  std::vector<std::vector<double>> tr(2);
+  if (!loss_csv.empty()) tr = detail::read_csv_columns(loss_csv, {"env_steps", "recent_return"});
+  const double w = 720, h = 400, l = 70, r = 70, t = 40, b = 60;
+  double xmax = 1;
+  for (double s : steps) xmax = std::max(xmax, s);
+  for (double s : tr[0]) xmax = std::max(xmax, s);
+  double rmin = std::numeric_limits<double>::infinity(), rmax = -rmin;
+  auto widen = [&](const std::vector<double>& v) {
+    for (double x : v)
+      if (std::isfinite(x)) rmin = std::min(rmin, x), rmax = std::max(rmax, x);
+  };
+  widen(ev[1]);
+  widen(ev[2]);
+  widen(ev[3]);
+  widen(tr[1]);
+  if (!std::isfinite(rmin)) rmin = -1, rmax = 0;
+  const auto xt = detail::nice_ticks(0, xmax, 6), rt = detail::nice_ticks(rmin, rmax, 6);
+  auto X = [&](double s) { return l + (w - l - r) * (s - xt.lo) / (xt.hi - xt.lo); };
   auto Ys = [&](double s) { return h - b - (h - t - b) * s; };
-  auto Yr = [&](double v) { return h - b - (h - t - b) * (v - rmin) / (rmax - rmin); };
+  auto Yr = [&](double v) { return h - b - (h - t - b) * (v - rt.lo) / (rt.hi - rt.lo); };
   std::ofstream f(svg);
   require<IoError>(f.good(), "write_learning_curve: cannot write ", svg.string());
   f << "<svg xmlns='http://www.w3.org/2000/svg' width='" << w << "' height='" << h << "' font-family='sans-serif' "
     << "font-size='12'>\n<rect width='100%' height='100%' fill='white'/>\n<text x='" << w / 2 << "' y='20' "
     << "text-anchor='middle' font-size='14'>" << title << "</text>\n";
   f << "<line x1='" << l << "' y1='" << h - b << "' x2='" << w - r << "' y2='" << h - b << "' stroke='black'/>\n";
-  f << "<line x1='" << l << "' y1='" << t << "' x2='" << l << "' y2='" << h - b << "' stroke='black'/>\n";
-  f << "<line x1='" << w - r << "' y1='" << t << "' x2='" << w - r << "' y2='" << h - b << "' stroke='black'/>\n";
+  f << "<line x1='" << l << "' y1='" << t << "' x2='" << l << "' y2='" << h - b << "' stroke='#1f77b4'/>\n";
+  f << "<line x1='" << w - r << "' y1='" << t << "' x2='" << w - r << "' y2='" << h - b << "' stroke='#d62728'/>\n";
   for (int i = 0; i <= 4; ++i) {
     const double s = i / 4.0;
+    f << "<line x1='" << l << "' y1='" << Ys(s) << "' x2='" << w - r << "' y2='" << Ys(s)
+      << "' stroke='#eeeeee'/>\n";
     f << "<text x='" << l - 6 << "' y='" << Ys(s) + 4 << "' text-anchor='end' fill='#1f77b4'>" << 100 * s
       << "%</text>\n";
-    f << "<text x='" << w - r + 6 << "' y='" << Ys(s) + 4 << "' fill='#d62728'>" << std::lround(rmin + s * (rmax - rmin))
-      << "</text>\n";
-    f << "<text x='" << X(s * xmax) << "' y='" << h - b + 18 << "' text-anchor='middle'>" << std::lround(s * xmax)
-      << "</text>\n";
   }
-  f << "<text x='" << w / 2 << "' y='" << h - 10 << "' text-anchor='middle'>environment steps</text>\n";
-  auto poly = [&](const std::vector<double>& ys, auto Y, const char* colour) {
-    f << "<polyline fill='none' stroke='" << colour << "' stroke-width='2' points='";
-    for (std::size_t i = 0; i < steps.size(); ++i) f << X(steps[i]) << ',' << Y(ys[i]) << ' ';
-    f << "'/>\n";
+  for (double v : rt.values)
+    f << "<text x='" << w - r + 6 << "' y='" << Yr(v) + 4 << "' fill='#d62728'>" << rt.label(v) << "</text>\n";
+  for (double v : xt.values)
+    f << "<text x='" << X(v) << "' y='" << h - b + 18 << "' text-anchor='middle'>" << xt.label(v) << "</text>\n";
+  f << "<text x='" << w / 2 << "' y='" << h - 22 << "' text-anchor='middle'>environment steps</text>\n";
+  f << "<text transform='translate(16," << (t + h - b) / 2 << ") rotate(-90)' text-anchor='middle' fill='#1f77b4'>"
+    << "evaluation success rate</text>\n";
+  f << "<text transform='translate(" << w - 12 << "," << (t + h - b) / 2 << ") rotate(90)' text-anchor='middle' "
+    << "fill='#d62728'>mean return</text>\n";
+  // a band between two series (skipping points where either is missing), then the line of the middle one
+  auto band = [&](const std::vector<double>& xs, const std::vector<double>& lo, const std::vector<double>& hi, auto Y,
+                  const char* colour) {
+    std::ostringstream up, down;
+    int n = 0;
+    for (std::size_t i = 0; i < xs.size(); ++i)
+      if (std::isfinite(lo[i]) && std::isfinite(hi[i])) up << X(xs[i]) << ',' << Y(hi[i]) << ' ', ++n;
+    for (std::size_t i = xs.size(); i-- > 0;)
+      if (std::isfinite(lo[i]) && std::isfinite(hi[i])) down << X(xs[i]) << ',' << Y(lo[i]) << ' ';
+    if (n >= 2)
+      f << "<polygon fill='" << colour << "' fill-opacity='0.15' stroke='none' points='" << up.str() << down.str()
+        << "'/>\n";
   };
-  poly(succ, Ys, "#1f77b4");
-  poly(ret, Yr, "#d62728");
-  f << "<text x='" << l + 10 << "' y='" << t + 14 << "' fill='#1f77b4'>success rate</text>\n";
-  f << "<text x='" << l + 10 << "' y='" << t + 30 << "' fill='#d62728'>mean return</text>\n</svg>\n";
+  auto line = [&](const std::vector<double>& xs, const std::vector<double>& ys, auto Y, const char* colour,
+                  const char* extra) {
+    f << "<polyline fill='none' stroke='" << colour << "' stroke-width='2' " << extra << " points='";
+    for (std::size_t i = 0; i < xs.size(); ++i)
+      if (std::isfinite(ys[i])) f << X(xs[i]) << ',' << Y(ys[i]) << ' ';
+    f << "'/>\n";
+    for (std::size_t i = 0; i < xs.size(); ++i)
+      if (std::isfinite(ys[i]) && xs.size() <= 60)
+        f << "<circle cx='" << X(xs[i]) << "' cy='" << Y(ys[i]) << "' r='2.5' fill='" << colour << "'/>\n";
+  };
+  band(steps, ev[5], ev[6], Ys, "#1f77b4");
+  band(steps, ev[2], ev[3], Yr, "#d62728");
+  if (!tr[0].empty()) {
+    f << "<polyline fill='none' stroke='#ff9896' stroke-width='1.5' stroke-dasharray='4,3' points='";
+    for (std::size_t i = 0; i < tr[0].size(); ++i)
+      if (std::isfinite(tr[1][i])) f << X(tr[0][i]) << ',' << Yr(tr[1][i]) << ' ';
+    f << "'/>\n";
+  }
+  line(steps, ev[4], Ys, "#1f77b4", "");
+  line(steps, ev[1], Yr, "#d62728", "");
+  f << "<text x='" << l + 10 << "' y='" << t + 14 << "' fill='#1f77b4'>evaluation success rate (band: 95 % "
+    << "Wilson)</text>\n";
+  f << "<text x='" << l + 10 << "' y='" << t + 30 << "' fill='#d62728'>evaluation mean return (band: 95 % "
+    << "bootstrap)</text>\n";
+  if (!tr[0].empty())
+    f << "<text x='" << l + 10 << "' y='" << t + 46 << "' fill='#ff9896'>training episodes' mean return (last 20, "
+      << "dashed)</text>\n";
+  f << "</svg>\n";
   return true;
 }
 

@@ -98,6 +98,8 @@ constexpr double kMaxSpeed = 1.5;    // rad/s at |action| = 1
 constexpr double kTipOffset = 0.08;  // fingertip centre in the hand's frame (z)
 constexpr double kTipRadius = 0.02;
 const Vector3d kNormCentre(0.35, 0.0, 0.25);
+constexpr double kReachLo[3] = {0.25, -0.25, 0.05}, kReachHi[3] = {0.5, 0.25, 0.4};  // reach's target region
+constexpr int kReachCells[3] = {4, 4, 3};
 constexpr double kNormScale = 0.5;
 
 Isometry3d translation(double x, double y, double z) {
@@ -262,6 +264,16 @@ struct CabinetGeometry {
 };
 
 }  // namespace
+
+std::array<int, 3> reach_target_cell(const std::array<double, 3>& p) {
+  std::array<int, 3> c{};
+  for (int a = 0; a < 3; ++a) {
+    if (!(p[a] >= kReachLo[a] && p[a] <= kReachHi[a])) return {-1, -1, -1};
+    c[a] = std::min(kReachCells[a] - 1,
+                    static_cast<int>((p[a] - kReachLo[a]) / (kReachHi[a] - kReachLo[a]) * kReachCells[a]));
+  }
+  return c;
+}
 
 struct DartEnv::Impl {
   EnvOptions opt;
@@ -464,7 +476,17 @@ struct DartEnv::Impl {
     arm.skel->setPositions(q);
     arm.skel->setVelocities(Eigen::VectorXd::Zero(kJoints));
     if (opt.task == Task::reach) {
-      target = {rng.uniform(0.25, 0.5), rng.uniform(-0.25, 0.25), rng.uniform(0.05, 0.4)};
+      // one of the 24 cells of this geometry set's colour, then a point uniformly in it
+      const auto pick_cell = static_cast<int>(rng.below(24));
+      const int want = opt.geometry == Geometry::train ? 0 : 1;
+      int n = 0, ci = 0, cj = 0, ck = 0;
+      for (int i = 0; i < kReachCells[0]; ++i)
+        for (int j = 0; j < kReachCells[1]; ++j)
+          for (int k = 0; k < kReachCells[2]; ++k)
+            if ((i + j + k) % 2 == want && n++ == pick_cell) ci = i, cj = j, ck = k;
+      const int cell[3] = {ci, cj, ck};
+      for (int a = 0; a < 3; ++a)
+        target[a] = kReachLo[a] + (cell[a] + rng.uniform()) * (kReachHi[a] - kReachLo[a]) / kReachCells[a];
     } else if (opt.task == Task::push) {
       const PushGeometry g(id);
       const Vector3d start(rng.uniform(0.3, 0.42), rng.uniform(-0.12, 0.12), 0.5 * g.size.z() + 0.001);
@@ -520,6 +542,62 @@ rl::StepResult<DartEnv::Obs> DartEnv::step(std::span<const float> action) { retu
 const EnvOptions& DartEnv::options() const { return impl_->opt; }
 const std::vector<float>& DartEnv::raw_points() const { return impl_->raw; }
 double DartEnv::progress() const { return impl_->progress(); }
+bool DartEnv::success() const { return impl_->success(); }
+double DartEnv::reward() const { return impl_->reward(); }
+
+namespace {
+DartEnv::Vec3 to_array(const Vector3d& v) { return {v.x(), v.y(), v.z()}; }
+Vector3d to_vector(const DartEnv::Vec3& v) {
+  require(std::isfinite(v[0]) && std::isfinite(v[1]) && std::isfinite(v[2]), "DartEnv: a position is not finite");
+  return {v[0], v[1], v[2]};
+}
+}  // namespace
+
+DartEnv::Vec3 DartEnv::fingertip() const { return to_array(impl_->arm.tip()); }
+DartEnv::Vec3 DartEnv::target() const { return to_array(impl_->target); }
+void DartEnv::set_target(const Vec3& p) { impl_->target = to_vector(p); }
+std::array<double, kJoints> DartEnv::joint_positions() const {
+  const Eigen::VectorXd q = impl_->arm.skel->getPositions();
+  std::array<double, kJoints> out{};
+  for (int k = 0; k < kJoints; ++k) out[static_cast<std::size_t>(k)] = q[k];
+  return out;
+}
+void DartEnv::set_joint_positions(const std::array<double, kJoints>& q) {
+  Eigen::VectorXd v(kJoints);
+  for (int k = 0; k < kJoints; ++k) {
+    require(std::isfinite(q[static_cast<std::size_t>(k)]), "DartEnv::set_joint_positions: joint ", k, " is not finite");
+    v[k] = q[static_cast<std::size_t>(k)];
+  }
+  impl_->arm.skel->setPositions(v);
+  impl_->arm.skel->setVelocities(Eigen::VectorXd::Zero(kJoints));
+}
+DartEnv::Vec3 DartEnv::box_position() const {
+  require(impl_->box, "DartEnv::box_position: the task ", task_name(impl_->opt.task), " has no box");
+  return to_array(impl_->box->getWorldTransform().translation());
+}
+void DartEnv::set_box_position(const Vec3& p) {
+  require(impl_->box, "DartEnv::set_box_position: the task ", task_name(impl_->opt.task), " has no box");
+  auto* joint = static_cast<dart::dynamics::FreeJoint*>(impl_->box->getParentJoint());
+  Isometry3d pose = impl_->box->getWorldTransform();
+  pose.translation() = to_vector(p);
+  joint->setTransform(pose);
+  joint->setVelocities(Eigen::Vector6d::Zero());
+}
+void DartEnv::set_drawer_opening(double fraction) {
+  require(impl_->drawer, "DartEnv::set_drawer_opening: the task ", task_name(impl_->opt.task), " has no drawer");
+  require(fraction >= 0.0 && fraction <= 1.0, "DartEnv::set_drawer_opening: the fraction must be in [0, 1], got ",
+          fraction);
+  impl_->drawer->setPosition(0, fraction * impl_->travel);
+  impl_->drawer->setVelocity(0, 0.0);
+}
+double DartEnv::drawer_travel() const {
+  require(impl_->drawer, "DartEnv::drawer_travel: the task ", task_name(impl_->opt.task), " has no drawer");
+  return impl_->travel;
+}
+DartEnv::Vec3 DartEnv::handle_point() const {
+  require(impl_->drawer, "DartEnv::handle_point: the task ", task_name(impl_->opt.task), " has no drawer");
+  return to_array(impl_->grip_point());
+}
 int DartEnv::steps() const { return impl_->steps; }
 
 }  // namespace pprl::dart_env

@@ -6,10 +6,13 @@
 // tasks.cpp), so programs that only train agents compile quickly.
 //
 // Tasks (see the README for their observation, action, reward, success, time limit and discount):
-//   reach        move the fingertip to a target shown only by the appended target points; success within 3 cm
+//   reach        move the fingertip to a target shown only by the appended target points; success within 3 cm;
+//                the target region is a checkerboard of cells: training episodes draw targets from one colour,
+//                held-out episodes from the other (target regions never trained on)
 //   push         push a box (size and mass vary per episode) into a goal region on the floor
 //   open_drawer  pull a drawer of a procedurally generated cabinet open by half its travel; a camera rides on
 //                the arm's turret
+#include <array>
 #include <cstdint>
 #include <memory>
 #include <span>
@@ -34,7 +37,8 @@ enum class Task { reach, push, open_drawer };
 Task parse_task(std::string_view name);
 const char* task_name(Task t);
 
-/// Which procedurally generated objects episodes draw: the training set, or instances never trained on.
+/// Which procedurally generated variations episodes draw: the training set, or instances never trained on (push:
+/// boxes, open_drawer: cabinets, reach: target cells; see reach_target_cell).
 enum class Geometry { train, held_out };
 Geometry parse_geometry(std::string_view name);
 /// The frame the points are given in: the world, the robot base, or the first camera.
@@ -65,6 +69,12 @@ struct EnvOptions {
   void validate() const;
 };
 
+/// Reach's target region, x in [0.25, 0.5], y in [-0.25, 0.25], z in [0.05, 0.4] (m, world frame), is cut into
+/// 4 x 4 x 3 cells; a cell (i, j, k) belongs to the training set when i + j + k is even and to the held-out set
+/// when it is odd. Returns the cell's index triple of a point of the region, or {-1, -1, -1} outside it.
+std::array<int, 3> reach_target_cell(const std::array<double, 3>& p);
+inline bool reach_cell_is_training(const std::array<int, 3>& c) { return (c[0] + c[1] + c[2]) % 2 == 0; }
+
 /// The task's own constants.
 struct TaskSpec {
   int time_limit;
@@ -88,6 +98,28 @@ class DartEnv {
   rl::StepResult<Obs> step(std::span<const float> action);
 
   const EnvOptions& options() const;
+
+  // The simulator's true state, for tests, scripted policies and baselines (a learning agent sees only Obs).
+  using Vec3 = std::array<double, 3>;
+  /// The task's success test and reward on the current state (what step() reports after its physics).
+  bool success() const;
+  double reward() const;
+  /// The fingertip's centre in the world frame (m).
+  Vec3 fingertip() const;
+  /// reach: the target; push: the goal (z = 0). Setting it moves the target points of the next observation.
+  Vec3 target() const;
+  void set_target(const Vec3& p);
+  /// The arm's joint positions (rad), kJoints of them; setting them zeroes the joint velocities.
+  std::array<double, kJoints> joint_positions() const;
+  void set_joint_positions(const std::array<double, kJoints>& q);
+  /// push: the box's centre; setting it keeps the box's orientation and stops it. InvalidArgument on other tasks.
+  Vec3 box_position() const;
+  void set_box_position(const Vec3& p);
+  /// open_drawer: the drawer's opening as a fraction of its travel (0 closed, 1 fully out), the drawer's travel
+  /// (m), and the grip point behind the handle bar (world frame). InvalidArgument on other tasks.
+  void set_drawer_opening(double fraction);
+  double drawer_travel() const;
+  Vec3 handle_point() const;
   /// The merged camera points of the last observation before post-processing (world frame, xyz rgb).
   const std::vector<float>& raw_points() const;
   /// The task's progress measure now: reach, the fingertip-target distance; push, the box-goal distance;

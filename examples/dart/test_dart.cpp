@@ -13,6 +13,8 @@
 #include <filesystem>
 #include <fstream>
 #include <iterator>
+#include <set>
+#include <utility>
 
 #include "camera.hpp"
 #include "pictures.hpp"
@@ -244,7 +246,8 @@ TEST_CASE("the tasks: observations, determinism, time limits and bad input") {
     }
     CHECK(r.observation.cloud.values() == s.observation.cloud.values());
     CHECK(env.steps() > 0);
-    if (t == Task::reach) CHECK(r.reward == doctest::Approx(-env.progress() / 0.1));
+    CHECK(r.success == env.success());  // what step reports is the state's own test (the values: see below)
+    CHECK(r.terminated == r.success);
     // a second episode in the same environment rebuilds the world (the old shapes leave the sensing scene first)
     const auto again = env.reset(11);
     CHECK(again.cloud.values() == a.cloud.values());
@@ -258,6 +261,122 @@ TEST_CASE("the tasks: observations, determinism, time limits and bad input") {
   o.max_points = 2;
   CHECK_THROWS_AS(DartEnv{o}, pprl::InvalidArgument);
   CHECK_THROWS_AS(parse_task("fly"), pprl::InvalidArgument);
+}
+
+// The success tests and rewards on states placed by hand, against values worked out here from the task's
+// definition (README, "Robot tasks in DART"): reach succeeds within 3 cm of the target, reward -distance / 0.1;
+// push succeeds with the box's centre within 5 cm of the goal on the floor (horizontal distance), reward
+// -0.5 |tip - box| / 0.1 - |box - goal|_xy / 0.1; open_drawer succeeds once the drawer is out by half its travel,
+// reward -0.5 |tip - handle| / 0.1 - 5 (1 - opening).
+namespace {
+DartEnv::Vec3 plus(const DartEnv::Vec3& a, const DartEnv::Vec3& b, double s = 1.0) {
+  return {a[0] + s * b[0], a[1] + s * b[1], a[2] + s * b[2]};
+}
+double dist(const DartEnv::Vec3& a, const DartEnv::Vec3& b) {
+  return std::sqrt((a[0] - b[0]) * (a[0] - b[0]) + (a[1] - b[1]) * (a[1] - b[1]) + (a[2] - b[2]) * (a[2] - b[2]));
+}
+EnvOptions small(Task t) {
+  EnvOptions o;
+  o.task = t;
+  o.camera_width = o.camera_height = 16;
+  return o;
+}
+}  // namespace
+
+TEST_CASE("reach: success within 3 cm of the target, and the reward is -distance / 0.1") {
+  DartEnv env(small(Task::reach));
+  env.reset(21);
+  const auto tip = env.fingertip();
+  const DartEnv::Vec3 u{1.0 / 3, -2.0 / 3, 2.0 / 3};  // a unit direction
+  env.set_target(plus(tip, u, 0.029));
+  CHECK(env.success());
+  CHECK(env.reward() == doctest::Approx(-0.29).epsilon(1e-9));
+  env.set_target(plus(tip, u, 0.031));
+  CHECK_FALSE(env.success());
+  CHECK(env.reward() == doctest::Approx(-0.31).epsilon(1e-9));
+  env.set_target(plus(tip, {0, 0, 1}, 0.25));
+  CHECK_FALSE(env.success());
+  CHECK(env.reward() == doctest::Approx(-2.5).epsilon(1e-9));
+  // the arm, not the target, moved: joint positions set by hand move the fingertip the reward sees
+  auto q = env.joint_positions();
+  q[0] += 0.3;
+  env.set_joint_positions(q);
+  CHECK(dist(env.fingertip(), tip) > 0.05);
+  CHECK(env.reward() == doctest::Approx(-dist(env.fingertip(), env.target()) / 0.1).epsilon(1e-9));
+  CHECK_THROWS_AS(env.set_box_position({0.3, 0, 0.1}), pprl::InvalidArgument);
+  CHECK_THROWS_AS(env.set_drawer_opening(0.5), pprl::InvalidArgument);
+  CHECK_THROWS_AS(env.set_target({0.3, std::nan(""), 0.1}), pprl::InvalidArgument);
+}
+
+TEST_CASE("push: success with the box within 5 cm of the goal (on the floor), and the shaped reward") {
+  DartEnv env(small(Task::push));
+  env.reset(22);
+  const auto goal = env.target();
+  CHECK(goal[2] == 0.0);
+  const double z = env.box_position()[2];
+  const double c = 0.6, s = 0.8;  // a horizontal unit direction
+  for (const auto& [r, succeeds] : {std::pair{0.049, true}, std::pair{0.051, false}, std::pair{0.0, true},
+                                    std::pair{0.2, false}}) {
+    CAPTURE(r);
+    const DartEnv::Vec3 box{goal[0] + r * c, goal[1] + r * s, z};
+    env.set_box_position(box);
+    const auto at = env.box_position();
+    CHECK(dist(at, box) < 1e-12);
+    CHECK(env.success() == succeeds);
+    const double expected = -0.5 * dist(env.fingertip(), box) / 0.1 - r / 0.1;
+    CHECK(env.reward() == doctest::Approx(expected).epsilon(1e-9));
+  }
+  CHECK_THROWS_AS(env.set_drawer_opening(0.5), pprl::InvalidArgument);
+}
+
+TEST_CASE("open_drawer: success once the drawer is out by half its travel, and the shaped reward") {
+  DartEnv env(small(Task::open_drawer));
+  env.reset(23);
+  const double travel = env.drawer_travel();
+  CHECK(travel >= 0.18);
+  CHECK(travel <= 0.24);
+  CHECK_FALSE(env.success());  // closed at the start
+  env.set_drawer_opening(0.49);
+  const auto h49 = env.handle_point();
+  CHECK_FALSE(env.success());
+  CHECK(env.reward() == doctest::Approx(-0.5 * dist(env.fingertip(), h49) / 0.1 - 5.0 * 0.51).epsilon(1e-9));
+  env.set_drawer_opening(0.51);
+  const auto h51 = env.handle_point();
+  CHECK(env.success());
+  CHECK(env.reward() == doctest::Approx(-0.5 * dist(env.fingertip(), h51) / 0.1 - 5.0 * 0.49).epsilon(1e-9));
+  // the drawer slides out along -x (towards the arm) by 2 % of its travel between the two
+  CHECK(h51[0] - h49[0] == doctest::Approx(-0.02 * travel).epsilon(1e-6));
+  CHECK(std::abs(h51[1] - h49[1]) < 1e-9);
+  CHECK(std::abs(h51[2] - h49[2]) < 1e-9);
+  env.set_drawer_opening(1.0);
+  CHECK(env.reward() == doctest::Approx(-0.5 * dist(env.fingertip(), env.handle_point()) / 0.1).epsilon(1e-9));
+  CHECK_THROWS_AS(env.set_drawer_opening(1.01), pprl::InvalidArgument);
+  CHECK_THROWS_AS(env.set_box_position({0.3, 0, 0.1}), pprl::InvalidArgument);
+}
+
+TEST_CASE("reach: held-out targets come from cells never trained on") {
+  // the cells by hand: x [0.25, 0.5] in 4, y [-0.25, 0.25] in 4, z [0.05, 0.4] in 3
+  CHECK(reach_target_cell({0.26, -0.24, 0.06}) == std::array<int, 3>{0, 0, 0});
+  CHECK(reach_target_cell({0.49, 0.24, 0.39}) == std::array<int, 3>{3, 3, 2});
+  CHECK(reach_target_cell({0.32, 0.01, 0.17}) == std::array<int, 3>{1, 2, 1});
+  CHECK(reach_target_cell({0.2, 0.0, 0.2}) == std::array<int, 3>{-1, -1, -1});
+  CHECK(reach_cell_is_training({0, 0, 0}));
+  CHECK_FALSE(reach_cell_is_training({1, 0, 0}));
+  for (Geometry g : {Geometry::train, Geometry::held_out}) {
+    CAPTURE(g == Geometry::train);
+    EnvOptions o = small(Task::reach);
+    o.geometry = g;
+    DartEnv env(o);
+    std::set<std::array<int, 3>> cells;
+    for (std::uint64_t seed = 0; seed < 400; ++seed) {
+      env.reset(seed);
+      const auto c = reach_target_cell(env.target());
+      REQUIRE(c[0] >= 0);
+      CHECK(reach_cell_is_training(c) == (g == Geometry::train));
+      cells.insert(c);
+    }
+    CHECK(cells.size() == 24);  // every cell of its colour is drawn
+  }
 }
 
 TEST_CASE("the arm moves as commanded and held-out geometry differs from training geometry") {

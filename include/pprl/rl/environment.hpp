@@ -97,6 +97,23 @@ struct ObsBatch {
   auto state_rows() const { return states.topRows(batch); }
 };
 
+/// Evaluation episodes are seeded apart from training episodes. A run with seed s trains on episodes seeded
+/// s, s + 1, s + 2, ... (VectorEnv below; Trainer starts it at its seed), numbers far below 2^63 for any run seed
+/// below 2^62. Its evaluation episodes are seeded evaluation_seed(s, stream), evaluation_seed(s, stream) + 1, ...:
+/// a splitmix64 hash of the run's seed and the stream (which evaluation: Trainer's during training, a held-out
+/// evaluation afterwards, ...) with the top bit set, so that they never meet a training seed of such a run, differ
+/// from run to run, and differ between streams.
+inline std::uint64_t evaluation_seed(std::uint64_t run_seed, std::uint64_t stream) {
+  auto mix = [](std::uint64_t z) {
+    z += 0x9E3779B97F4A7C15ull;
+    z = (z ^ (z >> 30)) * 0xBF58476D1CE4E5B9ull;
+    z = (z ^ (z >> 27)) * 0x94D049BB133111EBull;
+    return z ^ (z >> 31);
+  };
+  // top bit set; the low 32 bits cleared so that a stream's episodes (base + i) never run into the next hash
+  return (mix(mix(run_seed) ^ (stream * 0xD6E8FEB86659FD93ull)) | (std::uint64_t(1) << 63)) & ~std::uint64_t(0xFFFFFFFF);
+}
+
 /// N environments of one type stepped together. step() resets an environment automatically when its episode
 /// ends: the result then holds the first observation of the next episode, and final_observation(i) the last
 /// observation of the episode that ended (needed to bootstrap a truncated episode). Episodes are seeded
