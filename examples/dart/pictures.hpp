@@ -232,7 +232,7 @@ inline bool write_learning_curve(const std::filesystem::path& eval_csv, const st
   if (steps.empty()) return false;
   std::vector<std::vector<double>> tr(2);
   if (!loss_csv.empty()) tr = detail::read_csv_columns(loss_csv, {"env_steps", "recent_return"});
-  const double w = 720, h = 400, l = 70, r = 70, t = 40, b = 60;
+  const double w = 760, h = 440, l = 70, r = 70, t = 40, b = 100;
   double xmax = 1;
   for (double s : steps) xmax = std::max(xmax, s);
   for (double s : tr[0]) xmax = std::max(xmax, s);
@@ -269,7 +269,7 @@ inline bool write_learning_curve(const std::filesystem::path& eval_csv, const st
     f << "<text x='" << w - r + 6 << "' y='" << Yr(v) + 4 << "' fill='#d62728'>" << rt.label(v) << "</text>\n";
   for (double v : xt.values)
     f << "<text x='" << X(v) << "' y='" << h - b + 18 << "' text-anchor='middle'>" << xt.label(v) << "</text>\n";
-  f << "<text x='" << w / 2 << "' y='" << h - 22 << "' text-anchor='middle'>environment steps</text>\n";
+  f << "<text x='" << w / 2 << "' y='" << h - b + 36 << "' text-anchor='middle'>environment steps</text>\n";
   f << "<text transform='translate(16," << (t + h - b) / 2 << ") rotate(-90)' text-anchor='middle' fill='#1f77b4'>"
     << "evaluation success rate</text>\n";
   f << "<text transform='translate(" << w - 12 << "," << (t + h - b) / 2 << ") rotate(90)' text-anchor='middle' "
@@ -307,13 +307,14 @@ inline bool write_learning_curve(const std::filesystem::path& eval_csv, const st
   }
   line(steps, ev[4], Ys, "#1f77b4", "");
   line(steps, ev[1], Yr, "#d62728", "");
-  f << "<text x='" << l + 10 << "' y='" << t + 14 << "' fill='#1f77b4'>evaluation success rate (band: 95 % "
-    << "Wilson)</text>\n";
-  f << "<text x='" << l + 10 << "' y='" << t + 30 << "' fill='#d62728'>evaluation mean return (band: 95 % "
-    << "bootstrap)</text>\n";
+  // the legend in a row under the plot, where no curve can hide it
+  f << "<text x='" << l << "' y='" << h - 30 << "' font-size='11' fill='#1f77b4'>evaluation success rate "
+    << "(band: 95 % Wilson)</text>\n";
+  f << "<text x='" << w / 2 << "' y='" << h - 30 << "' font-size='11' fill='#d62728'>evaluation mean return "
+    << "(band: 95 % bootstrap)</text>\n";
   if (!tr[0].empty())
-    f << "<text x='" << l + 10 << "' y='" << t + 46 << "' fill='#ff9896'>training episodes' mean return (last 20, "
-      << "dashed)</text>\n";
+    f << "<text x='" << w / 2 << "' y='" << h - 12 << "' font-size='11' fill='#ff9896'>training episodes' mean "
+      << "return (last 20, dashed)</text>\n";
   f << "</svg>\n";
   return true;
 }

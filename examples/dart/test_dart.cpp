@@ -16,6 +16,8 @@
 #include <set>
 #include <utility>
 
+#include <unistd.h>
+
 #include "camera.hpp"
 #include "pictures.hpp"
 #include "pprl/core/random.hpp"
@@ -377,6 +379,58 @@ TEST_CASE("reach: held-out targets come from cells never trained on") {
     }
     CHECK(cells.size() == 24);  // every cell of its colour is drawn
   }
+}
+
+TEST_CASE("learning-curve axes: 1-2-5 ticks whose labels all differ, covering the data") {
+  for (const auto& [lo, hi] : {std::pair{-5.2, -3.9}, std::pair{-4.04, -4.01}, std::pair{0.0, 10000.0},
+                               std::pair{-613.0, -2.5}, std::pair{3.0, 3.0}, std::pair{0.001, 0.0013}}) {
+    CAPTURE(lo);
+    CAPTURE(hi);
+    const auto t = detail::nice_ticks(lo, hi, 6);
+    REQUIRE(t.values.size() >= 2);
+    CHECK(t.lo <= lo + 1e-12);
+    CHECK(t.hi >= hi - 1e-12);
+    std::set<std::string> labels;
+    for (double v : t.values) labels.insert(t.label(v));
+    CHECK(labels.size() == t.values.size());
+  }
+  const auto t = detail::nice_ticks(-5.2, -3.9, 6);  // what the main job's return axis once read as -4 -4 -4 -5 -5
+  // (hi - lo) / 5 = 0.26 rounds up to a step of 0.5: -5.5, -5.0, -4.5, -4.0, -3.5
+  CHECK(t.values.size() == 5);
+  CHECK(t.label(t.values.front()) == "-5.5");
+  CHECK(t.label(t.values[1]) == "-5.0");
+  CHECK(t.label(t.values.back()) == "-3.5");
+}
+
+TEST_CASE("the learning curve: every evaluation drawn, with its bands and the training returns") {
+  const auto dir = std::filesystem::temp_directory_path() / ("pprl_curve_" + std::to_string(::getpid()));
+  std::filesystem::create_directories(dir);
+  {
+    std::ofstream e(dir / "eval.csv");
+    e << "env_steps,updates,wall_seconds,mean_return,return_ci_low,return_ci_high,success_rate,episodes,"
+         "success_ci_low,success_ci_high\n";
+    for (int i = 1; i <= 10; ++i)
+      e << i * 1000 << ",0,0," << -5.0 + 0.1 * i << ',' << -5.5 + 0.1 * i << ',' << -4.5 + 0.1 * i << ',' << 0.1 * i
+        << ",20," << 0.05 * i << ',' << std::min(1.0, 0.15 * i) << "\n";
+    std::ofstream l(dir / "losses.csv");
+    l << "env_steps,updates,critic_loss,actor_loss,alpha_loss,alpha,aux_loss,q_mean,log_prob_mean,recent_return,"
+         "recent_success,steps_per_second\n";
+    for (int i = 1; i <= 10; ++i) l << i * 1000 << ",0,0,0,0,0,0,0,0," << -6.0 + 0.2 * i << ",0,30\n";
+  }
+  REQUIRE(write_learning_curve(dir / "eval.csv", dir / "curve.svg", "test", dir / "losses.csv"));
+  std::ifstream f(dir / "curve.svg");
+  const std::string svg((std::istreambuf_iterator<char>(f)), std::istreambuf_iterator<char>());
+  auto count = [&](const std::string& what) {
+    std::size_t n = 0;
+    for (auto p = svg.find(what); p != std::string::npos; p = svg.find(what, p + 1)) ++n;
+    return n;
+  };
+  CHECK(count("<circle") == 20);   // ten evaluations, success and return
+  CHECK(count("<polygon") == 2);   // the two bands
+  CHECK(count("stroke-dasharray") == 1);  // the training returns
+  CHECK(svg.find("training episodes") != std::string::npos);
+  std::filesystem::remove_all(dir);
+  CHECK_FALSE(write_learning_curve(dir / "missing.csv", dir / "curve.svg", "none"));
 }
 
 TEST_CASE("the arm moves as commanded and held-out geometry differs from training geometry") {
