@@ -2,7 +2,8 @@
 # Builds the libFuzzer targets in tests/fuzz/ with clang++ (-fsanitize=fuzzer,address,undefined) into build/fuzz
 # and runs each for a bounded time on a working copy of its seed corpus (tests/fuzz/corpus/<target>/ is only
 # read). Exits non-zero when a target crashes, trips a sanitizer, leaks, times out or throws anything that is
-# not a pprl::Error; the input that did it is kept in build/fuzz/artifacts/<target>/.
+# not a pprl::Error; the input that did it is kept in build/fuzz/artifacts/<target>/. Inputs are at most 4096
+# bytes, or the number in tests/fuzz/<target>.max_len for targets whose inputs are larger (a training state).
 #   PPRL_FUZZ_SECONDS   seconds per target (default 60; 0 runs only the seed corpus once)
 #   PPRL_FUZZ_TARGETS   targets to build and run (default: every tests/fuzz/fuzz_*.cpp)
 #   CXX                 the compiler (default clang++; libFuzzer comes with Debian's libclang-rt-14-dev)
@@ -34,8 +35,10 @@ for t in $targets; do
     echo "== fuzz: $t on its $(ls "$work" | wc -l) seeds"
     run=("$out/$t" -runs=0 "$work")
   else
-    echo "== fuzz: $t for ${seconds}s on $(ls "$work" | wc -l) seeds (log: $log)"
-    run=("$out/$t" -max_total_time="$seconds" -timeout=10 -rss_limit_mb=2048 -max_len=4096
+    max_len=4096
+    if [ -f tests/fuzz/"$t".max_len ]; then max_len=$(tr -d '[:space:]' < tests/fuzz/"$t".max_len); fi
+    echo "== fuzz: $t for ${seconds}s on $(ls "$work" | wc -l) seeds, inputs up to $max_len bytes (log: $log)"
+    run=("$out/$t" -max_total_time="$seconds" -timeout=10 -rss_limit_mb=2048 -max_len="$max_len"
          -print_final_stats=1 "$work")
   fi
   set +e

@@ -4,6 +4,9 @@
 // leaves the critics and the encoder untouched), the direction of the temperature update, Polyak averaging of
 // parameters and BatchNorm buffers, the policy file, bootstrap intervals, and that a short run learns.
 #include <doctest/doctest.h>
+
+#include <limits>
+#include <set>
 #include "temp_path.hpp"
 
 #include "nn_testing.hpp"
@@ -475,9 +478,50 @@ TEST_CASE("SAC learns Pendulum-v1 from its state in a short run") {
   auto random_policy = [&](const auto&, nn::Out<float> a) {
     for (Eigen::Index i = 0; i < a.rows(); ++i) a(i, 0) = static_cast<float>(noise.uniform(-1, 1));
   };
-  const auto random = evaluate<Pendulum>([] { return Pendulum(); }, 10, tc.eval_seed, random_policy);
+  const auto random = evaluate<Pendulum>([] { return Pendulum(); }, 10, evaluation_seed(tc.seed, 0), random_policy);
   trainer.run();
   MESSAGE("random policy ", random.ret.mean, ", after 4,000 steps ", trainer.last_eval->ret.mean);
   CHECK(random.ret.mean < -900);
   CHECK(trainer.last_eval->ret.mean > -600);
+}
+
+TEST_CASE("evaluation seeds: apart from training seeds, different per run and per stream") {
+  std::set<std::uint64_t> seen;
+  for (std::uint64_t run = 0; run < 50; ++run)
+    for (std::uint64_t stream = 0; stream < 4; ++stream) {
+      const std::uint64_t s = evaluation_seed(run, stream);
+      CHECK(s >= (std::uint64_t(1) << 63));  // a run's training episodes are seeded run + i, far below 2^63
+      CHECK((s & 0xFFFFFFFFull) == 0);        // room for 2^32 episodes before the next hash could be reached
+      CHECK(s == evaluation_seed(run, stream));
+      seen.insert(s);
+    }
+  CHECK(seen.size() == 200);
+  TrainerConfig tc;
+  CHECK(tc.eval_seed == 0);  // 0: derived from the run's seed
+}
+
+TEST_CASE("a damaged pendulum state is refused before anything changes") {
+  Pendulum p;
+  p.reset(3);
+  const auto good = p.save_state();
+  auto damaged = [&](std::size_t i, double v) {
+    auto s = good;
+    s[i] = v;
+    return s;
+  };
+  CHECK_THROWS_AS(p.load_state(damaged(2, 1e300)), IoError);  // a step count no int holds
+  CHECK_THROWS_AS(p.load_state(damaged(2, 2.5)), IoError);
+  CHECK_THROWS_AS(p.load_state(damaged(2, -1)), IoError);
+  CHECK_THROWS_AS(p.load_state(damaged(0, std::nan(""))), IoError);
+  auto zero_rng = good;
+  for (std::size_t i = 3; i < 9; ++i) zero_rng[i] = 0.0;  // the all-zero xoshiro state (stuck at zero)
+  CHECK_THROWS_AS(p.load_state(zero_rng), IoError);
+  CHECK(p.save_state() == good);  // unchanged by the refusals
+  p.load_state(good);
+  CHECK(p.save_state() == good);
+  PointCloudPendulum c;
+  c.reset(4);
+  auto cs = c.save_state();
+  cs[5] = std::numeric_limits<double>::infinity();  // the camera pose
+  CHECK_THROWS_AS(c.load_state(cs), IoError);
 }

@@ -2,7 +2,9 @@
 // optimiser moments and buffers to N + M steps without a break (state-only SAC, and PPRL+Aux with random FPS
 // starts, dropout and random masks on the point-cloud pendulum); a child killed in the middle of a save leaves
 // the previous checkpoint intact; a checkpoint of another configuration, or a truncated one, is refused
-// without changing anything.
+// without changing anything; a damaged one (indices, counts, counters, links, non-finite values, degenerate
+// generators, the environments' layout) is refused naming the tensor and changes nothing, and 16 bytes flipped
+// anywhere in the replay's data are refused or leave a state that trains safely.
 #include <doctest/doctest.h>
 #include "temp_path.hpp"
 
@@ -11,8 +13,11 @@
 #include <unistd.h>
 
 #include <chrono>
+#include <cmath>
+#include <cstring>
 #include <filesystem>
 #include <fstream>
+#include <limits>
 #include <thread>
 
 #include "pprl/rl/envs/pendulum.hpp"
@@ -255,4 +260,271 @@ TEST_CASE("checkpoint: environments that cannot be saved restart their episodes;
   replay.gather(after, b);
   CHECK(b.obs.states(0, 2) != before[0].state[2]);
   fs::remove(path);
+}
+
+namespace {
+
+// A small point-cloud run: a tiny PointNet on the point-cloud pendulum with clouds of 8-12 points, and a memory
+// bound with room for about 13 steps of points, so that the point ring has wrapped many times and the bound
+// drops slots long before the capacity.
+using TinyPointNet = CloudEncoder<encoder::PointNetEncoder<6, 1, nn::NoNorm, 8, 8>, 6>;
+using TinySac = Sac<TinyPointNet, 1, MlpHead<nn::ReLU, 8>, MlpHead<nn::ReLU, 8>>;
+using SmallRing = ReplayBuffer<6, 1, 1>;
+
+PointCloudPendulum small_pendulum() {
+  PointCloudPendulum::Options o;
+  o.min_points = 8;
+  o.max_points = 12;
+  return PointCloudPendulum(o);
+}
+
+struct CloudRun {
+  Rng init{7};
+  TinySac sac{SacConfig{}, TinyPointNet(init, 1), init, 8};
+  VectorEnv<PointCloudPendulum> envs{std::vector<PointCloudPendulum>{small_pendulum(), small_pendulum()}};
+  SmallRing replay{60, 2, SmallRing::fixed_bytes_per_entry() * 62 + 260 * SmallRing::bytes_per_point(), 12};
+  Trainer<TinySac, PointCloudPendulum, SmallRing> trainer;
+  explicit CloudRun(std::int64_t steps)
+      : trainer(StateRun::config(steps), sac, envs, replay, [] { return small_pendulum(); }) {
+    trainer.config.warmup_steps = 40;
+    trainer.config.batch_size = 8;
+    trainer.config.updates_per_step = 0.25;
+    trainer.config.eval_episodes = 1;
+  }
+};
+
+std::vector<std::uint8_t> read_bytes(const fs::path& p) {
+  std::ifstream in(p, std::ios::binary);
+  return {std::istreambuf_iterator<char>(in), std::istreambuf_iterator<char>()};
+}
+void write_bytes(const fs::path& p, const std::vector<std::uint8_t>& b) {
+  std::ofstream out(p, std::ios::binary | std::ios::trunc);
+  out.write(reinterpret_cast<const char*>(b.data()), static_cast<std::streamsize>(b.size()));
+}
+// Where a tensor's data begins and ends in the file.
+std::pair<std::size_t, std::size_t> data_range(const fs::path& p, const std::string& tensor) {
+  const auto bytes = read_bytes(p);
+  std::uint64_t n = 0;
+  std::memcpy(&n, bytes.data(), 8);
+  const auto st = io::SafeTensors::load(p);
+  const auto& info = st.info(tensor);
+  return {8 + n + info.begin, 8 + n + info.end};
+}
+// Writes value over entry `index` of a tensor (of an element type of T's size) in the file.
+template <class T>
+void poke(const fs::path& p, const std::string& tensor, std::size_t index, T value) {
+  const auto st = io::SafeTensors::load(p);
+  REQUIRE(io::dtype_size(st.info(tensor).dtype) == sizeof(T));
+  REQUIRE(static_cast<std::int64_t>(index) < st.info(tensor).numel());
+  auto bytes = read_bytes(p);
+  std::memcpy(bytes.data() + data_range(p, tensor).first + index * sizeof(T), &value, sizeof(T));
+  write_bytes(p, bytes);
+}
+// Inverts n bytes of the file from an offset.
+void flip(const fs::path& p, std::size_t offset, std::size_t n) {
+  auto bytes = read_bytes(p);
+  REQUIRE(offset + n <= bytes.size());
+  for (std::size_t i = 0; i < n; ++i) bytes[offset + i] = static_cast<std::uint8_t>(~bytes[offset + i]);
+  write_bytes(p, bytes);
+}
+// Everything a training state holds, as the bytes of a save (agent, optimisers, generators, replay, environments
+// and counters): equal snapshots mean an unchanged trainer.
+template <class Run>
+std::vector<std::uint8_t> snapshot(Run& run, const fs::path& p) {
+  run.trainer.save_state(p);
+  auto b = read_bytes(p);
+  fs::remove(p);
+  return b;
+}
+
+}  // namespace
+
+TEST_CASE("checkpoint: a damaged training state is refused naming the tensor, and nothing changes") {
+  const auto good = temp_path("good_cloud.safetensors"), bad = temp_path("bad_cloud.safetensors"),
+             snap = temp_path("snap_cloud.safetensors");
+  CloudRun source(404);  // 202 steps of each environment: the episodes that ended at step 200 are still stored
+  source.trainer.run();
+  source.trainer.save_state(good);
+  const auto saved = source.replay.saved();
+  const std::int64_t oldest = saved.counters[0], newest = saved.counters[1], T = saved.counters[3];
+  REQUIRE(oldest > 0);
+  std::size_t ended = 0, running = 0;
+  bool found_ended = false, found_running = false;
+  for (std::int64_t t = oldest; t < newest; ++t)
+    for (int e = 0; e < 2; ++e) {
+      const auto i = static_cast<std::size_t>((t % T) * 2 + e);
+      if ((saved.flags[i] & 3) && !found_ended) ended = i, found_ended = true;
+      if (!(saved.flags[i] & 3) && !found_running) running = i, found_running = true;
+    }
+  REQUIRE(found_ended);
+  REQUIRE(found_running);
+  std::string first_param, first_exp_avg_sq;
+  source.sac.for_each_param([&](const std::string& name, auto&) {
+    if (first_param.empty()) first_param = "agent." + name;
+  });
+  source.sac.for_each_optimizer([&](const std::string& oname, auto&, auto&& visit) {
+    visit([&](const std::string& pname, auto&) {
+      if (first_exp_avg_sq.empty()) first_exp_avg_sq = oname + ".exp_avg_sq." + pname;
+    });
+  });
+
+  // the target has trained on its own; a twin trains the same way and never sees the damaged files
+  CloudRun target(100), twin(100);
+  target.trainer.run();
+  twin.trainer.run();
+  const auto before = snapshot(target, snap);
+  int refused = 0;
+  auto refuse = [&](const std::string& what, const std::string& needle, auto&& damage) {
+    INFO(what);
+    fs::copy_file(good, bad, fs::copy_options::overwrite_existing);
+    damage(bad);
+    CHECK_THROWS_WITH_AS(target.trainer.load_state(bad), doctest::Contains(needle.c_str()), IoError);
+    CHECK(snapshot(target, snap) == before);
+    ++refused;
+  };
+  const double nan = std::nan("");
+  // the replay buffer's indices, counts, counters, links and values
+  refuse("an out-of-range start", "replay tensor 'obs_start'", [&](const fs::path& p) {
+    poke<std::int64_t>(p, "replay.obs_start", running, 1000000);
+  });
+  refuse("a negative count", "replay tensor 'obs_count'", [&](const fs::path& p) {
+    poke<std::int32_t>(p, "replay.obs_count", running, -5);
+  });
+  refuse("a final count past the stored points", "replay tensor 'final_start'", [&](const fs::path& p) {
+    poke<std::int32_t>(p, "replay.final_count", ended, 100000);
+  });
+  refuse("counters that disagree with the arrays", "replay tensor 'obs_start'", [&](const fs::path& p) {
+    poke<std::int64_t>(p, "replay.counters", 1, newest + 1);
+  });
+  refuse("a missing final observation's flag", "replay tensor 'final_start'", [&](const fs::path& p) {
+    poke<std::uint8_t>(p, "replay.flags", ended, 0);
+  });
+  refuse("a non-finite state", "replay tensor 'states'", [&](const fs::path& p) {
+    poke<float>(p, "replay.states", 3, std::nanf(""));
+  });
+  refuse("a non-finite coordinate", "replay tensor 'xyz'", [&](const fs::path& p) {
+    poke<float>(p, "replay.xyz", 4, std::numeric_limits<float>::infinity());
+  });
+  // generators: the all-zero xoshiro state is degenerate
+  for (const std::string rng : {"replay.rng", "trainer.act_rng", "rng.update_rng"})
+    refuse("a zero generator state", "'" + rng + "' holds the all-zero generator state", [&](const fs::path& p) {
+      for (std::size_t k = 0; k < 4; ++k) poke<std::int64_t>(p, rng, k, 0);
+    });
+  refuse("a cached-draw flag other than 0 or 1", "'trainer.act_rng' entry 5", [&](const fs::path& p) {
+    poke<std::int64_t>(p, "trainer.act_rng", 5, 77);
+  });
+  // the trainer's counters
+  refuse("a debt of several updates", "'trainer.debt'", [&](const fs::path& p) { poke<double>(p, "trainer.debt", 0, 3.0); });
+  refuse("a non-finite debt", "'trainer.debt'", [&](const fs::path& p) { poke<double>(p, "trainer.debt", 0, nan); });
+  refuse("negative steps", "'trainer.counters' entry 0", [&](const fs::path& p) {
+    poke<std::int64_t>(p, "trainer.counters", 0, -1);
+  });
+  refuse("a started flag of 7", "'trainer.counters' entry 2", [&](const fs::path& p) {
+    poke<std::int64_t>(p, "trainer.counters", 2, 7);
+  });
+  // the agent
+  refuse("a non-finite parameter", "'" + first_param + "'", [&](const fs::path& p) { poke<float>(p, first_param, 0, std::nanf("")); });
+  refuse("a negative second moment", "'" + first_exp_avg_sq + "'", [&](const fs::path& p) {
+    poke<float>(p, first_exp_avg_sq, 1, -1.0f);
+  });
+  refuse("a negative optimiser step", "'critic_opt.step'", [&](const fs::path& p) {
+    poke<std::int64_t>(p, "critic_opt.step", 0, -1);
+  });
+  refuse("a near-overflow update count", "'agent.updates'", [&](const fs::path& p) {
+    poke<std::int64_t>(p, "agent.updates", 0, std::numeric_limits<std::int64_t>::max());
+  });
+  // the environments' saved layout: [n, seed bits, per environment: return, length, size, state...]
+  refuse("another number of environments", "'envs.state'", [&](const fs::path& p) { poke<double>(p, "envs.state", 0, nan); });
+  refuse("a negative episode length", "'envs.state' entry 3", [&](const fs::path& p) {
+    poke<double>(p, "envs.state", 3, -1.0);
+  });
+  refuse("a state size past the end", "'envs.state' entry 4", [&](const fs::path& p) {
+    poke<double>(p, "envs.state", 4, 1e300);
+  });
+  // a layout that holds but an environment that refuses its state: the replay buffer, swapped in already, is
+  // put back
+  refuse("an environment state of the wrong size", "PointCloudPendulum::load_state", [&](const fs::path& p) {
+    poke<double>(p, "envs.state", 4, 22.0);
+    poke<double>(p, "envs.state", 2 + 3 + 22 + 2, 20.0);
+  });
+  CHECK(refused == 23);
+  // an environment whose own generator state is degenerate refuses it too (Rng::set_state refuses the zero
+  // state, whatever the environment checks itself), and nothing changes
+  fs::copy_file(good, bad, fs::copy_options::overwrite_existing);
+  for (std::size_t k = 0; k < 4; ++k) poke<double>(bad, "envs.state", 2 + 3 + 15 + k, 0.0);
+  CHECK_THROWS_AS(target.trainer.load_state(bad), pprl::Error);
+  CHECK(snapshot(target, snap) == before);
+
+  // the refused files changed nothing: the target trains on exactly as its twin
+  target.trainer.config.total_steps = twin.trainer.config.total_steps = 140;
+  target.trainer.run();
+  twin.trainer.run();
+  CHECK(flatten(target.sac) == flatten(twin.sac));
+  CHECK(snapshot(target, snap) == snapshot(twin, snap));
+
+  // and the valid state still loads (saving it again gives the same bytes) and resumes as the original
+  target.trainer.load_state(good);
+  CHECK(snapshot(target, snap) == read_bytes(good));
+  target.trainer.config.total_steps = source.trainer.config.total_steps = 440;
+  target.trainer.run();
+  source.trainer.run();
+  CHECK(flatten(target.sac) == flatten(source.sac));
+  for (const auto& p : {good, bad}) fs::remove(p);
+}
+
+TEST_CASE("checkpoint: 16 flipped bytes in the replay's data are refused, or what loads trains safely") {
+  const auto good = temp_path("flip_good.safetensors"), bad = temp_path("flip_bad.safetensors");
+  {
+    CloudRun source(404);
+    source.trainer.run();
+    source.trainer.save_state(good);
+  }
+  // the issue's scenario: 16 bytes inverted in the middle of the observations' offsets (a disk or copy error)
+  const auto [begin, end] = data_range(good, "replay.obs_start");
+  fs::copy_file(good, bad, fs::copy_options::overwrite_existing);
+  flip(bad, begin + (end - begin) / 2, 16);
+  {
+    CloudRun resumed(420);
+    CHECK_THROWS_WITH_AS(resumed.trainer.load_state(bad), doctest::Contains("replay tensor 'obs_start'"), IoError);
+  }
+  // 16 bytes inverted at offsets all over the replay's tensors: a window inside a tensor of indices, counts,
+  // flags or counters is always refused; one in float values may load (finite values), and then training on it
+  // runs (the sanitizer builds check that it reads nothing out of bounds)
+  const std::vector<std::string> indices = {"replay.flags", "replay.obs_start", "replay.obs_count", "replay.final_start",
+                                            "replay.final_count", "replay.counters"};
+  const std::vector<std::string> values = {"replay.states", "replay.final_states", "replay.actions", "replay.rewards",
+                                           "replay.xyz", "replay.colour", "replay.rng"};
+  int windows = 0, index_windows = 0, index_refused = 0, loaded = 0, trained = 0;
+  for (const bool is_index : {true, false})
+    for (const auto& name : is_index ? indices : values) {
+      const auto [b, e] = data_range(good, name);
+      for (std::size_t off = b; off + 16 <= e; off += 41) {
+        fs::copy_file(good, bad, fs::copy_options::overwrite_existing);
+        flip(bad, off, 16);
+        ++windows;
+        index_windows += is_index;
+        CloudRun resumed(404);
+        try {
+          resumed.trainer.load_state(bad);
+        } catch (const IoError&) {
+          index_refused += is_index;
+          continue;
+        }
+        ++loaded;
+        CHECK_FALSE(is_index);
+        resumed.trainer.config.total_steps = resumed.trainer.env_steps + 8;
+        try {
+          resumed.trainer.run();
+          ++trained;
+        } catch (const pprl::Error& err) {  // huge finite values may drive the policy to non-finite actions
+          MESSAGE("window at ", off - b, " of ", name, ": training stopped with: ", err.what());
+        }
+      }
+    }
+  CHECK(index_windows > 20);
+  CHECK(index_refused == index_windows);
+  CHECK(loaded > 0);
+  MESSAGE(windows, " windows: ", index_windows, " in indices (all refused), ", loaded, " loaded, ", trained,
+          " of them trained on");
+  for (const auto& p : {good, bad}) fs::remove(p);
 }

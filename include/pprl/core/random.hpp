@@ -9,6 +9,8 @@
 #include <limits>
 #include <numbers>
 
+#include "pprl/core/error.hpp"
+
 namespace pprl {
 
 /// xoshiro256** generator with uniform, integer and normal draws.
@@ -88,7 +90,15 @@ class Rng {
   std::array<std::uint64_t, 6> state() const {
     return {s_[0], s_[1], s_[2], s_[3], std::bit_cast<std::uint64_t>(spare_), has_spare_ ? 1u : 0u};
   }
+  /// Whether a state is one state() can give: xoshiro's four words not all zero (the all-zero state is a fixed
+  /// point that draws only zeros), the flag 0 or 1, the cached normal draw finite.
+  static bool valid_state(const std::array<std::uint64_t, 6>& st) {
+    return (st[0] | st[1] | st[2] | st[3]) != 0 && st[5] <= 1 && std::isfinite(std::bit_cast<double>(st[4]));
+  }
+  /// Restores a state (InvalidArgument if it is not valid_state()).
   void set_state(const std::array<std::uint64_t, 6>& st) {
+    require(valid_state(st), "Rng::set_state: not a generator state (all-zero words, a flag other than 0 or 1, or "
+            "a non-finite cached draw)");
     for (int i = 0; i < 4; ++i) s_[i] = st[static_cast<std::size_t>(i)];
     spare_ = std::bit_cast<double>(st[4]);
     has_spare_ = st[5] != 0;

@@ -6,7 +6,10 @@
 //   the training state    every network and target, the Adam moments and step counts, log alpha, every random
 //                         generator, the caller's counters and, optionally, the replay buffer and the
 //                         environments, so that training resumes bit-identically.
-// Loading checks every name and size before anything is changed.
+// Loading checks every name, size and value before anything is changed: the counters and generators, the agent's
+// values (finite, Adam's second moments >= 0), the replay buffer's invariants (ReplayBuffer::check) and the
+// environments' saved layout; a damaged file is an IoError naming the tensor, and the objects stay as they were.
+#include <cmath>
 #include <cstring>
 #include <deque>
 #include <filesystem>
@@ -51,6 +54,9 @@ class TensorArchive {
 };
 
 namespace detail {
+/// The largest step and update count a training state may hold (counts far below overflow).
+inline constexpr std::int64_t max_count = std::int64_t(1) << 62;
+
 inline void require_tensor(const io::SafeTensors& st, const std::string& name, std::int64_t numel) {
   if (!st.contains(name))
     throw IoError(pprl::detail::cat(st.source(), ": the checkpoint has no tensor '", name, "'"));
@@ -58,14 +64,61 @@ inline void require_tensor(const io::SafeTensors& st, const std::string& name, s
     throw IoError(pprl::detail::cat(st.source(), ": tensor '", name, "' has ", st.info(name).numel(),
                                     " values, expected ", numel));
 }
+/// require_tensor, and the tensor's dtype is the one T is written as (no conversion on reading).
+template <class T>
+void require_tensor_of(const io::SafeTensors& st, const std::string& name, std::int64_t numel) {
+  require_tensor(st, name, numel);
+  if (st.info(name).dtype != io::dtype_of<T>())
+    throw IoError(pprl::detail::cat(st.source(), ": tensor '", name, "' has dtype ", io::dtype_name(st.info(name).dtype),
+                                    ", expected ", io::dtype_name(io::dtype_of<T>())));
+}
+/// A count saved as a one-value tensor, in [0, max_count].
+inline std::int64_t read_count(const io::SafeTensors& st, const std::string& name) {
+  require_tensor_of<std::int64_t>(st, name, 1);
+  const std::int64_t v = st.get<std::int64_t>(name)[0];
+  if (v < 0 || v > max_count)
+    throw IoError(pprl::detail::cat(st.source(), ": tensor '", name, "' is ", v, ", outside [0, 2^62]"));
+  return v;
+}
 inline Rng read_rng(const io::SafeTensors& st, const std::string& name) {
-  require_tensor(st, name, 6);
+  require_tensor_of<std::int64_t>(st, name, 6);
   const auto v = st.get<std::int64_t>(name);
   std::array<std::uint64_t, 6> s{};
   for (std::size_t i = 0; i < 6; ++i) s[i] = static_cast<std::uint64_t>(v[i]);
+  if ((s[0] | s[1] | s[2] | s[3]) == 0)
+    throw IoError(pprl::detail::cat(st.source(), ": tensor '", name,
+                                    "' holds the all-zero generator state (degenerate: it draws only zeros)"));
+  if (s[5] > 1)
+    throw IoError(pprl::detail::cat(st.source(), ": tensor '", name, "' entry 5 (the cached-draw flag) is ", v[5],
+                                    ", expected 0 or 1"));
+  if (!Rng::valid_state(s))
+    throw IoError(pprl::detail::cat(st.source(), ": tensor '", name, "' entry 4 (the cached normal draw) is not finite"));
   Rng r;
   r.set_state(s);
   return r;
+}
+/// Checks the layout VectorEnv::save_state writes for n environments: [n, the seed counter's bits, then per
+/// environment its running return, episode length, state size and state], every number in range, nothing after.
+inline void check_vector_env_state(std::span<const double> s, std::size_t n, const std::string& source) {
+  auto fail = [&](const auto&... parts) {
+    throw IoError(pprl::detail::cat(source, ": tensor 'envs.state' ", parts...));
+  };
+  if (s.size() < 2 || !(s[0] == static_cast<double>(n)))
+    fail("is for ", s.empty() ? 0.0 : s[0], " environments, this vector has ", n);
+  std::size_t p = 2;
+  for (std::size_t i = 0; i < n; ++i) {
+    if (s.size() - p < 3) fail("is truncated at environment ", i);
+    if (!std::isfinite(s[p])) fail("entry ", p, " (the running return of environment ", i, ") is not finite");
+    const double length = s[p + 1], size = s[p + 2];
+    if (!(length >= 0.0 && length <= 0x1p53 && std::floor(length) == length))
+      fail("entry ", p + 1, " (the episode length of environment ", i, ") is ", length,
+           ", not a count");
+    if (!(size >= 0.0 && size <= static_cast<double>(s.size() - p - 3) && std::floor(size) == size))
+      fail("entry ", p + 2, " (the state size of environment ", i, ") is ", size, ", with ", s.size() - p - 3,
+           " values left");
+    p += 3 + static_cast<std::size_t>(size);
+  }
+  if (p != s.size()) fail("has ", s.size() - p, " values after the last environment's state");
 }
 }  // namespace detail
 
@@ -146,16 +199,25 @@ void archive_agent(SacT& sac, TensorArchive& ar) {
   ar.add_copy<std::int64_t>("agent.updates", {sac.updates});
 }
 
-/// Restores what archive_agent wrote. check_only: verifies names and sizes without changing anything.
+/// Restores what archive_agent wrote. check_only: verifies names, sizes and values without changing anything
+/// (every value finite, Adam's second moments >= 0, the step and update counts in [0, 2^62], the generators
+/// valid); the restore itself expects a file that passed the check.
 template <class SacT>
 void restore_agent(SacT& sac, const io::SafeTensors& st, bool check_only) {
+  auto finite = [&](const std::string& name, const auto& v, bool non_negative) {
+    for (std::size_t i = 0; i < v.size(); ++i)
+      if (!std::isfinite(v[i]) || (non_negative && v[i] < 0))
+        throw IoError(pprl::detail::cat(st.source(), ": tensor '", name, "' entry ", i, " is ", v[i],
+                                        non_negative ? ", expected a finite value >= 0" : ", not finite"));
+  };
   auto param = [&](const std::string& name, auto& t) {
     using T = typename std::decay_t<decltype(t.value)>::Scalar;
     detail::require_tensor(st, "agent." + name, t.value.size());
-    if (!check_only) {
-      const auto v = st.get<T>("agent." + name);
+    const auto v = st.get<T>("agent." + name);
+    if (check_only)
+      finite("agent." + name, v, false);
+    else
       std::copy(v.begin(), v.end(), t.value.data());
-    }
   };
   sac.for_each_param(param);
   sac.for_each_buffer(param);
@@ -164,8 +226,7 @@ void restore_agent(SacT& sac, const io::SafeTensors& st, bool check_only) {
     if (!check_only) r = saved;
   });
   sac.for_each_optimizer([&](const std::string& oname, auto& opt, auto&& visit) {
-    detail::require_tensor(st, oname + ".step", 1);
-    const std::int64_t steps = st.get<std::int64_t>(oname + ".step")[0];
+    const std::int64_t steps = detail::read_count(st, oname + ".step");
     using T = typename std::decay_t<decltype(opt.first_moments())>::value_type::Scalar;
     std::vector<nn::Mat<T>> m, v;
     visit([&](const std::string& pname, auto& p) {
@@ -173,9 +234,13 @@ void restore_agent(SacT& sac, const io::SafeTensors& st, bool check_only) {
       const std::string a = oname + ".exp_avg." + pname, b = oname + ".exp_avg_sq." + pname;
       detail::require_tensor(st, a, p.value.size());
       detail::require_tensor(st, b, p.value.size());
-      if (check_only) return;
-      nn::Mat<T> ma(p.value.rows(), p.value.cols()), va(p.value.rows(), p.value.cols());
       const auto av = st.get<T>(a), bv = st.get<T>(b);
+      if (check_only) {
+        finite(a, av, false);
+        finite(b, bv, true);
+        return;
+      }
+      nn::Mat<T> ma(p.value.rows(), p.value.cols()), va(p.value.rows(), p.value.cols());
       std::copy(av.begin(), av.end(), ma.data());
       std::copy(bv.begin(), bv.end(), va.data());
       m.push_back(std::move(ma));
@@ -187,8 +252,8 @@ void restore_agent(SacT& sac, const io::SafeTensors& st, bool check_only) {
       opt.set_steps(steps);
     }
   });
-  detail::require_tensor(st, "agent.updates", 1);
-  if (!check_only) sac.updates = st.get<std::int64_t>("agent.updates")[0];
+  const std::int64_t updates = detail::read_count(st, "agent.updates");
+  if (!check_only) sac.updates = updates;
 }
 
 /// Adds a replay buffer (all its arrays, counters and generator) to an archive.
@@ -201,30 +266,33 @@ void archive_replay(ReplayT& replay, TensorArchive& ar) {
   ar.add_copy<std::int64_t>("replay.counters", replay.counters());
   ar.add_rng("replay.rng", replay.rng());
 }
-/// Restores what archive_replay wrote (check_only: verifies without changing anything).
+/// Reads what archive_replay wrote into a ReplayT::Saved, checked against the buffer (names, dtypes, sizes and
+/// every invariant of ReplayBuffer::check); the buffer itself is not changed. Take it with replay.swap(saved).
 template <class ReplayT>
-void restore_replay(ReplayT& replay, const io::SafeTensors& st, bool check_only) {
-  detail::require_tensor(st, "replay.counters", 6);
-  const Rng saved = detail::read_rng(st, "replay.rng");
-  replay.for_each_array([&](const char* name, auto& vec) {
+typename ReplayT::Saved read_replay(const ReplayT& replay, const io::SafeTensors& st) {
+  typename ReplayT::Saved saved;
+  detail::require_tensor_of<std::int64_t>(st, "replay.counters", 6);
+  saved.counters = st.get<std::int64_t>("replay.counters");
+  saved.rng = detail::read_rng(st, "replay.rng");
+  saved.for_each_array([&](const char* name, auto& vec) {
     using V = typename std::decay_t<decltype(vec)>::value_type;
     const std::string key = std::string("replay.") + name;
     const bool fixed = ReplayT::fixed_size_array(name);
-    detail::require_tensor(st, key, fixed ? static_cast<std::int64_t>(vec.size()) : -1);
+    detail::require_tensor_of<V>(st, key, fixed ? replay.saved_size(name) : -1);
     if (!fixed)
-      require<IoError>(st.info(key).numel() <= 3 * static_cast<std::int64_t>(replay.point_capacity()), st.source(),
-                       ": replay array '", name, "' exceeds the buffer's point capacity");
-    if (!check_only) {
-      auto v = st.get<V>(key);
-      vec.assign(v.begin(), v.end());
-    }
+      require<IoError>(st.info(key).numel() <= replay.saved_size(name), st.source(), ": replay tensor '", name, "' has ",
+                       st.info(key).numel(), " values, more than the buffer's ", replay.saved_size(name),
+                       " (3 x its point capacity)");
+    vec = st.get<V>(key);
   });
-  if (check_only) {
-    replay.check_counters(st.get<std::int64_t>("replay.counters"));
-    return;
-  }
-  replay.set_counters(st.get<std::int64_t>("replay.counters"));
-  replay.rng() = saved;
+  replay.check(saved, st.source());
+  return saved;
+}
+/// Restores what archive_replay wrote (everything is checked before the buffer changes).
+template <class ReplayT>
+void restore_replay(ReplayT& replay, const io::SafeTensors& st) {
+  auto saved = read_replay(replay, st);
+  replay.swap(saved);
 }
 
 }  // namespace pprl::rl

@@ -3,9 +3,12 @@
 // num_envs entries, each observation stored once (the next observation of step t is the observation of step
 // t + 1 of the same environment; the last observation of an episode that ended is stored beside its step,
 // since the slot after it holds the reset). The clouds' points live in one flat ring buffer with per-entry
-// offsets; xyz is float, colour is float or uint8 by a policy. The capacity is given in transitions and the
-// memory in bytes: when either is reached the oldest time slot is dropped. Sampling is uniform with
-// replacement over the stored transitions, from the buffer's own seeded generator.
+// offsets, in the order of time around the ring; xyz is float, colour is float or uint8 by a policy. The
+// capacity is given in transitions and the memory in bytes: when either is reached the oldest time slot is
+// dropped. Sampling is uniform with replacement over the stored transitions, from the buffer's own seeded
+// generator. Every step is checked before anything is stored (a refused step changes nothing), and a buffer
+// restored from a checkpoint is checked against every invariant the sampling and the writing rely on (see
+// check()) before it replaces the buffer's contents.
 #include <algorithm>
 #include <cmath>
 #include <cstdint>
@@ -20,11 +23,18 @@
 
 namespace pprl::rl {
 
-/// Colours stored as float (exact).
+/// Colours stored as float (exact); a non-finite colour is an error, as a non-finite coordinate is.
 struct FloatColour {
   using type = float;
-  static type encode(float c, Index, int) { return c; }
+  static type encode(float c, Index point, int channel) {
+    if (!std::isfinite(c))
+      throw InvalidArgument(pprl::detail::cat("ReplayBuffer: point ", point, " has a non-finite colour channel ",
+                                              channel));
+    return c;
+  }
   static float decode(type c) { return c; }
+  /// Whether a stored value is one that encode() gives (checked when a buffer is restored).
+  static bool valid(type c) { return std::isfinite(c); }
 };
 /// Colours in [0, 1] stored as one byte each (round(255 c)); a colour outside [0, 1] is an error (the reference
 /// feeds rgb / 255). Decoding gives k / 255, so colours that are multiples of 1/255 come back exactly.
@@ -37,6 +47,7 @@ struct Uint8Colour {
     return static_cast<type>(std::lround(c * 255.0f));
   }
   static float decode(type c) { return static_cast<float>(c) / 255.0f; }
+  static bool valid(type) { return true; }
 };
 
 /// A sampled batch of transitions.
@@ -107,8 +118,15 @@ class ReplayBuffer {
     require<ShapeError>(static_cast<int>(observations.size()) == E_, "ReplayBuffer::start: ", observations.size(),
                         " observations for ", E_, " environments");
     require(newest_ < 0, "ReplayBuffer::start: the buffer has already started");
+    for (int e = 0; e < E_; ++e) check_obs(observations[static_cast<std::size_t>(e)], "observation", e);
     newest_ = 0;
     oldest_ = 0;
+    for (int e = 0; e < E_; ++e) {  // the first slot starts clean (a restored buffer may hold old flags there)
+      const auto j = static_cast<std::size_t>(e);
+      final_start_[j] = -1;
+      final_count_[j] = 0;
+      flags_[j] = 0;
+    }
     write_observations(0, [&](int e) -> const Obs& { return observations[static_cast<std::size_t>(e)]; });
   }
   /// Convenience for a VectorEnv's results.
@@ -127,6 +145,15 @@ class ReplayBuffer {
     require<ShapeError>(actions.rows() == E_ && actions.cols() == A && static_cast<int>(results.size()) == E_,
                         "ReplayBuffer::add: expected [", E_, " x ", A, "] actions and ", E_, " results, got [",
                         actions.rows(), " x ", actions.cols(), "] and ", results.size());
+    // everything is checked before anything changes: a refused step leaves the buffer as it was
+    for (int e = 0; e < E_; ++e) {
+      const auto& r = results[static_cast<std::size_t>(e)];
+      for (int k = 0; k < A; ++k)
+        require(std::isfinite(actions(e, k)), "ReplayBuffer::add: action ", k, " of environment ", e, " is not finite");
+      require(std::isfinite(r.reward), "ReplayBuffer::add: reward of environment ", e, " is not finite");
+      check_obs(r.observation, "observation", e);
+      if (r.terminated || r.truncated) check_obs(final(e), "final observation", e);
+    }
     const std::int64_t t = newest_;
     // the next slot: drop the oldest when the time ring is full
     if (newest_ + 1 - oldest_ >= T_) drop_oldest();
@@ -143,7 +170,6 @@ class ReplayBuffer {
     for (int e = 0; e < E_; ++e) {
       const auto i = static_cast<std::size_t>(cur * E_ + e);
       const auto& r = results[static_cast<std::size_t>(e)];
-      require(std::isfinite(r.reward), "ReplayBuffer::add: reward of environment ", e, " is not finite");
       for (int k = 0; k < A; ++k) actions_[i * A + static_cast<std::size_t>(k)] = actions(e, k);
       rewards_[i] = static_cast<float>(r.reward);
       flags_[i] = static_cast<std::uint8_t>((r.terminated ? 1 : 0) | (r.truncated ? 2 : 0));
@@ -167,6 +193,7 @@ class ReplayBuffer {
     require(newest_ >= 0, "ReplayBuffer::restart: the buffer has not started");
     require<ShapeError>(static_cast<int>(observations.size()) == E_, "ReplayBuffer::restart: ", observations.size(),
                         " observations for ", E_, " environments");
+    for (int e = 0; e < E_; ++e) check_obs(observations[static_cast<std::size_t>(e)], "observation", e);
     const std::int64_t t = newest_;
     if (t > oldest_) {
       const std::int64_t prev = slot(t - 1), cur = slot(t);
@@ -255,9 +282,12 @@ class ReplayBuffer {
   }
 
   Rng& rng() { return rng_; }
+  const Rng& rng() const { return rng_; }
+  /// Whether start() has been called (the newest slot holds the current observations).
+  bool started() const { return newest_ >= 0; }
 
-  /// Visits every array of the buffer as (name, pointer, element count) and the counters, for checkpoints.
-  /// load_arrays() restores what this wrote.
+  /// Visits every array of the buffer as (name, vector), for checkpoints; Saved::for_each_array visits a saved
+  /// buffer's arrays under the same names.
   template <class F>
   void for_each_array(F&& f) {
     f("states", states_);
@@ -272,33 +302,253 @@ class ReplayBuffer {
     f("xyz", xyz_);
     f("colour", colour_);
   }
-  /// Whether the named array has a fixed size (the point arrays grow).
-  static bool fixed_size_array(const std::string& name) { return name != "xyz" && name != "colour";
+  /// Whether the named array has a fixed size (the point arrays grow, up to 3 x point_capacity() values).
+  static bool fixed_size_array(const std::string& name) { return name != "xyz" && name != "colour"; }
+  /// The number of values of the named array (of the point arrays, the most they hold).
+  std::int64_t saved_size(const std::string& name) const {
+    const std::int64_t n = T_ * E_;
+    if (name == "states" || name == "final_states") return n * S;
+    if (name == "actions") return n * A;
+    if (name == "xyz") return 3 * static_cast<std::int64_t>(point_capacity_);
+    if (name == "colour") return has_colour ? 3 * static_cast<std::int64_t>(point_capacity_) : 0;
+    return n;
   }
-  /// Counters: oldest and newest time, the point ring's head and tail, the time ring's size and the number of
-  /// environments (checked on load).
+  /// Counters: the oldest and newest time, the point ring's head, the time ring's size, the number of
+  /// environments and the point capacity (the last three are checked against the buffer's configuration).
   std::vector<std::int64_t> counters() const {
     return {oldest_, newest_, head_, T_, E_, static_cast<std::int64_t>(point_capacity_)};
   }
-  /// Checks saved counters against this buffer's configuration (IoError when they do not fit).
-  void check_counters(std::span<const std::int64_t> c) const {
-    require<IoError>(c.size() == 6, "ReplayBuffer: saved counters have ", c.size(), " values, expected 6");
-    require<IoError>(c[3] == T_ && c[4] == E_, "ReplayBuffer: the saved buffer has ", c[3], " time slots of ", c[4],
-                     " environments, this one ", T_, " of ", E_);
-    require<IoError>(c[5] == static_cast<std::int64_t>(point_capacity_), "ReplayBuffer: the saved buffer holds ",
-                     c[5], " points, this one ", point_capacity_, " (another memory bound)");
-    require<IoError>(c[0] >= 0 && c[1] >= c[0] && c[1] - c[0] < T_ && c[2] >= 0 && c[2] <= point_capacity_,
-                     "ReplayBuffer: the saved counters are inconsistent");
+
+  /// A buffer's contents as a checkpoint holds them: the arrays, the counters and the sampling generator.
+  struct Saved {
+    std::vector<float> states, final_states, actions, rewards;
+    std::vector<std::uint8_t> flags;
+    std::vector<Index> obs_start;
+    std::vector<std::int32_t> obs_count;
+    std::vector<Index> final_start;
+    std::vector<std::int32_t> final_count;
+    std::vector<float> xyz;
+    std::vector<colour_type> colour;
+    std::vector<std::int64_t> counters;
+    Rng rng;
+    template <class F>
+    void for_each_array(F&& f) {
+      f("states", states);
+      f("final_states", final_states);
+      f("actions", actions);
+      f("rewards", rewards);
+      f("flags", flags);
+      f("obs_start", obs_start);
+      f("obs_count", obs_count);
+      f("final_start", final_start);
+      f("final_count", final_count);
+      f("xyz", xyz);
+      f("colour", colour);
+    }
+  };
+  /// A copy of the buffer's contents (check() accepts it).
+  Saved saved() const {
+    return Saved{states_,  final_states_, actions_, rewards_, flags_,     obs_start_, obs_count_,
+                 final_start_, final_count_, xyz_,    colour_,  counters(), rng_};
   }
-  void set_counters(std::span<const std::int64_t> c) {
-    check_counters(c);
-    oldest_ = c[0];
-    newest_ = c[1];
-    head_ = c[2];
+  /// Checks saved contents against this buffer's configuration and against every invariant that sampling and
+  /// writing rely on; an IoError names the source, the array, the entry and what is wrong. The invariants:
+  ///  - the arrays' sizes: T x E entries (times the state and action widths), at most 3 x point_capacity()
+  ///    coordinates, a multiple of 3, and as many colour values (none without colour);
+  ///  - the counters: this buffer's slots, environments and point capacity; 0 <= oldest <= newest < oldest + T
+  ///    (or oldest 0 and newest -1 before start(), with no points); 0 <= head <= the stored points;
+  ///  - every state, final state, action, reward and coordinate finite, every colour one the policy stores, every
+  ///    flag in 0..3;
+  ///  - the entries of slots outside [oldest, newest] hold no observation (start -1, count 0); for each step t
+  ///    in [oldest, newest] and environment: an observation of 0 <= start, 0 <= count, start + count <= the
+  ///    stored points (with clouds; start -1 and count 0 without), and a final observation exactly where the
+  ///    step t < newest ended (flags & 3: the next observation is then the final one, otherwise the observation
+  ///    of step t + 1), in bounds likewise; the newest step has flags 0 and no final observation;
+  ///  - the point ring's order: the points of the stored observations, read around the ring from the head, do
+  ///    not overlap, do not cross the head, and belong to ever newer steps (so that a new cloud only overwrites
+  ///    the oldest steps' points, which are dropped first);
+  ///  - the generator's state is not the degenerate all-zero one.
+  void check(const Saved& s, const std::string& source) const {
+    auto fail = [&](const char* name, const auto&... parts) {
+      throw IoError(pprl::detail::cat(source, ": replay tensor '", name, "' ", parts...));
+    };
+    const auto n = static_cast<std::size_t>(T_ * E_);
+    auto size_is = [&](const char* name, std::size_t got, std::size_t want) {
+      if (got != want) fail(name, "has ", got, " values, expected ", want);
+    };
+    size_is("states", s.states.size(), n * S);
+    size_is("final_states", s.final_states.size(), n * S);
+    size_is("actions", s.actions.size(), n * A);
+    size_is("rewards", s.rewards.size(), n);
+    size_is("flags", s.flags.size(), n);
+    size_is("obs_start", s.obs_start.size(), n);
+    size_is("obs_count", s.obs_count.size(), n);
+    size_is("final_start", s.final_start.size(), n);
+    size_is("final_count", s.final_count.size(), n);
+    const auto cap = static_cast<std::size_t>(point_capacity_);
+    if (s.xyz.size() % 3 != 0 || s.xyz.size() > 3 * cap)
+      fail("xyz", "has ", s.xyz.size(), " values, expected a multiple of 3 up to 3 x ", cap, " (the point capacity)");
+    size_is("colour", s.colour.size(), has_colour ? s.xyz.size() : 0);
+    const auto stored = static_cast<Index>(s.xyz.size() / 3);
+    // the counters
+    const auto& c = s.counters;
+    if (c.size() != 6) fail("counters", "has ", c.size(), " values, expected 6");
+    if (c[3] != T_ || c[4] != E_)
+      fail("counters", "describes a buffer of ", c[3], " time slots of ", c[4], " environments, this one has ", T_,
+           " of ", E_);
+    if (c[5] != static_cast<std::int64_t>(point_capacity_))
+      fail("counters", "describes a buffer with room for ", c[5], " points, this one has room for ", point_capacity_,
+           " (another memory bound)");
+    const std::int64_t oldest = c[0], newest = c[1], head = c[2];
+    if (newest < 0) {
+      if (newest != -1 || oldest != 0)
+        fail("counters", "has oldest step ", oldest, " and newest step ", newest,
+             ": a buffer that has not started has 0 and -1");
+      if (stored != 0) fail("xyz", "holds ", stored, " points, but the buffer has not started");
+    } else if (oldest < 0 || oldest > newest || newest - oldest >= T_ || newest > max_time()) {
+      fail("counters", "has oldest step ", oldest, " and newest step ", newest,
+           ": expected 0 <= oldest <= newest < oldest + ", T_, " (the time slots), newest <= ", max_time());
+    }
+    if (head < 0 || head > stored)
+      fail("counters", "puts the point ring's head at ", head, ", outside the ", stored, " stored points");
+    if (CloudWidth == 0 && stored != 0) fail("xyz", "holds ", stored, " points, a buffer of states stores none");
+    // the values
+    auto finite = [&](const char* name, const std::vector<float>& v) {
+      for (std::size_t i = 0; i < v.size(); ++i)
+        if (!std::isfinite(v[i])) fail(name, "entry ", i, " is not finite (", v[i], ")");
+    };
+    finite("states", s.states);
+    finite("final_states", s.final_states);
+    finite("actions", s.actions);
+    finite("rewards", s.rewards);
+    finite("xyz", s.xyz);
+    for (std::size_t i = 0; i < s.colour.size(); ++i)
+      if (!Colour::valid(s.colour[i])) fail("colour", "entry ", i, " is not a colour (", +s.colour[i], ")");
+    auto where = [&](std::size_t i) {
+      return pprl::detail::cat("entry ", i, " (slot ", i / static_cast<std::size_t>(E_), ", env ",
+                               i % static_cast<std::size_t>(E_), ")");
+    };
+    for (std::size_t i = 0; i < n; ++i)
+      if (s.flags[i] > 3)
+        fail("flags", where(i), " is ", +s.flags[i], ", flags are 0 to 3 (terminated 1 | truncated 2)");
+    // the entries
+    std::vector<std::int64_t> time_of(static_cast<std::size_t>(T_), -1);
+    for (std::int64_t t = oldest; t <= newest; ++t) time_of[static_cast<std::size_t>(slot(t))] = t;
+    auto absent = [&](const char* start_name, const char* count_name, std::size_t i, Index start,
+                      std::int32_t count, const std::string& why) {
+      if (start != -1) fail(start_name, where(i), " is ", start, ", expected -1: ", why);
+      if (count != 0) fail(count_name, where(i), " is ", count, ", expected 0: ", why);
+    };
+    auto in_bounds = [&](const char* start_name, const char* count_name, std::size_t i, Index start,
+                         std::int32_t count, const std::string& what) {
+      if (start == -1) fail(start_name, where(i), " is -1: ", what, " is missing");
+      if (start < 0) fail(start_name, where(i), " is ", start, ", a negative start for ", what);
+      if (count < 0) fail(count_name, where(i), " is negative (", count, ")");
+      if (start > stored || count > stored - start)
+        fail(start_name, where(i), " and its '", count_name, "' point past the stored points (start ", start,
+             ", count ", count, ", ", stored, " stored)");
+    };
+    for (std::size_t i = 0; i < n; ++i) {
+      const std::int64_t t = time_of[i / static_cast<std::size_t>(E_)];
+      if (t < 0) {
+        const std::string why = "the slot holds no stored step";
+        absent("obs_start", "obs_count", i, s.obs_start[i], s.obs_count[i], why);
+        absent("final_start", "final_count", i, s.final_start[i], s.final_count[i], why);
+        continue;
+      }
+      const std::string step = pprl::detail::cat("step ", t);
+      if constexpr (CloudWidth == 0)
+        absent("obs_start", "obs_count", i, s.obs_start[i], s.obs_count[i], "a buffer of states stores no points");
+      else
+        in_bounds("obs_start", "obs_count", i, s.obs_start[i], s.obs_count[i], "the observation of stored " + step);
+      if (t == newest && s.flags[i] != 0)
+        fail("flags", where(i), " is ", +s.flags[i], ", expected 0: ", step, " is the newest, without an action yet");
+      const bool ended = t < newest && (s.flags[i] & 3) != 0;
+      if constexpr (CloudWidth == 0) {
+        absent("final_start", "final_count", i, s.final_start[i], s.final_count[i], "a buffer of states stores no points");
+      } else {
+        if (ended)
+          in_bounds("final_start", "final_count", i, s.final_start[i], s.final_count[i],
+                    pprl::detail::cat("the final observation of the episode that ended at ", step, " (flags ",
+                                      +s.flags[i], ")"));
+        else
+          absent("final_start", "final_count", i, s.final_start[i], s.final_count[i],
+                 t == newest ? step + " is the newest, which has no final observation"
+                             : pprl::detail::cat("no episode ended at ", step, " (flags ", +s.flags[i], ")"));
+      }
+    }
+    // the point ring's order: positions counted around the ring from the head (the oldest points come first)
+    if constexpr (CloudWidth > 0) {
+      struct Range {
+        Index key, end;
+        std::size_t i;
+        bool final;
+      };
+      std::vector<Range> ranges;
+      Index last = 0;  // where the points of the steps before end
+      for (std::int64_t t = oldest; t <= newest; ++t) {
+        ranges.clear();
+        for (int e = 0; e < E_; ++e) {
+          const auto i = static_cast<std::size_t>(slot(t) * E_ + e);
+          for (const bool final : {false, true}) {
+            const Index start = final ? s.final_start[i] : s.obs_start[i];
+            const Index count = final ? s.final_count[i] : s.obs_count[i];
+            if (count == 0) continue;
+            if (start < head && start + count > head)
+              fail(final ? "final_start" : "obs_start", where(i), " of step ", t, " crosses the point ring's head (start ",
+                   start, ", count ", count, ", head ", head, "), where the newest points end");
+            const Index key = start >= head ? start - head : start + point_capacity_ - head;
+            ranges.push_back({key, key + count, i, final});
+          }
+        }
+        std::sort(ranges.begin(), ranges.end(), [](const Range& a, const Range& b) { return a.key < b.key; });
+        const Index before = last;
+        for (const auto& r : ranges) {
+          if (r.key < last) {
+            const Index start = r.final ? s.final_start[r.i] : s.obs_start[r.i];
+            const Index count = r.final ? s.final_count[r.i] : s.obs_count[r.i];
+            fail(r.final ? "final_start" : "obs_start", where(r.i), " of step ", t, " (start ", start, ", count ", count,
+                 ", head ", head, ") ",
+                 r.key < before ? "overlaps or precedes the points of an older step in the ring"
+                                : "overlaps the points of another observation of its step");
+          }
+          last = r.end;
+        }
+      }
+    }
+    if (!Rng::valid_state(s.rng.state()))
+      fail("rng", "holds an invalid generator state (all-zero words, a flag other than 0 or 1, or a non-finite spare)");
+  }
+  /// Exchanges the buffer's contents with saved ones that check() accepted (the previous contents end up in s,
+  /// so that a restore can be undone).
+  void swap(Saved& s) noexcept {
+    using std::swap;
+    swap(states_, s.states);
+    swap(final_states_, s.final_states);
+    swap(actions_, s.actions);
+    swap(rewards_, s.rewards);
+    swap(flags_, s.flags);
+    swap(obs_start_, s.obs_start);
+    swap(obs_count_, s.obs_count);
+    swap(final_start_, s.final_start);
+    swap(final_count_, s.final_count);
+    swap(xyz_, s.xyz);
+    swap(colour_, s.colour);
+    swap(oldest_, s.counters[0]);
+    swap(newest_, s.counters[1]);
+    swap(head_, s.counters[2]);
+    swap(rng_, s.rng);
+  }
+  /// Checks saved contents and takes them (a refused state changes nothing).
+  void restore(Saved s, const std::string& source) {
+    check(s, source);
+    swap(s);
   }
 
  private:
   std::int64_t slot(std::int64_t t) const { return t % T_; }
+  // The largest newest time: absolute indices (time x num_envs + env) of the next step stay in range.
+  std::int64_t max_time() const { return std::numeric_limits<std::int64_t>::max() / E_ - 2; }
 
   template <class Get>
   void write_observations(std::int64_t t, Get&& get) {
@@ -319,19 +569,44 @@ class ReplayBuffer {
     }
   }
 
-  // Writes a cloud at the ring's head (wrapping to 0 when it does not fit before the end), dropping the oldest
-  // time slots whose points it would overwrite. t is the slot being written, which must never be dropped.
+  // Checks an observation before anything is stored: a finite state, a cloud within the memory bound with finite
+  // coordinates and colours the policy can store.
+  void check_obs(const Obs& o, const char* what, int e) const {
+    for (int k = 0; k < S; ++k)
+      require(std::isfinite(o.state[static_cast<std::size_t>(k)]), "ReplayBuffer: state value ", k, " of the ", what,
+              " of environment ", e, " is not finite");
+    if constexpr (CloudWidth > 0) {
+      const auto cloud = o.cloud.view();
+      const Index n = cloud.size();
+      require(n <= point_capacity_, "ReplayBuffer: a cloud of ", n, " points exceeds the memory bound (room for ",
+              point_capacity_, " points)");
+      require(n < std::numeric_limits<std::int32_t>::max(), "ReplayBuffer: a cloud of ", n, " points is too large");
+      for (Index p = 0; p < n; ++p) {
+        const float* src = cloud.point(p);
+        for (int k = 0; k < 3; ++k)
+          require(std::isfinite(src[k]), "ReplayBuffer: point ", p, " of the ", what, " of environment ", e,
+                  " has a non-finite coordinate ", k);
+        if constexpr (has_colour)
+          for (int k = 0; k < 3; ++k) (void)Colour::encode(src[3 + k], p, k);
+      }
+    }
+  }
+
+  // Writes a (checked) cloud at the ring's head, or at 0 when it does not fit before the end, whose unused points
+  // are then given up, dropping the oldest time slots whose points it overwrites or gives up. t is the slot being
+  // written, which must never be dropped.
   template <class V>
   std::pair<Index, Index> write_cloud(V cloud, std::int64_t t) {
     const Index n = cloud.size();
-    require(n <= point_capacity_, "ReplayBuffer: a cloud of ", n, " points exceeds the memory bound (room for ",
-            point_capacity_, " points)");
-    require(n < std::numeric_limits<std::int32_t>::max(), "ReplayBuffer: a cloud of ", n, " points is too large");
-    Index h = head_;
-    if (h + n > point_capacity_) h = 0;
-    while (oldest_ < t && slot_overlaps(oldest_, h, h + n)) drop_oldest();
-    require(!slot_overlaps(t, h, h + n), "ReplayBuffer: the memory bound (", point_capacity_,
-            " points) is too small for one step of ", E_, " environments");
+    Index h = head_, skip_lo = 0, skip_hi = 0;
+    if (h + n > point_capacity_) {
+      skip_lo = h;
+      skip_hi = point_capacity_;
+      h = 0;
+    }
+    make_room(t, h, h + n, skip_lo, skip_hi);
+    require(!slot_overlaps(t, h, h + n) && !slot_overlaps(t, skip_lo, skip_hi), "ReplayBuffer: the memory bound (",
+            point_capacity_, " points) is too small for one step of ", E_, " environments");
     const auto need = static_cast<std::size_t>(h + n);
     if (xyz_.size() < 3 * need) {
       const std::size_t grown = std::min<std::size_t>(static_cast<std::size_t>(point_capacity_),
@@ -345,15 +620,24 @@ class ReplayBuffer {
     }
     for (Index p = 0; p < n; ++p) {
       const float* src = cloud.point(p);
-      for (int k = 0; k < 3; ++k) {
-        require(std::isfinite(src[k]), "ReplayBuffer: point ", p, " has a non-finite coordinate ", k);
-        xyz_[static_cast<std::size_t>(3 * (h + p) + k)] = src[k];
-      }
+      for (int k = 0; k < 3; ++k) xyz_[static_cast<std::size_t>(3 * (h + p) + k)] = src[k];
       if constexpr (has_colour)
         for (int k = 0; k < 3; ++k) colour_[static_cast<std::size_t>(3 * (h + p) + k)] = Colour::encode(src[3 + k], p, k);
     }
     head_ = h + n;
     return {h, n};
+  }
+  // Drops the oldest slots (never t) with points in [lo, hi) or [lo2, hi2). The points are stored in the order of
+  // time around the ring, so the slots in the way are the oldest ones with points (slots without points between
+  // them go with them); the first slot with points out of the way ends the search.
+  void make_room(std::int64_t t, Index lo, Index hi, Index lo2, Index hi2) {
+    for (std::int64_t u = oldest_; u < t; ++u) {
+      if (slot_overlaps(u, lo, hi) || slot_overlaps(u, lo2, hi2)) {
+        while (oldest_ <= u) drop_oldest();
+      } else if (slot_has_points(u)) {
+        break;
+      }
+    }
   }
   bool slot_overlaps(std::int64_t t, Index lo, Index hi) const {
     if (hi <= lo) return false;
@@ -362,6 +646,14 @@ class ReplayBuffer {
       const auto i = static_cast<std::size_t>(s * E_ + e);
       if (obs_start_[i] >= 0 && obs_start_[i] < hi && obs_start_[i] + obs_count_[i] > lo) return true;
       if (final_start_[i] >= 0 && final_start_[i] < hi && final_start_[i] + final_count_[i] > lo) return true;
+    }
+    return false;
+  }
+  bool slot_has_points(std::int64_t t) const {
+    const std::int64_t s = slot(t);
+    for (int e = 0; e < E_; ++e) {
+      const auto i = static_cast<std::size_t>(s * E_ + e);
+      if (obs_count_[i] > 0 || final_count_[i] > 0) return true;
     }
     return false;
   }

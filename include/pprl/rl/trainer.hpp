@@ -14,7 +14,10 @@
 #include <fstream>
 #include <functional>
 #include <optional>
+#include <span>
 #include <string>
+#include <type_traits>
+#include <vector>
 
 #include "pprl/rl/checkpoint.hpp"
 #include "pprl/rl/evaluation.hpp"
@@ -23,7 +26,7 @@
 namespace pprl::rl {
 
 /// The loop's settings (environment steps count every environment's step). The defaults are the reference's
-/// PPRL run (spec reference.md section 6): 1 M steps, 10,000 warm-up steps acting with a fixed std of 0.75,
+/// PPRL run (docs/reference.md section 6): 1 M steps, 10,000 warm-up steps acting with a fixed std of 0.75,
 /// batch 512 at a replay ratio of 64 (0.125 updates per step), 100 stochastic evaluation episodes every 20,000
 /// steps. Small tasks set their own (examples/train_pendulum.cpp uses the zoo's Pendulum settings).
 struct TrainerConfig {
@@ -36,7 +39,10 @@ struct TrainerConfig {
   std::int64_t eval_every = 20000;     ///< environment steps between evaluations (0: only at the end)
   int eval_episodes = 100;
   bool eval_deterministic = false;     ///< false: sampled actions, as the reference; true: tanh(mean)
-  std::uint64_t eval_seed = 1000000;   ///< evaluation episodes are seeded eval_seed, eval_seed + 1, ...
+  /// evaluation episodes are seeded eval_seed, eval_seed + 1, ...; 0: evaluation_seed(seed, 0) (environment.hpp:
+  /// apart from the training episodes, and different for every run seed); the same episodes at every evaluation
+  /// of a run, so that its learning curve compares like with like
+  std::uint64_t eval_seed = 0;
   std::int64_t log_every = 1000;       ///< environment steps per loss-CSV row and plain progress line
   std::string eval_csv, loss_csv;      ///< empty: no file
   std::string checkpoint_dir;          ///< empty: no checkpoints
@@ -138,9 +144,10 @@ class Trainer {
     // mode too) are restored afterwards, so a run with more or fewer evaluations trains identically
     std::vector<std::array<std::uint64_t, 6>> saved;
     agent.for_each_rng([&](const std::string&, Rng& r) { saved.push_back(r.state()); });
-    Rng noise(config.eval_seed ^ 0x5EED);
+    const std::uint64_t eval_seed = config.eval_seed != 0 ? config.eval_seed : evaluation_seed(config.seed, 0);
+    Rng noise(eval_seed ^ 0x5EED);
     const ActMode mode = config.eval_deterministic ? ActMode::deterministic : ActMode::stochastic;
-    auto res = evaluate<Env>(make_eval_env, config.eval_episodes, config.eval_seed,
+    auto res = evaluate<Env>(make_eval_env, config.eval_episodes, eval_seed,
                              [&](const auto& obs, nn::Out<float> a) { agent.act(obs, a, mode, noise); });
     std::size_t k = 0;
     agent.for_each_rng([&](const std::string&, Rng& r) { r.set_state(saved[k++]); });
@@ -148,7 +155,8 @@ class Trainer {
     last_eval_step_ = env_steps;
     if (eval_file_.is_open()) {
       eval_file_ << env_steps << ',' << agent.updates << ',' << elapsed() << ',' << res.ret.mean << ',' << res.ret.low
-                 << ',' << res.ret.high << ',' << res.success.mean << ',' << res.returns.size() << '\n';
+                 << ',' << res.ret.high << ',' << res.success.mean << ',' << res.returns.size() << ','
+                 << res.success.low << ',' << res.success.high << '\n';
       eval_file_.flush();
     }
     if (config.progress) {
@@ -183,42 +191,93 @@ class Trainer {
                    {"updates", std::to_string(agent.updates)}, {"replay", with_replay ? "yes" : "no"}});
   }
 
-  /// Restores a training state (everything is checked before anything changes). Without a saved replay buffer
-  /// the environments restart their episodes.
+  /// Restores a training state. Everything is checked before anything changes (the counters, the generators, the
+  /// agent's values, the replay buffer's invariants and the environments' saved layout): a damaged or foreign file
+  /// is an IoError naming the tensor, and the trainer, the agent, the buffer and the environments stay as they
+  /// were. Without a saved replay buffer, or without saved environments, the environments restart their episodes.
   void load_state(const std::filesystem::path& path) {
     const auto st = io::SafeTensors::load(path);
-    detail::require_tensor(st, "trainer.counters", 3);
-    detail::require_tensor(st, "trainer.debt", 1);
-    const Rng act = detail::read_rng(st, "trainer.act_rng");
-    const bool with_replay = st.contains("replay.counters");
-    restore_agent(agent, st, /*check_only=*/true);
-    if (with_replay) restore_replay(replay, st, true);
-    restore_agent(agent, st, false);
+    const std::string& src = st.source();
+    // check
+    detail::require_tensor_of<std::int64_t>(st, "trainer.counters", 3);
     const auto c = st.get<std::int64_t>("trainer.counters");
+    require<IoError>(c[0] >= 0 && c[0] <= detail::max_count, src, ": tensor 'trainer.counters' entry 0 (environment "
+                     "steps) is ", c[0], ", outside [0, 2^62]");
+    require<IoError>(c[1] >= 0 && c[1] <= detail::max_count, src, ": tensor 'trainer.counters' entry 1 (episodes) is ",
+                     c[1], ", outside [0, 2^62]");
+    require<IoError>(c[2] == 0 || c[2] == 1, src, ": tensor 'trainer.counters' entry 2 (started) is ", c[2],
+                     ", expected 0 or 1");
+    detail::require_tensor_of<double>(st, "trainer.debt", 1);
+    const double debt = st.get<double>("trainer.debt")[0];
+    require<IoError>(debt >= 0.0 && debt < 1.0, src, ": tensor 'trainer.debt' is ", debt,
+                     ", outside [0, 1) (the fraction of an update carried over)");
+    const Rng act = detail::read_rng(st, "trainer.act_rng");
+    restore_agent(agent, st, /*check_only=*/true);
+    const bool with_replay = st.contains("replay.counters");
+    typename ReplayT::Saved saved;
+    if (with_replay) {
+      saved = read_replay(replay, st);
+      require<IoError>(c[2] == 0 || saved.counters[1] >= 0, src, ": tensor 'trainer.counters' says the run had "
+                       "started, but the saved replay buffer has not");
+    }
+    [[maybe_unused]] bool restore_envs = false;
+    std::vector<double> env_state;
+    if constexpr (CheckpointableEnvironment<Env>) {
+      if (with_replay && c[2] != 0 && st.contains("envs.state")) {
+        detail::require_tensor_of<double>(st, "envs.state", -1);
+        env_state = st.get<double>("envs.state");
+        detail::check_vector_env_state(env_state, envs.size(), src);
+        restore_envs = true;
+      }
+    }
+    // change: the replay buffer first (a swap, undone if the environments refuse their states), the environments
+    // (on a copy where they can be copied), then what cannot fail any more
+    if (with_replay) replay.swap(saved);
+    if constexpr (CheckpointableEnvironment<Env>) {
+      if (restore_envs) {
+        try {
+          load_envs(env_state, replay.newest_observations());
+        } catch (...) {
+          replay.swap(saved);
+          throw;
+        }
+      }
+    }
+    restore_agent(agent, st, /*check_only=*/false);
     env_steps = c[0];
     episodes_ = c[1];
-    debt_ = st.get<double>("trainer.debt")[0];
+    debt_ = debt;
     act_rng_ = act;
     if (with_replay) {
-      restore_replay(replay, st, false);
-      replay_started_ = c[2] != 0;
-      started_ = c[2] != 0;
-      if constexpr (CheckpointableEnvironment<Env>) {
-        if (started_ && st.contains("envs.state")) {
-          const auto s = st.get<double>("envs.state");
-          envs.load_state(s, replay.newest_observations());
-        } else if (started_) {
-          started_ = false;
-        }
-      } else {
-        started_ = false;
-      }
+      replay_started_ = replay.started();
+      started_ = restore_envs;
     }
     resumed_ = true;
   }
 
  private:
   using Clock = std::chrono::steady_clock;
+
+  // Restores the environments' saved states with the given current observations; when an environment refuses its
+  // state, the vector stays as it was (loaded on a copy, or put back from its own saved state).
+  void load_envs(std::span<const double> s, std::vector<Obs> observations)
+    requires CheckpointableEnvironment<Env>
+  {
+    if constexpr (std::is_copy_constructible_v<VectorEnv<Env>> && std::is_move_assignable_v<VectorEnv<Env>>) {
+      VectorEnv<Env> trial(envs);
+      trial.load_state(s, std::move(observations));
+      envs = std::move(trial);
+    } else {
+      const auto before = envs.save_state();
+      auto current = current_observations();
+      try {
+        envs.load_state(s, std::move(observations));
+      } catch (...) {
+        envs.load_state(before, std::move(current));
+        throw;
+      }
+    }
+  }
   bool crossed(std::int64_t before, std::int64_t every) const { return before / every != env_steps / every; }
   double elapsed() const { return std::chrono::duration<double>(Clock::now() - start_).count(); }
 
@@ -235,7 +294,8 @@ class Trainer {
       const bool fresh = !resumed_ || !std::filesystem::exists(config.eval_csv);
       eval_file_.open(config.eval_csv, std::ios::out | mode);
       require<IoError>(eval_file_.good(), "Trainer: cannot write ", config.eval_csv);
-      if (fresh) eval_file_ << "env_steps,updates,wall_seconds,mean_return,return_ci_low,return_ci_high,success_rate,episodes\n";
+      if (fresh) eval_file_ << "env_steps,updates,wall_seconds,mean_return,return_ci_low,return_ci_high,success_rate,episodes,"
+                               "success_ci_low,success_ci_high\n";
     }
     if (!config.loss_csv.empty() && !loss_file_.is_open()) {
       const bool fresh = !resumed_ || !std::filesystem::exists(config.loss_csv);

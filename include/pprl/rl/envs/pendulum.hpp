@@ -6,6 +6,7 @@
 // angular velocity as the only state. The action is in [-1, 1] and scaled to the torque range.
 #include <algorithm>
 #include <array>
+#include <bit>
 #include <cmath>
 #include <numbers>
 #include <span>
@@ -46,6 +47,15 @@ struct PendulumDynamics {
     return -cost;
   }
   bool truncated() const { return steps >= max_steps; }
+  /// Checks a saved (theta, theta_dot, steps) and the saved generator words before anything changes (IoError).
+  static void check_saved(std::span<const double> s, std::span<const double> rng_words, const char* who) {
+    require<IoError>(std::isfinite(s[0]) && std::isfinite(s[1]), who, ": the saved angle or angular velocity is not finite");
+    require<IoError>(s[2] >= 0.0 && s[2] <= 1e9 && std::floor(s[2]) == s[2], who, ": the saved step count ", s[2],
+                     " is not a count in [0, 1e9]");
+    std::array<std::uint64_t, 6> st{};
+    for (std::size_t i = 0; i < 6; ++i) st[i] = std::bit_cast<std::uint64_t>(rng_words[i]);
+    require<IoError>(Rng::valid_state(st), who, ": the saved generator state is not valid");
+  }
 };
 
 /// Pendulum-v1: observation [cos theta, sin theta, theta_dot].
@@ -74,6 +84,7 @@ class Pendulum {
   }
   void load_state(std::span<const double> s) {
     require<IoError>(s.size() == 9, "Pendulum::load_state: expected 9 values, got ", s.size());
+    PendulumDynamics::check_saved(s, s.subspan(3, 6), "Pendulum::load_state");
     dyn_.theta = s[0];
     dyn_.theta_dot = s[1];
     dyn_.steps = static_cast<int>(s[2]);
@@ -140,6 +151,9 @@ class PointCloudPendulum {
   }
   void load_state(std::span<const double> s) {
     require<IoError>(s.size() == 3 + 3 + 9 + 6, "PointCloudPendulum::load_state: expected 21 values, got ", s.size());
+    PendulumDynamics::check_saved(s, s.subspan(15, 6), "PointCloudPendulum::load_state");
+    for (std::size_t i = 3; i < 15; ++i)
+      require<IoError>(std::isfinite(s[i]), "PointCloudPendulum::load_state: the saved camera pose is not finite");
     dyn_.theta = s[0];
     dyn_.theta_dot = s[1];
     dyn_.steps = static_cast<int>(s[2]);
