@@ -9,9 +9,10 @@ if(PPRL_SANITIZE)
   target_link_options(pprl_dart_flags INTERFACE -fsanitize=${_pprl_san})
 endif()
 
+find_package(PNG REQUIRED)  # pictures.hpp writes PNG through libpng
 add_library(pprl_dart STATIC camera.cpp tasks.cpp)
 target_include_directories(pprl_dart PUBLIC ${CMAKE_CURRENT_SOURCE_DIR})
-target_link_libraries(pprl_dart PUBLIC pprl::pprl PRIVATE dart dart-collision-bullet pprl_dart_flags)
+target_link_libraries(pprl_dart PUBLIC pprl::pprl PNG::PNG PRIVATE dart dart-collision-bullet pprl_dart_flags)
 target_compile_features(pprl_dart PUBLIC cxx_std_20)
 
 foreach(prog train evaluate look)

@@ -1,7 +1,7 @@
 #pragma once
 // Files for people to look at: a point cloud as an ASCII PLY (Open3D, MeshLab, CloudCompare open it), a cloud
 // rendered to a PNG picture (an oblique view, points splatted with a depth buffer), and a learning curve as SVG
-// from the trainer's eval.csv. PNG is written uncompressed (stored deflate blocks), so no zlib is needed.
+// from the trainer's eval.csv. PNG through libpng (Debian libpng-dev, which DART's own dependencies bring).
 #include <algorithm>
 #include <array>
 #include <cmath>
@@ -12,6 +12,8 @@
 #include <sstream>
 #include <string>
 #include <vector>
+
+#include <png.h>
 
 #include "pprl/core/error.hpp"
 
@@ -32,80 +34,17 @@ inline void write_ply(const std::filesystem::path& path, const float* points, st
   require<IoError>(f.good(), "write_ply: writing ", path.string(), " failed");
 }
 
-namespace detail {
-inline std::uint32_t crc32(const unsigned char* data, std::size_t n, std::uint32_t crc = 0) {
-  static const auto table = [] {
-    std::array<std::uint32_t, 256> t{};
-    for (std::uint32_t i = 0; i < 256; ++i) {
-      std::uint32_t c = i;
-      for (int k = 0; k < 8; ++k) c = (c & 1) ? 0xEDB88320u ^ (c >> 1) : c >> 1;
-      t[i] = c;
-    }
-    return t;
-  }();
-  crc = ~crc;
-  for (std::size_t i = 0; i < n; ++i) crc = table[(crc ^ data[i]) & 0xFF] ^ (crc >> 8);
-  return ~crc;
-}
-inline void put32(std::vector<unsigned char>& v, std::uint32_t x) {
-  for (int s = 24; s >= 0; s -= 8) v.push_back(static_cast<unsigned char>(x >> s));
-}
-inline void png_chunk(std::ofstream& f, const char* type, const std::vector<unsigned char>& data) {
-  std::vector<unsigned char> c;
-  put32(c, static_cast<std::uint32_t>(data.size()));
-  c.insert(c.end(), type, type + 4);
-  c.insert(c.end(), data.begin(), data.end());
-  std::vector<unsigned char> crc;
-  put32(crc, crc32(c.data() + 4, c.size() - 4));
-  c.insert(c.end(), crc.begin(), crc.end());
-  f.write(reinterpret_cast<const char*>(c.data()), static_cast<std::streamsize>(c.size()));
-}
-}  // namespace detail
-
-/// Writes an 8-bit RGB image (row-major, 3 bytes per pixel) as a PNG file.
+/// Writes an 8-bit RGB image (row-major, 3 bytes per pixel) as a PNG file, through libpng.
 inline void write_png(const std::filesystem::path& path, int width, int height, const std::vector<unsigned char>& rgb) {
   require(width > 0 && height > 0 && rgb.size() == static_cast<std::size_t>(width) * height * 3,
           "write_png: expected ", width, " x ", height, " x 3 bytes, got ", rgb.size());
-  std::ofstream f(path, std::ios::binary);
-  require<IoError>(f.good(), "write_png: cannot write ", path.string());
-  const unsigned char sig[8] = {0x89, 'P', 'N', 'G', '\r', '\n', 0x1A, '\n'};
-  f.write(reinterpret_cast<const char*>(sig), 8);
-  std::vector<unsigned char> ihdr;
-  detail::put32(ihdr, static_cast<std::uint32_t>(width));
-  detail::put32(ihdr, static_cast<std::uint32_t>(height));
-  ihdr.insert(ihdr.end(), {8, 2, 0, 0, 0});  // 8 bits, RGB, deflate, no filter method, no interlace
-  detail::png_chunk(f, "IHDR", ihdr);
-  // the raw scanlines (filter byte 0 each) in stored deflate blocks, zlib-wrapped with an Adler-32
-  std::vector<unsigned char> raw;
-  const std::size_t row = static_cast<std::size_t>(width) * 3;
-  for (int y = 0; y < height; ++y) {
-    raw.push_back(0);
-    raw.insert(raw.end(), rgb.begin() + static_cast<std::ptrdiff_t>(y * row),
-               rgb.begin() + static_cast<std::ptrdiff_t>((y + 1) * row));
-  }
-  std::vector<unsigned char> z{0x78, 0x01};
-  for (std::size_t pos = 0; pos < raw.size() || pos == 0;) {
-    const std::size_t len = std::min<std::size_t>(65535, raw.size() - pos);
-    const bool last = pos + len >= raw.size();
-    z.push_back(last ? 1 : 0);
-    z.push_back(static_cast<unsigned char>(len & 0xFF));
-    z.push_back(static_cast<unsigned char>(len >> 8));
-    z.push_back(static_cast<unsigned char>(~len & 0xFF));
-    z.push_back(static_cast<unsigned char>((~len >> 8) & 0xFF));
-    z.insert(z.end(), raw.begin() + static_cast<std::ptrdiff_t>(pos),
-             raw.begin() + static_cast<std::ptrdiff_t>(pos + len));
-    pos += len;
-    if (last) break;
-  }
-  std::uint32_t a = 1, b = 0;
-  for (unsigned char c : raw) {
-    a = (a + c) % 65521;
-    b = (b + a) % 65521;
-  }
-  detail::put32(z, (b << 16) | a);
-  detail::png_chunk(f, "IDAT", z);
-  detail::png_chunk(f, "IEND", {});
-  require<IoError>(f.good(), "write_png: writing ", path.string(), " failed");
+  png_image image{};
+  image.version = PNG_IMAGE_VERSION;
+  image.width = static_cast<png_uint_32>(width);
+  image.height = static_cast<png_uint_32>(height);
+  image.format = PNG_FORMAT_RGB;
+  if (!png_image_write_to_file(&image, path.c_str(), 0, rgb.data(), 0, nullptr))
+    throw IoError(pprl::detail::cat("write_png: cannot write ", path.string(), ": ", image.message));
 }
 
 /// Renders n points (6 floats each) seen obliquely (azimuth and elevation in radians) onto a size x size

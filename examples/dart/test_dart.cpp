@@ -481,65 +481,32 @@ TEST_CASE("contacts and joint limits hold: the fingertip stays above the floor, 
   }
 }
 
-TEST_CASE("the PNG writer: checksums, chunks and the stored pixels; PLY: header and vertices") {
+TEST_CASE("the PNG writer: a file libpng reads back to the same pixels; PLY: header and vertices") {
   using namespace pprl::dart_env;
-  const std::string nine = "123456789";
-  CHECK(detail::crc32(reinterpret_cast<const unsigned char*>(nine.data()), nine.size()) == 0xCBF43926u);
-  const int w = 300, h = 250;  // 75,250 bytes of scanlines: two stored deflate blocks
+  const int w = 300, h = 250;
   std::vector<unsigned char> rgb(static_cast<std::size_t>(w) * h * 3);
   for (std::size_t i = 0; i < rgb.size(); ++i) rgb[i] = static_cast<unsigned char>((i * 7 + i / 3) & 0xFF);
-  const auto path = std::filesystem::temp_directory_path() / "pprl_test_picture.png";
+  const auto path = std::filesystem::temp_directory_path() / ("pprl_test_picture_" + std::to_string(::getpid()) + ".png");
   write_png(path, w, h, rgb);
-  std::ifstream f(path, std::ios::binary);
-  const std::vector<unsigned char> png((std::istreambuf_iterator<char>(f)), std::istreambuf_iterator<char>());
-  REQUIRE(png.size() > rgb.size());
-  const unsigned char signature[8] = {0x89, 'P', 'N', 'G', '\r', '\n', 0x1A, '\n'};
-  CHECK(std::equal(png.begin(), png.begin() + 8, signature));
-  // walk the chunks: every CRC must match; collect IDAT
-  std::size_t pos = 8;
-  std::vector<unsigned char> idat;
-  std::vector<std::string> types;
-  auto be32 = [&](std::size_t p) {
-    return (std::uint32_t(png[p]) << 24) | (std::uint32_t(png[p + 1]) << 16) | (std::uint32_t(png[p + 2]) << 8) |
-           std::uint32_t(png[p + 3]);
-  };
-  while (pos + 12 <= png.size()) {
-    const std::uint32_t len = be32(pos);
-    types.emplace_back(png.begin() + static_cast<std::ptrdiff_t>(pos + 4), png.begin() + static_cast<std::ptrdiff_t>(pos + 8));
-    CHECK(be32(pos + 8 + len) == detail::crc32(png.data() + pos + 4, len + 4));
-    if (types.back() == "IHDR") {
-      CHECK(be32(pos + 8) == std::uint32_t(w));
-      CHECK(be32(pos + 12) == std::uint32_t(h));
-    }
-    if (types.back() == "IDAT") idat.insert(idat.end(), png.begin() + static_cast<std::ptrdiff_t>(pos + 8),
-                                            png.begin() + static_cast<std::ptrdiff_t>(pos + 8 + len));
-    pos += 12 + len;
+  {
+    std::ifstream f(path, std::ios::binary);
+    const std::vector<unsigned char> png((std::istreambuf_iterator<char>(f)), std::istreambuf_iterator<char>());
+    const unsigned char signature[8] = {0x89, 'P', 'N', 'G', '\r', '\n', 0x1A, '\n'};
+    REQUIRE(png.size() > 8);
+    CHECK(std::equal(png.begin(), png.begin() + 8, signature));
   }
-  CHECK(pos == png.size());
-  CHECK(types == std::vector<std::string>{"IHDR", "IDAT", "IEND"});
-  // inflate the stored blocks, then compare the scanlines (filter byte 0 each) and the Adler-32
-  REQUIRE(idat.size() > 6);
-  std::vector<unsigned char> raw;
-  std::size_t p = 2;
-  for (;;) {
-    const bool last = idat[p] & 1;
-    const std::size_t len = idat[p + 1] | (std::size_t(idat[p + 2]) << 8);
-    CHECK((len ^ (idat[p + 3] | (std::size_t(idat[p + 4]) << 8))) == 0xFFFF);
-    raw.insert(raw.end(), idat.begin() + static_cast<std::ptrdiff_t>(p + 5), idat.begin() + static_cast<std::ptrdiff_t>(p + 5 + len));
-    p += 5 + len;
-    if (last) break;
-  }
-  REQUIRE(raw.size() == static_cast<std::size_t>(h) * (3 * w + 1));
-  for (int y = 0; y < h; ++y) {
-    CHECK(raw[static_cast<std::size_t>(y) * (3 * w + 1)] == 0);
-    CHECK(std::equal(rgb.begin() + y * 3 * w, rgb.begin() + (y + 1) * 3 * w,
-                     raw.begin() + static_cast<std::ptrdiff_t>(y * (3 * w + 1) + 1)));
-  }
-  std::uint32_t a = 1, b = 0;
-  for (unsigned char c : raw) a = (a + c) % 65521, b = (b + a) % 65521;
-  CHECK(((std::uint32_t(idat[p]) << 24) | (std::uint32_t(idat[p + 1]) << 16) | (std::uint32_t(idat[p + 2]) << 8) |
-         idat[p + 3]) == ((b << 16) | a));
+  png_image image{};
+  image.version = PNG_IMAGE_VERSION;
+  REQUIRE(png_image_begin_read_from_file(&image, path.c_str()) != 0);
+  CHECK(image.width == std::uint32_t(w));
+  CHECK(image.height == std::uint32_t(h));
+  image.format = PNG_FORMAT_RGB;
+  std::vector<unsigned char> back(PNG_IMAGE_SIZE(image));
+  REQUIRE(png_image_finish_read(&image, nullptr, back.data(), 0, nullptr) != 0);
+  CHECK(back == rgb);
+  std::filesystem::remove(path);
   CHECK_THROWS_AS(write_png(path, w, h, std::vector<unsigned char>(5)), pprl::InvalidArgument);
+  CHECK_THROWS_AS(write_png("/nonexistent-dir/x.png", w, h, rgb), pprl::IoError);
 
   const float pts[12] = {0.5f, -1.0f, 2.0f, 1.0f, 0.0f, 0.5f, 0, 0, 0, 0.2f, 0.4f, 0.6f};
   const auto ply = std::filesystem::temp_directory_path() / "pprl_test_cloud.ply";
