@@ -20,6 +20,8 @@
 #include <string>
 #include <vector>
 
+#include <CLI/CLI.hpp>
+
 #include "agents.hpp"
 #include "pprl/nn/frozen.hpp"
 
@@ -44,31 +46,17 @@ std::map<std::string, std::string> read_conf(const std::filesystem::path& dir) {
   return kv;
 }
 
-template <class T, class Parse>
-T option_value(const std::string& name, const std::string& text, Parse&& parse) {
+std::uint64_t seed_value(const std::string& where, const std::string& text) {
+  std::size_t used = 0;
+  std::uint64_t v = 0;
   try {
-    std::size_t used = 0;
-    const T v = parse(text, &used);
-    if (used == text.size()) return v;
+    v = std::stoull(text, &used);
   } catch (const std::exception&) {
+    used = 0;
   }
-  throw InvalidArgument(pprl::detail::cat(name, ": '", text, "' is not a valid value"));
-}
-int int_option(const std::string& name, const std::string& text) {
-  return option_value<int>(name, text, [](const std::string& s, std::size_t* n) { return std::stoi(s, n); });
-}
-std::uint64_t seed_option(const std::string& name, const std::string& text) {
-  require(!text.empty() && text[0] != '-', name, ": '", text, "' is not a valid value");
-  return option_value<std::uint64_t>(name, text,
-                                     [](const std::string& s, std::size_t* n) { return std::stoull(s, n); });
-}
-
-void usage(std::FILE* to) {
-  std::fprintf(to,
-               "usage: evaluate [--geometry train|held_out] [--episodes N] [--stochastic] [--csv FILE] RUN_DIR...\n"
-               "       evaluate --policy random|zero --task reach|push|open_drawer [--runs N] [--seed S]\n"
-               "                [--geometry train|held_out] [--episodes N] [--camera PIXELS] [--max-points N]\n"
-               "                [--frame world|base|camera] [--csv FILE]\n");
+  require<IoError>(!text.empty() && text[0] != '-' && used == text.size(), where, ": '", text,
+                   "' is not a seed (an unsigned integer)");
+  return v;
 }
 
 struct RunResult {
@@ -84,36 +72,32 @@ int main(int argc, char** argv) try {
   int episodes = 50, baseline_runs = 3, camera = 48, max_points = 0;
   std::uint64_t first_seed = 0;
   bool stochastic = false;
-  std::string policy = "trained", task_arg, frame = "base", csv;
+  std::string policy = "trained", task_arg, frame = "base", csv, geometry_name = "held_out";
   std::vector<std::filesystem::path> dirs;
-  for (int i = 1; i < argc; ++i) {
-    const std::string k = argv[i];
-    auto value = [&]() -> std::string {
-      require(i + 1 < argc, k, " needs a value");
-      return argv[++i];
-    };
-    if (k == "--geometry") geometry = parse_geometry(value());
-    else if (k == "--episodes") episodes = int_option(k, value());
-    else if (k == "--seed") first_seed = seed_option(k, value());
-    else if (k == "--runs") baseline_runs = int_option(k, value());
-    else if (k == "--policy") policy = value();
-    else if (k == "--task") task_arg = value();
-    else if (k == "--camera") camera = int_option(k, value());
-    else if (k == "--max-points") max_points = int_option(k, value());
-    else if (k == "--frame") frame = value();
-    else if (k == "--csv") csv = value();
-    else if (k == "--stochastic") stochastic = true;
-    else if (k == "--help" || k == "-h") {
-      usage(stdout);
-      return 0;
-    } else if (k.rfind("--", 0) == 0) {
-      std::fprintf(stderr, "evaluate: unknown option '%s'\n", k.c_str());
-      usage(stderr);
-      return 2;
-    } else {
-      dirs.emplace_back(k);
-    }
+  CLI::App app{"Evaluates trained agents (run folders of train) or the random / zero-action baselines on a DART "
+               "task.", "evaluate"};
+  app.add_option("runs", dirs, "run folders of train (with --policy trained)");
+  app.add_option("--policy", policy, "trained, random or zero")->check(CLI::IsMember({"trained", "random", "zero"}));
+  app.add_option("--geometry", geometry_name, "train or held_out")
+      ->check(CLI::IsMember({"train", "held_out", "held-out", "heldout"}));
+  app.add_option("--episodes", episodes, "episodes per run")->check(CLI::Range(1, 1000000000));
+  app.add_flag("--stochastic", stochastic, "sampled actions instead of tanh(mean)");
+  app.add_option("--csv", csv, "also write one row per run to this file");
+  app.add_option("--task", task_arg, "the task of a baseline: reach, push or open_drawer")
+      ->check(CLI::IsMember({"reach", "push", "open_drawer", "drawer"}));
+  app.add_option("--runs", baseline_runs, "baseline runs")->check(CLI::Range(1, 1000000000));
+  app.add_option("--seed", first_seed, "the first baseline run's seed (the others follow)");
+  app.add_option("--camera", camera, "a baseline's camera resolution")->check(CLI::Range(1, 1024));
+  app.add_option("--max-points", max_points, "a baseline's scene points (default: the task's)")
+      ->check(CLI::Range(0, 1000000000));
+  app.add_option("--frame", frame, "a baseline's frame: world, base or camera")
+      ->check(CLI::IsMember({"world", "base", "camera"}));
+  try {
+    app.parse(argc, argv);
+  } catch (const CLI::ParseError& e) {
+    return app.exit(e);  // --help prints the usage and exits 0; a bad value names its option, exit 2
   }
+  geometry = parse_geometry(geometry_name);
   require(episodes > 0, "--episodes must be positive, got ", episodes);
   require(policy == "trained" || policy == "random" || policy == "zero", "--policy: '", policy,
           "' is not one of trained, random, zero");
@@ -156,7 +140,7 @@ int main(int argc, char** argv) try {
       const auto conf = read_conf(dir);
       if (task.empty()) task = conf.at("task");
       require(conf.at("task") == task, dir.string(), " is a run of ", conf.at("task"), ", not ", task);
-      const std::uint64_t run_seed = seed_option(dir.string() + "/run.conf seed", conf.at("seed"));
+      const std::uint64_t run_seed = seed_value((dir / "run.conf").string() + " seed", conf.at("seed"));
       EnvOptions opt;
       opt.task = parse_task(conf.at("task"));
       opt.geometry = geometry;

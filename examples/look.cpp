@@ -7,6 +7,8 @@
 #include <cstdio>
 #include <string>
 
+#include <CLI/CLI.hpp>
+
 #include "pictures.hpp"
 #include "pprl/core/random.hpp"
 #include "tasks.hpp"
@@ -19,25 +21,26 @@ int main(int argc, char** argv) try {
   std::uint64_t seed = 0;
   int steps = 0, camera = 48;
   std::string out = "look";
-  for (int i = 1; i < argc; ++i) {
-    const std::string k = argv[i];
-    if (i + 1 >= argc) {
-      std::fprintf(stderr, "usage: look [--task T] [--seed S] [--steps N] [--camera PIXELS] [--geometry G] [--frame F] [--out PREFIX]\n");
-      return 2;
-    }
-    const std::string v = argv[++i];
-    if (k == "--task") opt.task = parse_task(v);
-    else if (k == "--seed") seed = std::stoull(v);
-    else if (k == "--steps") steps = std::stoi(v);
-    else if (k == "--camera") camera = std::stoi(v);
-    else if (k == "--geometry") opt.geometry = parse_geometry(v);
-    else if (k == "--frame") opt.frame = parse_frame(v);
-    else if (k == "--out") out = v;
-    else {
-      std::fprintf(stderr, "look: unknown option '%s'\n", k.c_str());
-      return 2;
-    }
+  std::string task = "reach", geometry = "train", frame = "base";
+  CLI::App app{"Writes what an agent sees in a DART task: the observation cloud and the cameras' raw points, as PLY "
+               "and PNG.", "look"};
+  app.add_option("--task", task, "reach, push or open_drawer")
+      ->check(CLI::IsMember({"reach", "push", "open_drawer", "drawer"}));
+  app.add_option("--seed", seed, "the episode's seed");
+  app.add_option("--steps", steps, "random steps before the picture")->check(CLI::Range(0, 1000000000));
+  app.add_option("--camera", camera, "camera resolution (pixels per side)")->check(CLI::Range(1, 1024));
+  app.add_option("--geometry", geometry, "train or held_out")
+      ->check(CLI::IsMember({"train", "held_out", "held-out", "heldout"}));
+  app.add_option("--frame", frame, "world, base or camera")->check(CLI::IsMember({"world", "base", "camera"}));
+  app.add_option("--out", out, "the files' prefix: PREFIX_obs.ply, PREFIX_obs.png, PREFIX_raw.ply, PREFIX_raw.png");
+  try {
+    app.parse(argc, argv);
+  } catch (const CLI::ParseError& e) {
+    return app.exit(e);
   }
+  opt.task = parse_task(task);
+  opt.geometry = parse_geometry(geometry);
+  opt.frame = parse_frame(frame);
   opt.camera_width = opt.camera_height = camera;
   DartEnv env(opt);
   auto obs = env.reset(seed);

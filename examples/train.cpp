@@ -14,6 +14,8 @@
 #include <fstream>
 #include <string>
 
+#include <CLI/CLI.hpp>
+
 #include "agents.hpp"
 #include "pictures.hpp"
 
@@ -32,50 +34,37 @@ struct Args {
   std::int64_t warmup = -1;
 };
 
-[[noreturn]] void usage(int code) {
-  std::fprintf(code ? stderr : stdout,
-               "usage: train [--task reach|push|open_drawer] [--encoder pprl|aux|pointnet] [--steps N] [--seed S]\n"
-               "             [--out DIR] [--resume] [--envs N] [--camera PIXELS] [--max-points N] [--frame world|base|camera]\n"
-               "             [--warmup N] [--eval-episodes N] [--eval-every N] [--checkpoint-every N] [--precision fp32|bf16]\n"
-               "             [--quiet]\n");
-  std::exit(code);
-}
-
 Args parse(int argc, char** argv) {
   Args a;
-  for (int i = 1; i < argc; ++i) {
-    const std::string k = argv[i];
-    auto value = [&]() -> std::string {
-      if (i + 1 >= argc) {
-        std::fprintf(stderr, "train: %s needs a value\n", k.c_str());
-        usage(2);
-      }
-      return argv[++i];
-    };
-    if (k == "--task") a.task = value();
-    else if (k == "--encoder") a.encoder = value();
-    else if (k == "--steps") a.steps = std::stoll(value());
-    else if (k == "--seed") a.seed = std::stoull(value());
-    else if (k == "--out") a.out = value();
-    else if (k == "--resume") a.resume = true;
-    else if (k == "--quiet") a.quiet = true;
-    else if (k == "--envs") a.envs = std::stoi(value());
-    else if (k == "--camera") a.camera = std::stoi(value());
-    else if (k == "--max-points") a.max_points = std::stoi(value());
-    else if (k == "--frame") a.frame = value();
-    else if (k == "--warmup") a.warmup = std::stoll(value());
-    else if (k == "--eval-episodes") a.eval_episodes = std::stoi(value());
-    else if (k == "--eval-every") a.eval_every = std::stoll(value());
-    else if (k == "--checkpoint-every") a.checkpoint_every = std::stoll(value());
-    else if (k == "--precision") pprl::nn::set_matmul_precision(pprl::nn::parse_matmul_precision(value()));
-    else if (k == "--help" || k == "-h") usage(0);
-    else {
-      std::fprintf(stderr, "train: unknown option '%s'\n", k.c_str());
-      usage(2);
-    }
+  CLI::App app{"Trains SAC with a point-cloud encoder on a DART task (examples/dart).", "train"};
+  app.add_option("--task", a.task, "reach, push or open_drawer")
+      ->check(CLI::IsMember({"reach", "push", "open_drawer", "drawer"}));
+  app.add_option("--encoder", a.encoder, "pprl, aux (PPRL+Aux) or pointnet")
+      ->check(CLI::IsMember({"pprl", "aux", "pointnet"}));
+  app.add_option("--steps", a.steps, "environment steps (default: the task's budget)")->check(CLI::Range(0, 1000000000));
+  app.add_option("--seed", a.seed, "the run's seed");
+  app.add_option("--out", a.out, "the run's folder (default runs/TASK-ENCODER-sSEED)");
+  app.add_flag("--resume", a.resume, "continue from OUT/training_state.safetensors");
+  app.add_flag("--quiet", a.quiet, "no progress display");
+  app.add_option("--envs", a.envs, "environments stepped together")->check(CLI::Range(1, 1000000000));
+  app.add_option("--camera", a.camera, "camera resolution (pixels per side)")->check(CLI::Range(1, 1024));
+  app.add_option("--max-points", a.max_points, "scene points kept (default: the task's)")->check(CLI::Range(0, 1000000000));
+  app.add_option("--frame", a.frame, "world, base or camera")->check(CLI::IsMember({"world", "base", "camera"}));
+  app.add_option("--warmup", a.warmup, "uniform-action steps before the first update")->check(CLI::Range(0, 1000000000));
+  app.add_option("--eval-episodes", a.eval_episodes, "episodes per evaluation")->check(CLI::Range(1, 1000000000));
+  app.add_option("--eval-every", a.eval_every, "steps between evaluations (0: only at the end)")
+      ->check(CLI::Range(0, 1000000000));
+  app.add_option("--checkpoint-every", a.checkpoint_every, "steps between checkpoints (0: only at the end)")
+      ->check(CLI::Range(0, 1000000000));
+  std::string precision;
+  app.add_option("--precision", precision, "matmul precision, fp32 or bf16")->check(CLI::IsMember({"fp32", "bf16"}));
+  try {
+    app.parse(argc, argv);
+  } catch (const CLI::ParseError& e) {
+    std::exit(app.exit(e));  // --help prints the usage and exits 0; a bad value names its option, exit 2
   }
+  if (!precision.empty()) pprl::nn::set_matmul_precision(pprl::nn::parse_matmul_precision(precision));
   if (a.out.empty()) a.out = "runs/" + a.task + "-" + a.encoder + "-s" + std::to_string(a.seed);
-  require(a.envs >= 1, "--envs must be >= 1");
   return a;
 }
 

@@ -20,7 +20,7 @@ pkgs=(build-essential cmake ninja-build pkg-config
       clang libclang-rt-14-dev)  # clang++ with libFuzzer and its sanitizers, for scripts/fuzz.sh
 if [ "$want_examples" = 1 ]; then
   pkgs+=(libdart-dev libdart-collision-bullet-dev libdart-utils-urdf-dev libdart-utils-dev libdart-external-ikfast-dev
-         libpng-dev)  # PNG pictures of clouds (examples/dart/pictures.hpp)
+         libpng-dev libcli11-dev)  # PNG pictures of clouds (examples/dart/pictures.hpp), command lines
 fi
 if [ "$want_torch" = 1 ]; then
   pkgs+=(python3-torch python3-numpy libopenblas0-pthread)  # OpenBLAS, else torch falls back to reference BLAS

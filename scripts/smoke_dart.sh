@@ -26,5 +26,9 @@ OMP_NUM_THREADS=1 "$bin/train" --task reach --steps 300 --warmup 120 --eval-ever
 grep -q "resumed from" "$out/resume.log"
 grep -q "^final: 300 steps" "$out/resume.log"
 echo "-- bad values name their option"
-if "$bin/evaluate" --policy random --task reach --episodes x 2> "$out/bad.txt"; then exit 1; fi
-grep -q -- "--episodes: 'x' is not a valid value" "$out/bad.txt"
+for prog in train evaluate look; do
+  if "$bin/$prog" --camera x > "$out/bad.txt" 2>&1; then exit 1; fi
+  grep -q -- "--camera" "$out/bad.txt" || { cat "$out/bad.txt"; exit 1; }
+done
+if "$bin/train" --steps -5 > "$out/bad.txt" 2>&1; then exit 1; fi
+grep -q -- "--steps" "$out/bad.txt" || { cat "$out/bad.txt"; exit 1; }
