@@ -5,7 +5,8 @@
 # forward and batch-128 forward+backward, and the PPRL+Aux step. Writes everything to $OUT (default
 # bench/results/engine-<cpu>), one file per program.
 # Usage: scripts/bench_engine.sh [BUILD_DIR]   (a Release build with -DPPRL_WITH_ONEDNN=ON for the oneDNN rows;
-#        the PyTorch peers need scripts/setup.sh --with-torch; PPRL_BENCH_SKIP_TORCH=1 skips them)
+#        the PyTorch peers need scripts/setup.sh --with-torch; PPRL_BENCH_SKIP_TORCH=1 skips them,
+#        PPRL_BENCH_SKIP_PPRL=1 runs only them)
 set -euo pipefail
 cd "$(dirname "$0")/.."
 build=${1:-build/release}
@@ -16,14 +17,16 @@ cmake --build "$build" -j"${PPRL_JOBS:-2}" --target bench_peak bench_nn bench_en
 lscpu > "$out/lscpu.txt"
 echo "== $(sed -n 's/^Model name: *//p' "$out/lscpu.txt" | head -1) -> $out"
 
-echo "== peaks"
-"$build/bench/bench_peak" --benchmark_repetitions=3 --benchmark_report_aggregates_only=true | tee "$out/bench_peak.txt"
-echo "== Linear and block (B 128), every backend and precision"
-"$build/bench/bench_nn" --benchmark_filter='B:128|linear' --benchmark_repetitions=3 \
-  --benchmark_report_aggregates_only=true | tee "$out/bench_nn.txt"
-echo "== encoder batch 1, encoder fwd+bwd batch 128, PPRL+Aux step batch 128"
-"$build/bench/bench_encoder" --benchmark_filter='encoder_forward_batch1|encoder_forward_backward/B:128|aux_forward_backward/B:128/threads:1' \
-  --benchmark_repetitions=2 --benchmark_report_aggregates_only=true | tee "$out/bench_encoder.txt"
+if [ "${PPRL_BENCH_SKIP_PPRL:-0}" != 1 ]; then
+  echo "== peaks"
+  "$build/bench/bench_peak" --benchmark_repetitions=3 --benchmark_report_aggregates_only=true | tee "$out/bench_peak.txt"
+  echo "== Linear and block (B 128), every backend and precision"
+  "$build/bench/bench_nn" --benchmark_filter='B:128|linear' --benchmark_repetitions=3 \
+    --benchmark_report_aggregates_only=true | tee "$out/bench_nn.txt"
+  echo "== encoder batch 1, encoder fwd+bwd batch 128, PPRL+Aux step batch 128"
+  "$build/bench/bench_encoder" --benchmark_filter='encoder_forward_batch1|encoder_forward_backward/B:128|aux_forward_backward/B:128/threads:1' \
+    --benchmark_repetitions=2 --benchmark_report_aggregates_only=true | tee "$out/bench_encoder.txt"
+fi
 
 if [ "${PPRL_BENCH_SKIP_TORCH:-0}" != 1 ]; then
   # The peers on one thread: PyTorch's pool, OpenMP's and OpenBLAS's own (torch.set_num_threads alone leaves
