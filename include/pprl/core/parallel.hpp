@@ -19,6 +19,19 @@
 
 namespace pprl {
 
+namespace detail {
+/// Set while a work item of parallel_for runs on its own inside an enclosing parallel region (a shard of a
+/// sharded SAC update): the work inside it is serial, and thread_index() is 0 for it.
+inline thread_local int serial_in_region = 0;
+inline bool in_parallel() {
+#if defined(PPRL_HAVE_OPENMP) && defined(_OPENMP)
+  return omp_in_parallel() != 0;
+#else
+  return false;
+#endif
+}
+}  // namespace detail
+
 /// Number of threads parallel_for uses when asked for 0 (the OpenMP default, or 1 without OpenMP).
 inline int default_threads() {
 #if defined(PPRL_HAVE_OPENMP) && defined(_OPENMP)
@@ -29,21 +42,24 @@ inline int default_threads() {
 }
 
 /// The number of threads parallel_for(n, num_threads, f) runs on: 1 when it runs serially on the calling thread
-/// (n <= 1, one thread, or no OpenMP), else the team size. thread_index() is below it inside f.
+/// (n <= 1, one thread, inside a parallel region already, or no OpenMP), else the team size. thread_index() is
+/// below it inside f.
 inline int parallel_team(std::int64_t n, int num_threads = 0) {
   if (num_threads <= 0) num_threads = default_threads();
 #if defined(PPRL_HAVE_OPENMP) && defined(_OPENMP)
-  return n <= 1 ? 1 : num_threads;
+  return n <= 1 || detail::in_parallel() ? 1 : num_threads;
 #else
   (void)n;
   return 1;
 #endif
 }
 
-/// Index of the calling thread in the current parallel team (0 outside a region, or without OpenMP).
+
+/// Index of the calling thread in the current parallel team (0 outside a region, inside a work item that runs
+/// serially within an enclosing region, or without OpenMP).
 inline int thread_index() {
 #if defined(PPRL_HAVE_OPENMP) && defined(_OPENMP)
-  return omp_get_thread_num();
+  return detail::serial_in_region ? 0 : omp_get_thread_num();
 #else
   return 0;
 #endif
@@ -55,6 +71,15 @@ inline int thread_index() {
 template <class F>
 void parallel_for(std::int64_t n, int num_threads, F&& f) {
   if (parallel_team(n, num_threads) == 1) {
+    // inside an enclosing region (no nested teams: they would allocate), the items run here with index 0
+    const bool nested = detail::in_parallel();
+    if (nested) ++detail::serial_in_region;
+    struct Restore {
+      bool on;
+      ~Restore() {
+        if (on) --detail::serial_in_region;
+      }
+    } restore{nested};
     for (std::int64_t i = 0; i < n; ++i) f(i);
     return;
   }

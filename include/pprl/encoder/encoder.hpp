@@ -163,55 +163,27 @@ class PointPatchEncoder {
   /// when StateDim is 0) into out [B, output_width]. Keeps what backward needs when cache is given.
   template <int W, class S>
   void forward(CloudBatchView<W, S> batch, In<T> state, Out<T> out, Mode mode, Cache* cache_in = nullptr) {
-    static_assert(P == 3 || W == 6, "PointPatchEncoder: a tokenizer with colour (P = 6) needs xyz+rgb clouds");
     Cache& c = cache_in ? *cache_in : scratch_;
-    validate(batch);
-    const Eigen::Index B = batch.size();
-    require<ShapeError>(out.rows() == B && out.cols() == output_width, "PointPatchEncoder: output must be [", B,
-                        " x ", output_width, "], got [", out.rows(), " x ", out.cols(), "]");
-    if constexpr (StateDim > 0) {
-      if (state.rows() != B || state.cols() != StateDim)
-        throw ShapeError(pprl::detail::cat("PointPatchEncoder: state must be [", B, " x ", StateDim,
-                                           "] (one state vector of length ", StateDim, " per cloud), got [",
-                                           state.rows(), " x ", state.cols(), "]"));
-    }
-    const Eigen::Index G = make_patches(batch, c.centres, c.groups, c.points, /*validated=*/true);
-    Eigen::Index L = 0;
-    for (Index b = 0; b < B; ++b) L = std::max<Eigen::Index>(L, c.centres.count(b));
-    c.batch = B;
-    c.length = L;
-    c.patches = G;
-    const MatMap<T> pts = c.points.view(G * K, P);
-    MatMap<T> tok = c.tokens.view(G, D);
-    tokenizer.forward(pts, tok, K, mode, &c.tokenizer);
-    // pad to [B, L]: tokens and centres hold the padding value; mask the padding when the policy says so
-    const T pad = static_cast<T>(PaddingT::value);
-    MatMap<T> x = c.padded.view(B * L, D), pos = c.pos.view(B * L, D);
-    x.setConstant(pad);
-    MatMap<T> ctr_xyz = w_ctr_.view(B * L, 3);
-    ctr_xyz.setConstant(pad);
-    c.key_padding.assign(static_cast<std::size_t>(B * L), 1);
-    c.token_row.resize(static_cast<std::size_t>(G));
-    for (Index b = 0; b < B; ++b)
-      for (Index t = 0; t < c.centres.count(b); ++t) {
-        const Index g = c.centres.offsets[b] + t, r = b * L + t;
-        x.row(r) = tok.row(g);
-        for (int k = 0; k < 3; ++k) ctr_xyz(r, k) = static_cast<T>(batch.data[c.centres.values[g] * W + k]);
-        c.key_padding[static_cast<std::size_t>(r)] = 0;
-        c.token_row[static_cast<std::size_t>(g)] = r;
-      }
-    pos_embedder.forward(ctr_xyz, pos);
-    const bool* kp = PaddingT::masked ? reinterpret_cast<const bool*>(c.key_padding.data()) : nullptr;
-    MatMap<T> enc = c.encoded.view(B * L, D);
-    transformer.forward(x, pos, enc, B, L, nn::AttentionMask{kp, nullptr}, mode, &c.transformer);
-    pooling.forward(enc, out.leftCols(D), B, L, kp, &c.pooling);
-    if constexpr (StateDim > 0) {
-      MatMap<T> st = c.state.view(B, StateDim);
-      st = state;
-      Out<T> right = out.rightCols(D);
-      state_embedder.forward(st, right);
-    }
+    patch(batch, state, out, c);
+    tokenizer.forward(c.points.view(c.patches * K, P), c.tokens.view(c.patches, D), K, mode, &c.tokenizer);
+    encode_tokens(batch, state, out, mode, c);
   }
+
+  /// The forward of one part of a batch cut into parts that run apart (a sharded SAC update; training mode), in
+  /// sync_points + 1 stages: the tokenizer's BatchNorms normalise with the whole batch's statistics, which the
+  /// caller combines from the parts' between the stages (stage k < sync_points writes `part`, stage k > 0 reads
+  /// `batch`; see MiniPointNet::forward_stage). The last stage writes out. The running statistics are left to
+  /// track_stage() on the module that keeps them.
+  static constexpr int sync_points = Tokenizer::sync_points;
+  template <int W, class S>
+  void forward_stage(int stage, CloudBatchView<W, S> batch, In<T> state, Out<T> out, Cache& c,
+                     const nn::ChannelMoments* batch_stats, nn::ChannelMoments* part) {
+    if (stage == 0) patch(batch, state, out, c);
+    tokenizer.forward_stage(stage, c.points.view(c.patches * K, P), c.tokens.view(c.patches, D), K, c.tokenizer,
+                            batch_stats, part);
+    if (stage == sync_points) encode_tokens(batch, state, out, Mode::train, c);
+  }
+  void track_stage(int stage, const nn::ChannelMoments& batch_stats) { tokenizer.track_stage(stage, batch_stats); }
 
   /// Embeds clouds without a state (StateDim 0).
   template <int W, class S>
@@ -254,17 +226,16 @@ class PointPatchEncoder {
 
   /// Accumulates every parameter gradient from the gradient of the output [B, output_width].
   void backward(In<T> dout, Cache& c) {
-    const Eigen::Index B = c.batch, L = c.length, G = c.patches;
-    nn::check_shape(dout, B, output_width, "PointPatchEncoder::backward output gradient");
-    if constexpr (StateDim > 0) state_embedder.backward(c.state.view(B, StateDim), dout.rightCols(D), nullptr);
-    MatMap<T> denc = w_denc_.view(B * L, D), dx = w_dx_.view(B * L, D);
-    Out<T> denc_out(denc);
-    pooling.backward(c.encoded.view(B * L, D), dout.leftCols(D), c.pooling, &denc_out);
-    Out<T> dx_out(dx);
-    transformer.backward(denc, c.transformer, &dx_out);
-    MatMap<T> dtok = w_dtok_.view(G, D);
-    for (Eigen::Index g = 0; g < G; ++g) dtok.row(g) = dx.row(c.token_row[static_cast<std::size_t>(g)]);
-    tokenizer.backward(c.points.view(G * K, P), dtok, c.tokenizer);
+    backward_tokens(dout, c);
+    tokenizer.backward(c.points.view(c.patches * K, P), w_dtok_.view(c.patches, D), c.tokenizer);
+  }
+  /// backward() of one part of a batch cut into parts (see forward_stage): stage 0 starts from dout, the
+  /// tokenizer's BatchNorms take the batch's gradient sums between the stages.
+  void backward_stage(int stage, In<T> dout, Cache& c, const nn::ChannelGradSums* batch_sums,
+                      nn::ChannelGradSums* part) {
+    if (stage == 0) backward_tokens(dout, c);
+    tokenizer.backward_stage(stage, c.points.view(c.patches * K, P), w_dtok_.view(c.patches, D), c.tokenizer,
+                             batch_sums, part);
   }
 
   /// PyTorch-style names: tokenizer.*, transformer_encoder.blocks.i.*, pooling.*, state_embedder.*.
@@ -297,6 +268,73 @@ class PointPatchEncoder {
                                                 " points, fewer than the patch size ", K));
       validate_values(batch.cloud(b), b);
     }
+  }
+  // checks, then samples and groups the patches (the cache's points, centres, sizes)
+  template <int W, class S>
+  void patch(CloudBatchView<W, S> batch, In<T> state, Out<T> out, Cache& c) {
+    static_assert(P == 3 || W == 6, "PointPatchEncoder: a tokenizer with colour (P = 6) needs xyz+rgb clouds");
+    validate(batch);
+    const Eigen::Index B = batch.size();
+    require<ShapeError>(out.rows() == B && out.cols() == output_width, "PointPatchEncoder: output must be [", B,
+                        " x ", output_width, "], got [", out.rows(), " x ", out.cols(), "]");
+    if constexpr (StateDim > 0) {
+      if (state.rows() != B || state.cols() != StateDim)
+        throw ShapeError(pprl::detail::cat("PointPatchEncoder: state must be [", B, " x ", StateDim,
+                                           "] (one state vector of length ", StateDim, " per cloud), got [",
+                                           state.rows(), " x ", state.cols(), "]"));
+    }
+    const Eigen::Index G = make_patches(batch, c.centres, c.groups, c.points, /*validated=*/true);
+    Eigen::Index L = 0;
+    for (Index b = 0; b < B; ++b) L = std::max<Eigen::Index>(L, c.centres.count(b));
+    c.batch = B;
+    c.length = L;
+    c.patches = G;
+  }
+  // from the tokens: padding, positions, the transformer, pooling, the state's projection
+  template <int W, class S>
+  void encode_tokens(CloudBatchView<W, S> batch, In<T> state, Out<T> out, Mode mode, Cache& c) {
+    const Eigen::Index B = c.batch, L = c.length, G = c.patches;
+    MatMap<T> tok = c.tokens.view(G, D);
+    // pad to [B, L]: tokens and centres hold the padding value; mask the padding when the policy says so
+    const T pad = static_cast<T>(PaddingT::value);
+    MatMap<T> x = c.padded.view(B * L, D), pos = c.pos.view(B * L, D);
+    x.setConstant(pad);
+    MatMap<T> ctr_xyz = w_ctr_.view(B * L, 3);
+    ctr_xyz.setConstant(pad);
+    c.key_padding.assign(static_cast<std::size_t>(B * L), 1);
+    c.token_row.resize(static_cast<std::size_t>(G));
+    for (Index b = 0; b < B; ++b)
+      for (Index t = 0; t < c.centres.count(b); ++t) {
+        const Index g = c.centres.offsets[b] + t, r = b * L + t;
+        x.row(r) = tok.row(g);
+        for (int k = 0; k < 3; ++k) ctr_xyz(r, k) = static_cast<T>(batch.data[c.centres.values[g] * W + k]);
+        c.key_padding[static_cast<std::size_t>(r)] = 0;
+        c.token_row[static_cast<std::size_t>(g)] = r;
+      }
+    pos_embedder.forward(ctr_xyz, pos);
+    const bool* kp = PaddingT::masked ? reinterpret_cast<const bool*>(c.key_padding.data()) : nullptr;
+    MatMap<T> enc = c.encoded.view(B * L, D);
+    transformer.forward(x, pos, enc, B, L, nn::AttentionMask{kp, nullptr}, mode, &c.transformer);
+    pooling.forward(enc, out.leftCols(D), B, L, kp, &c.pooling);
+    if constexpr (StateDim > 0) {
+      MatMap<T> st = c.state.view(B, StateDim);
+      st = state;
+      Out<T> right = out.rightCols(D);
+      state_embedder.forward(st, right);
+    }
+  }
+  // backward down to the token gradient (w_dtok_)
+  void backward_tokens(In<T> dout, Cache& c) {
+    const Eigen::Index B = c.batch, L = c.length, G = c.patches;
+    nn::check_shape(dout, B, output_width, "PointPatchEncoder::backward output gradient");
+    if constexpr (StateDim > 0) state_embedder.backward(c.state.view(B, StateDim), dout.rightCols(D), nullptr);
+    MatMap<T> denc = w_denc_.view(B * L, D), dx = w_dx_.view(B * L, D);
+    Out<T> denc_out(denc);
+    pooling.backward(c.encoded.view(B * L, D), dout.leftCols(D), c.pooling, &denc_out);
+    Out<T> dx_out(dx);
+    transformer.backward(denc, c.transformer, &dx_out);
+    MatMap<T> dtok = w_dtok_.view(G, D);
+    for (Eigen::Index g = 0; g < G; ++g) dtok.row(g) = dx.row(c.token_row[static_cast<std::size_t>(g)]);
   }
   Cache scratch_;
   Workspace<T> w_ctr_, w_denc_, w_dx_, w_dtok_;

@@ -5,6 +5,7 @@
 // Same interface as PointPatchEncoder: forward(batch, state, out, mode, cache) and backward(dout, cache).
 #include <limits>
 #include <string>
+#include <type_traits>
 #include <vector>
 
 #include "pprl/cloud/batch.hpp"
@@ -79,6 +80,23 @@ class PointNetEncoder {
       state_embedder.forward(st, right);
     }
   }
+
+  /// The stages of a batch cut into parts that run apart (a sharded SAC update; see PointPatchEncoder): without
+  /// normalisation one stage, the forward in training mode. With BatchNorm the shared MLP would need the batch's
+  /// statistics between its layers, which this encoder does not offer (sync_points -1: not shardable).
+  static constexpr int sync_points = std::is_same_v<Norm, nn::NoNorm> ? 0 : -1;
+  template <int W, class S>
+  void forward_stage(int stage, CloudBatchView<W, S> batch, nn::In<T> state, nn::Out<T> out, Cache& c,
+                     const nn::ChannelMoments*, nn::ChannelMoments*) {
+    static_assert(sync_points == 0, "PointNetEncoder: only the encoder without normalisation runs in shards");
+    require(stage == 0, "PointNetEncoder::forward_stage: no stage ", stage);
+    forward(batch, state, out, nn::Mode::train, &c);
+  }
+  void backward_stage(int stage, nn::In<T> dout, Cache& c, const nn::ChannelGradSums*, nn::ChannelGradSums*) {
+    require(stage == 0, "PointNetEncoder::backward_stage: no stage ", stage);
+    backward(dout, c);
+  }
+  void track_stage(int, const nn::ChannelMoments&) {}
 
   void backward(nn::In<T> dout, Cache& c) {
     const Eigen::Index B = c.batch, N = c.rows;

@@ -1,6 +1,8 @@
 #pragma once
 // LayerNorm over the features of each row, and BatchNorm over the rows (PyTorch's BatchNorm1d on [rows, C]).
+#include <algorithm>
 #include <cmath>
+#include <cstddef>
 #include <string>
 
 #include "pprl/nn/tensor.hpp"
@@ -90,6 +92,52 @@ struct LayerNorm {
   ReduceScratch reduce_;  // the weight and bias gradients' column sums
 };
 
+/// Per-channel statistics of a part of a batch (a shard), for a BatchNorm whose batch is cut into parts that run
+/// apart (a sharded SAC update): the row count, the mean and the sum of squared deviations from it, in double.
+/// combine() merges the parts in the order given (the pairwise update of Chan, Golub and LeVeque), so that the
+/// result depends on how the batch is cut but not on which thread computed which part.
+struct ChannelMoments {
+  Eigen::Index n = 0;
+  Eigen::ArrayXd mean, m2;
+  /// The moments of parts[0], ..., parts[k - 1] taken together.
+  static void combine(const ChannelMoments* parts, std::size_t k, ChannelMoments& out) {
+    require(k > 0, "ChannelMoments::combine: no parts");
+    out.n = parts[0].n;
+    out.mean = parts[0].mean;
+    out.m2 = parts[0].m2;
+    for (std::size_t i = 1; i < k; ++i) {
+      const ChannelMoments& p = parts[i];
+      require(p.mean.size() == out.mean.size(), "ChannelMoments::combine: parts of different widths");
+      if (p.n == 0) continue;
+      const double na = static_cast<double>(out.n), nb = static_cast<double>(p.n), n = na + nb;
+      for (Eigen::Index c = 0; c < out.mean.size(); ++c) {
+        const double delta = p.mean[c] - out.mean[c];
+        out.mean[c] += delta * nb / n;
+        out.m2[c] += p.m2[c] + delta * delta * na * nb / n;
+      }
+      out.n += p.n;
+    }
+  }
+};
+/// Per-channel gradient sums of a part of a batch for BatchNorm's backward: sum dy and sum dy * xhat (double);
+/// combine() adds the parts in the order given.
+struct ChannelGradSums {
+  Eigen::Index n = 0;
+  Eigen::ArrayXd dy, dy_xhat;
+  static void combine(const ChannelGradSums* parts, std::size_t k, ChannelGradSums& out) {
+    require(k > 0, "ChannelGradSums::combine: no parts");
+    out.n = parts[0].n;
+    out.dy = parts[0].dy;
+    out.dy_xhat = parts[0].dy_xhat;
+    for (std::size_t i = 1; i < k; ++i) {
+      require(parts[i].dy.size() == out.dy.size(), "ChannelGradSums::combine: parts of different widths");
+      out.n += parts[i].n;
+      out.dy += parts[i].dy;
+      out.dy_xhat += parts[i].dy_xhat;
+    }
+  }
+};
+
 /// BatchNorm over rows for C channels (PyTorch BatchNorm1d on [rows, C]): in training, batch statistics
 /// (biased variance for normalising) and running statistics updated with momentum (unbiased variance, as
 /// PyTorch); in evaluation, the running statistics.
@@ -121,42 +169,43 @@ struct BatchNorm {
     check_cols(x, C, "BatchNorm::forward input");
     check_shape(y, x.rows(), C, "BatchNorm::forward output");
     const Eigen::Index n = x.rows();
-    auto& mean = mean_;
-    auto& rstd = rstd_;
     if (mode == Mode::train) {
       require(n > 1, "BatchNorm::forward: training needs more than one row per channel, got ", n);
-      const double* col_sums = column_sums<T>(x, reduce_);
-      for (Eigen::Index c = 0; c < C; ++c) mean(c) = static_cast<T>(col_sums[c] / static_cast<double>(n));
-      double* sums = reduce_.sums.data(C);
-      reduce_row_blocks<double>(n, C, reduce_.partials, sums, [&](Eigen::Index r0, Eigen::Index r1, double* acc) {
-        Eigen::Map<Eigen::Array<double, 1, Eigen::Dynamic>> a(acc, C);
-        for (Eigen::Index r = r0; r < r1; ++r) a += (x.row(r).array() - mean).template cast<double>().square();
-      });
-      auto& var = var_;
-      for (Eigen::Index c = 0; c < C; ++c) var(c) = static_cast<T>(sums[c] / static_cast<double>(n));
-      rstd = (var + eps).rsqrt();
-      const T unbias = static_cast<T>(n) / static_cast<T>(n - 1);
-      running_mean.value.row(0).array() = (T(1) - momentum) * running_mean.value.row(0).array() + momentum * mean;
-      running_var.value.row(0).array() =
-          (T(1) - momentum) * running_var.value.row(0).array() + momentum * var * unbias;
-      ++num_batches_tracked;
+      const double* sq = moments_of(x, nullptr);
+      for (Eigen::Index c = 0; c < C; ++c) var_(c) = static_cast<T>(sq[c] / static_cast<double>(n));
+      track_stats(n);
     } else {
-      mean = running_mean.value.row(0).array();
-      rstd = (running_var.value.row(0).array() + eps).rsqrt();
+      mean_ = running_mean.value.row(0).array();
+      var_ = running_var.value.row(0).array();
     }
-    auto& scale = scale_;
-    auto& shift = shift_;
-    scale = rstd * weight.value.row(0).array();
-    shift = bias.value.row(0).array() - mean * scale;
-    for_row_chunks(n, C, [&](Eigen::Index r0, Eigen::Index r1) {
-      for (Eigen::Index r = r0; r < r1; ++r) y.row(r) = (x.row(r).array() * scale + shift).matrix();
-    });
-    if (cache) {
-      cache->mean.row(0) = mean.matrix();
-      cache->rstd.row(0) = rstd.matrix();
-      cache->mode = mode;
-      cache->rows = n;
+    normalise(x, y, mode, cache);
+  }
+
+  /// The batch cut into parts that run apart (one BatchNorm per part, the same parameters): moments() gives a
+  /// part's statistics, ChannelMoments::combine the batch's, forward_with() normalises a part with them in
+  /// training mode (as forward() would the whole batch, up to the order of the sums), and track() moves the
+  /// running statistics once, on the module that keeps them.
+  void moments(In<T> x, ChannelMoments& out) {
+    check_cols(x, C, "BatchNorm::moments input");
+    out.n = x.rows();
+    out.mean.resize(C);
+    out.m2.resize(C);
+    if (out.n == 0) {
+      out.mean.setZero();
+      out.m2.setZero();
+      return;
     }
+    moments_of(x, &out);
+  }
+  void forward_with(In<T> x, Out<T> y, const ChannelMoments& batch, Cache* cache = nullptr) {
+    check_cols(x, C, "BatchNorm::forward_with input");
+    check_shape(y, x.rows(), C, "BatchNorm::forward_with output");
+    set_batch_stats(batch, "BatchNorm::forward_with");
+    normalise(x, y, Mode::train, cache);
+  }
+  void track(const ChannelMoments& batch) {
+    set_batch_stats(batch, "BatchNorm::track");
+    track_stats(batch.n);
   }
 
   /// Accumulates dw, db; writes dx when given. x is the forward input.
@@ -164,46 +213,48 @@ struct BatchNorm {
     check_shape(dy, cache.rows, C, "BatchNorm::backward output gradient");
     check_shape(x, cache.rows, C, "BatchNorm::backward input");
     if (dx) check_shape(*dx, cache.rows, C, "BatchNorm::backward input gradient");
-    const Eigen::Index n = cache.rows;
-    const auto mean = cache.mean.row(0).array();
-    const auto rstd = cache.rstd.row(0).array();
-    auto& sum_dy = mean_;
-    auto& sum_dy_xhat = rstd_;
-    double* sums = reduce_.sums.data(2 * C);
-    reduce_row_blocks<double>(n, 2 * C, reduce_.partials, sums, [&](Eigen::Index r0, Eigen::Index r1, double* acc) {
-      Eigen::Map<Eigen::Array<double, 1, Eigen::Dynamic>> a(acc, C), a2(acc + C, C);
-      for (Eigen::Index r = r0; r < r1; ++r) {
-        const auto dyr = dy.row(r).array();
-        a += dyr.template cast<double>();
-        a2 += (dyr * (x.row(r).array() - mean) * rstd).template cast<double>();
-      }
-    });
+    const double* sums = grad_sums_of(x, dy, cache);
     for (Eigen::Index c = 0; c < C; ++c) {
-      sum_dy(c) = static_cast<T>(sums[c]);
-      sum_dy_xhat(c) = static_cast<T>(sums[C + c]);
+      mean_(c) = static_cast<T>(sums[c]);      // sum dy
+      rstd_(c) = static_cast<T>(sums[C + c]);  // sum dy xhat
     }
-    weight.grad.row(0).array() += sum_dy_xhat;
-    bias.grad.row(0).array() += sum_dy;
-    if (!dx) return;
-    auto& wr = scale_;
-    wr = weight.value.row(0).array() * rstd;
-    if (cache.mode == Mode::eval) {
-      for_row_chunks(n, C, [&](Eigen::Index r0, Eigen::Index r1) {
-        for (Eigen::Index r = r0; r < r1; ++r) dx->row(r) = (dy.row(r).array() * wr).matrix();
-      });
+    weight.grad.row(0).array() += rstd_;
+    bias.grad.row(0).array() += mean_;
+    if (dx) input_gradient(x, dy, cache, cache.rows, *dx);
+  }
+
+  /// backward() for a batch cut into parts (see moments()): grad_sums() accumulates this part's dw, db and gives
+  /// its sums, ChannelGradSums::combine the batch's, and backward_with() writes this part's dx from them.
+  void grad_sums(In<T> x, In<T> dy, const Cache& cache, ChannelGradSums& out) {
+    check_shape(dy, cache.rows, C, "BatchNorm::grad_sums output gradient");
+    check_shape(x, cache.rows, C, "BatchNorm::grad_sums input");
+    out.n = cache.rows;
+    out.dy.resize(C);
+    out.dy_xhat.resize(C);
+    if (cache.rows == 0) {
+      out.dy.setZero();
+      out.dy_xhat.setZero();
       return;
     }
-    // dx = w rstd (dy - mean(dy) - xhat mean(dy xhat))
-    auto& m1 = shift_;
-    auto& m2 = var_;
-    m1 = sum_dy / static_cast<T>(n);
-    m2 = sum_dy_xhat / static_cast<T>(n);
-    for_row_chunks(n, C, [&](Eigen::Index r0, Eigen::Index r1) {
-      for (Eigen::Index r = r0; r < r1; ++r) {
-        const auto xhat = (x.row(r).array() - mean) * rstd;
-        dx->row(r) = (wr * (dy.row(r).array() - m1 - xhat * m2)).matrix();
-      }
-    });
+    const double* sums = grad_sums_of(x, dy, cache);
+    for (Eigen::Index c = 0; c < C; ++c) {
+      out.dy[c] = sums[c];
+      out.dy_xhat[c] = sums[C + c];
+      weight.grad(0, c) += static_cast<T>(sums[C + c]);
+      bias.grad(0, c) += static_cast<T>(sums[c]);
+    }
+  }
+  void backward_with(In<T> x, In<T> dy, const Cache& cache, const ChannelGradSums& batch, Out<T> dx) {
+    check_shape(dy, cache.rows, C, "BatchNorm::backward_with output gradient");
+    check_shape(x, cache.rows, C, "BatchNorm::backward_with input");
+    check_shape(dx, cache.rows, C, "BatchNorm::backward_with input gradient");
+    require(batch.dy.size() == C && batch.n > 0, "BatchNorm::backward_with: gradient sums of ", batch.dy.size(),
+            " channels over ", batch.n, " rows for a layer of ", C, " channels");
+    for (Eigen::Index c = 0; c < C; ++c) {
+      mean_(c) = static_cast<T>(batch.dy[c]);
+      rstd_(c) = static_cast<T>(batch.dy_xhat[c]);
+    }
+    input_gradient(x, dy, cache, batch.n, dx);
   }
 
   template <class F>
@@ -219,6 +270,102 @@ struct BatchNorm {
 
  private:
   using RowArray = Eigen::Array<T, 1, Eigen::Dynamic>;
+
+  // mean_ = the rows' mean (as T); returns the per-channel sums of squared deviations from it (double, in
+  // reduce_.sums). With out: both in double, the deviations corrected to the exact mean of the rows.
+  const double* moments_of(In<T> x, ChannelMoments* out) {
+    const Eigen::Index n = x.rows();
+    const double* col_sums = column_sums<T>(x, reduce_);
+    for (Eigen::Index c = 0; c < C; ++c) mean_(c) = static_cast<T>(col_sums[c] / static_cast<double>(n));
+    if (out)
+      for (Eigen::Index c = 0; c < C; ++c) out->mean[c] = col_sums[c] / static_cast<double>(n);
+    double* sums = reduce_.sums.data(C);
+    const auto& mean = mean_;
+    reduce_row_blocks<double>(n, C, reduce_.partials, sums, [&](Eigen::Index r0, Eigen::Index r1, double* acc) {
+      Eigen::Map<Eigen::Array<double, 1, Eigen::Dynamic>> a(acc, C);
+      for (Eigen::Index r = r0; r < r1; ++r) a += (x.row(r).array() - mean).template cast<double>().square();
+    });
+    if (out)
+      for (Eigen::Index c = 0; c < C; ++c) {
+        const double d = out->mean[c] - static_cast<double>(mean_(c));
+        out->m2[c] = std::max(0.0, sums[c] - static_cast<double>(n) * d * d);
+      }
+    return sums;
+  }
+  void set_batch_stats(const ChannelMoments& batch, const char* what) {
+    require(batch.mean.size() == C && batch.m2.size() == C && batch.n > 1, what, ": statistics of ",
+            batch.mean.size(), " channels over ", batch.n, " rows for a layer of ", C,
+            " channels (training needs 2 or more rows)");
+    for (Eigen::Index c = 0; c < C; ++c) {
+      mean_(c) = static_cast<T>(batch.mean[c]);
+      var_(c) = static_cast<T>(batch.m2[c] / static_cast<double>(batch.n));
+    }
+  }
+  // the running statistics move toward mean_ and the unbiased var_ of n rows
+  void track_stats(Eigen::Index n) {
+    const T unbias = static_cast<T>(n) / static_cast<T>(n - 1);
+    running_mean.value.row(0).array() = (T(1) - momentum) * running_mean.value.row(0).array() + momentum * mean_;
+    running_var.value.row(0).array() = (T(1) - momentum) * running_var.value.row(0).array() + momentum * var_ * unbias;
+    ++num_batches_tracked;
+  }
+  // y = (x - mean_) / sqrt(var_ + eps) * weight + bias, and the cache
+  void normalise(In<T> x, Out<T> y, Mode mode, Cache* cache) {
+    const Eigen::Index n = x.rows();
+    rstd_ = (var_ + eps).rsqrt();
+    scale_ = rstd_ * weight.value.row(0).array();
+    shift_ = bias.value.row(0).array() - mean_ * scale_;
+    for_row_chunks(n, C, [&](Eigen::Index r0, Eigen::Index r1) {
+      for (Eigen::Index r = r0; r < r1; ++r) y.row(r) = (x.row(r).array() * scale_ + shift_).matrix();
+    });
+    if (cache) {
+      cache->mean.row(0) = mean_.matrix();
+      cache->rstd.row(0) = rstd_.matrix();
+      cache->mode = mode;
+      cache->rows = n;
+    }
+  }
+  // reduce_.sums: [sum dy ; sum dy * xhat] (2C values, double)
+  const double* grad_sums_of(In<T> x, In<T> dy, const Cache& cache) {
+    const Eigen::Index n = cache.rows;
+    const auto mean = cache.mean.row(0).array();
+    const auto rstd = cache.rstd.row(0).array();
+    double* sums = reduce_.sums.data(2 * C);
+    reduce_row_blocks<double>(n, 2 * C, reduce_.partials, sums, [&](Eigen::Index r0, Eigen::Index r1, double* acc) {
+      Eigen::Map<Eigen::Array<double, 1, Eigen::Dynamic>> a(acc, C), a2(acc + C, C);
+      for (Eigen::Index r = r0; r < r1; ++r) {
+        const auto dyr = dy.row(r).array();
+        a += dyr.template cast<double>();
+        a2 += (dyr * (x.row(r).array() - mean) * rstd).template cast<double>();
+      }
+    });
+    return sums;
+  }
+  // dx from mean_ = sum dy and rstd_ = sum dy xhat over the batch's n rows: w rstd (dy - mean(dy) - xhat
+  // mean(dy xhat)) in training, w rstd dy in evaluation
+  void input_gradient(In<T> x, In<T> dy, const Cache& cache, Eigen::Index n, Out<T> dx) {
+    const Eigen::Index rows = cache.rows;
+    const auto mean = cache.mean.row(0).array();
+    const auto rstd = cache.rstd.row(0).array();
+    scale_ = weight.value.row(0).array() * rstd;
+    const auto& wr = scale_;
+    if (cache.mode == Mode::eval) {
+      for_row_chunks(rows, C, [&](Eigen::Index r0, Eigen::Index r1) {
+        for (Eigen::Index r = r0; r < r1; ++r) dx.row(r) = (dy.row(r).array() * wr).matrix();
+      });
+      return;
+    }
+    shift_ = mean_ / static_cast<T>(n);
+    var_ = rstd_ / static_cast<T>(n);
+    const auto& m1 = shift_;
+    const auto& m2 = var_;
+    for_row_chunks(rows, C, [&](Eigen::Index r0, Eigen::Index r1) {
+      for (Eigen::Index r = r0; r < r1; ++r) {
+        const auto xhat = (x.row(r).array() - mean) * rstd;
+        dx.row(r) = (wr * (dy.row(r).array() - m1 - xhat * m2)).matrix();
+      }
+    });
+  }
+
   RowArray mean_ = RowArray::Zero(C), rstd_ = RowArray::Zero(C), var_ = RowArray::Zero(C), scale_ = RowArray::Zero(C),
            shift_ = RowArray::Zero(C);
   ReduceScratch reduce_;  // the column sums (statistics in forward, gradients in backward)

@@ -27,6 +27,14 @@ concept RlEncoder = requires(E e, const ObsBatch<E::cloud_width, E::state_dim>& 
   e.backward(nn::In<typename E::T>(out), cache);
 };
 
+/// How many BatchNorm synchronisation points an encoder's forward has when a batch is cut into shards
+/// (Sac's SacConfig::shards): E::sync_points where it says, else -1 (it cannot run in shards).
+template <class E>
+inline constexpr int sync_points_v = -1;
+template <class E>
+  requires requires { E::sync_points; }
+inline constexpr int sync_points_v<E> = E::sync_points;
+
 /// The cache type of an encoder's reconstruction loss (None for encoders without one).
 template <class E>
 struct AuxCacheOf {
@@ -53,6 +61,13 @@ struct StateEncoder {
     out = obs.state_rows().template cast<T>();
   }
   void backward(nn::In<T>, Cache&) {}
+  static constexpr int sync_points = 0;  // the stages of a sharded update (see CloudEncoder): one, the forward
+  void forward_stage(int, const ObsBatch<0, StateDim>& obs, nn::Out<T> out, Cache& c, const nn::ChannelMoments*,
+                     nn::ChannelMoments*) {
+    forward(obs, out, nn::Mode::train, &c);
+  }
+  void backward_stage(int, nn::In<T>, Cache&, const nn::ChannelGradSums*, nn::ChannelGradSums*) {}
+  void track_stage(int, const nn::ChannelMoments&) {}
   template <class F>
   void for_each_param(F&&, const std::string& = "") {}
   template <class F>
@@ -97,6 +112,20 @@ struct CloudEncoder : WrapsNet<Net> {
     net.forward(obs.clouds.view(), obs.state_rows(), out, mode, cache);
   }
   void backward(nn::In<T> dout, Cache& cache) { net.backward(dout, cache); }
+  /// A batch cut into parts (shards) that run apart, each on its own copy of the encoder: the forward and the
+  /// backward in sync_points + 1 stages, between which the caller combines the parts' BatchNorm statistics
+  /// (nn::ChannelMoments, nn::ChannelGradSums) in a fixed order; track_stage() moves the running statistics
+  /// of the module that keeps them. sync_points -1: this network cannot be cut.
+  static constexpr int sync_points = Net::sync_points;
+  void forward_stage(int stage, const ObsBatch<CloudWidth, state_dim>& obs, nn::Out<T> out, Cache& cache,
+                     const nn::ChannelMoments* batch, nn::ChannelMoments* part) {
+    net.forward_stage(stage, obs.clouds.view(), obs.state_rows(), out, cache, batch, part);
+  }
+  void backward_stage(int stage, nn::In<T> dout, Cache& cache, const nn::ChannelGradSums* batch,
+                      nn::ChannelGradSums* part) {
+    net.backward_stage(stage, dout, cache, batch, part);
+  }
+  void track_stage(int stage, const nn::ChannelMoments& batch) { net.track_stage(stage, batch); }
 };
 
 /// The PPRL+Aux encoder: the embedding as CloudEncoder, plus aux_forward / aux_backward for the reconstruction
@@ -118,6 +147,17 @@ struct AuxCloudEncoder : WrapsNet<AuxNet> {
     net.encoder.forward(obs.clouds.view(), obs.state_rows(), out, mode, cache);
   }
   void backward(nn::In<T> dout, Cache& cache) { net.encoder.backward(dout, cache); }
+  /// The embedding's stages in shards, as CloudEncoder's (the reconstruction loss runs on the whole batch).
+  static constexpr int sync_points = Net::sync_points;
+  void forward_stage(int stage, const ObsBatch<CloudWidth, state_dim>& obs, nn::Out<T> out, Cache& cache,
+                     const nn::ChannelMoments* batch, nn::ChannelMoments* part) {
+    net.encoder.forward_stage(stage, obs.clouds.view(), obs.state_rows(), out, cache, batch, part);
+  }
+  void backward_stage(int stage, nn::In<T> dout, Cache& cache, const nn::ChannelGradSums* batch,
+                      nn::ChannelGradSums* part) {
+    net.encoder.backward_stage(stage, dout, cache, batch, part);
+  }
+  void track_stage(int stage, const nn::ChannelMoments& batch) { net.encoder.track_stage(stage, batch); }
   /// The reconstruction loss of the batch's clouds (its own patching, as the reference).
   double aux_forward(const ObsBatch<CloudWidth, state_dim>& obs, nn::Mode mode, AuxCache& cache) {
     return static_cast<double>(net.aux.forward(net.encoder, obs.clouds.view(), mode, cache).total);

@@ -15,9 +15,15 @@
 //                 buffers) with tau, every target_update_interval updates.
 #include <cmath>
 #include <cstdint>
+#include <algorithm>
+#include <array>
 #include <limits>
+#include <memory>
 #include <string>
+#include <utility>
+#include <vector>
 
+#include "pprl/core/parallel.hpp"
 #include "pprl/nn/mlp.hpp"
 #include "pprl/nn/optim.hpp"
 #include "pprl/rl/distributions.hpp"
@@ -47,6 +53,12 @@ struct SacConfig {
   double target_entropy = std::numeric_limits<double>::quiet_NaN();  ///< NaN: -action_dim
   double max_grad_norm = 1e8;  ///< per module; 0 or infinity: no clipping
   double aux_coeff = 1.0;      ///< scales the reconstruction loss (its 0.5 / 0.1 weights are in the loss policy)
+  /// Parts the batch of an update is cut into (the last ones a row shorter when it does not divide), each run
+  /// whole through the networks on one thread of the default team with the gradients summed over the parts in
+  /// a fixed order (BatchNorm statistics stay over the whole batch). 1: the whole batch at once, with each
+  /// product and pass cut among the threads instead. The result depends on the number of parts (the order of
+  /// the sums) but not on the number of threads; more parts than rows run as many parts as rows.
+  int shards = 1;
 
   void validate() const {
     require(gamma >= 0.0 && gamma <= 1.0, "SacConfig: gamma must be in [0, 1], got ", gamma);
@@ -55,6 +67,7 @@ struct SacConfig {
     require(actor_lr > 0 && critic_lr > 0 && alpha_lr > 0, "SacConfig: learning rates must be positive");
     require(initial_alpha > 0.0, "SacConfig: initial_alpha must be positive, got ", initial_alpha);
     require(max_grad_norm >= 0.0, "SacConfig: max_grad_norm must be >= 0");
+    require(shards >= 1, "SacConfig: shards must be >= 1, got ", shards);
   }
 };
 
@@ -91,6 +104,9 @@ class Sac {
   using Batch = TransitionBatch<cloud_width, state_dim, A>;
   using CMatMap = nn::CMatMap<T>;
   static_assert(ActionDim > 0, "Sac: ActionDim must be positive");
+  /// The encoder's BatchNorm synchronisation points in a sharded update; shardable: it can run in shards.
+  static constexpr int sync_points = sync_points_v<EncoderT>;
+  static constexpr bool shardable = sync_points >= 0;
 
   SacConfig config;
   EncoderT encoder, target_encoder;
@@ -137,10 +153,18 @@ class Sac {
     Policy::act(params, noise, mode, fixed_std, actions);
   }
 
-  /// One SAC update on a batch (see the header comment for the order and the gradient flow).
+  /// One SAC update on a batch (see the header comment for the order and the gradient flow); in
+  /// config.shards parts when that is above 1 (update_sharded).
   UpdateInfo update(const Batch& batch) {
     const Eigen::Index B = batch.size();
     require(B > 0, "Sac::update: empty batch");
+    if (config.shards > 1) {
+      if constexpr (shardable)
+        return update_sharded(batch);
+      else
+        throw InvalidArgument(detail::cat("Sac: this encoder cannot run in shards (SacConfig::shards ", config.shards,
+                                          "): its normalisation needs the whole batch between layers"));
+    }
     UpdateInfo info;
     info.alpha = alpha();
     nn::MatMap<T> y = w_y_.view(B, 1);
@@ -155,6 +179,137 @@ class Sac {
     clip(encoder);
     critic_opt.step(q1, q2, encoder);
     info.actor_loss = actor_step(embedding(), &info.log_prob_mean);
+    info.alpha_loss = alpha_step(info.log_prob_mean);
+    update_targets();
+    return info;
+  }
+
+  /// One SAC update on a batch cut into config.shards parts (see SacConfig::shards), the parts on the threads of
+  /// the default team, each on its own copy of the networks (refreshed from the agent's before each use); the
+  /// BatchNorm statistics of the encoders, the losses and the parameter gradients are combined over the parts
+  /// in a fixed order, and the optimiser steps once, on the agent's networks.
+  UpdateInfo update_sharded(const Batch& batch) {
+    const Eigen::Index B = batch.size();
+    const int S = static_cast<int>(std::min<Eigen::Index>(config.shards, B));
+    prepare_shards(batch, S);
+    UpdateInfo info;
+    info.alpha = alpha();
+    const T alpha_now = static_cast<T>(info.alpha), gamma = static_cast<T>(config.gamma);
+    const T inv_b = T(1) / static_cast<T>(B);
+    // the TD target: the online encoder and the actor on s', the target encoder and target critics on s'
+    staged_forward(&Shard::encoder, encoder, /*next=*/true, [&](Shard& sh) {
+      const Eigen::Index n = sh.rows;
+      nn::MatMap<T> emb_next = sh.w_emb_next.view(n, E), params = sh.w_params.view(n, 2 * A);
+      sh.actor.forward(emb_next, params, nn::Mode::train);
+      Policy::sample(params, sh.rng, sh.w_a_next.view(n, A), sh.w_lp_next.view(n, 1), nullptr);
+    });
+    staged_forward(&Shard::target_encoder, target_encoder, true, [&](Shard& sh) {
+      const Eigen::Index n = sh.rows;
+      nn::MatMap<T> xt = sh.w_xt.view(n, E + A), t1 = sh.w_t1.view(n, 1), t2 = sh.w_t2.view(n, 1);
+      xt.leftCols(E) = sh.w_temb_next.view(n, E);
+      xt.rightCols(A) = sh.w_a_next.view(n, A);
+      sh.q1_target.forward(xt, t1, nn::Mode::train);
+      sh.q2_target.forward(xt, t2, nn::Mode::train);
+      soft_target(sh.batch, t1, t2, sh.w_lp_next.view(n, 1), alpha_now, gamma, sh.w_y.view(n, 1));
+    });
+    // the critic pass on s, its loss and the gradient of the loss in the critics' outputs
+    staged_forward(&Shard::encoder, encoder, false, [&](Shard& sh) {
+      const Eigen::Index n = sh.rows;
+      nn::MatMap<T> xq = sh.w_xq.view(n, E + A), v1 = sh.w_q1.view(n, 1), v2 = sh.w_q2.view(n, 1);
+      xq.leftCols(E) = sh.w_emb.view(n, E);
+      xq.rightCols(A) = sh.batch.actions.template cast<T>();
+      sh.q1.forward(xq, v1, nn::Mode::train, &sh.q1_cache);
+      sh.q2.forward(xq, v2, nn::Mode::train, &sh.q2_cache);
+      const nn::MatMap<T> y = sh.w_y.view(n, 1);
+      sh.q_sum = static_cast<double>((v1 + v2).sum());
+      sh.loss_sum = squared_errors(v1, v2, y);
+    });
+    double q_sum = 0, loss_sum = 0;
+    for (auto& sh : shards_.v) {
+      q_sum += sh->q_sum;
+      loss_sum += sh->loss_sum;
+    }
+    info.q_mean = 0.5 * q_sum / static_cast<double>(B);
+    info.critic_loss = 0.5 * loss_sum / static_cast<double>(B);
+    // the critic step's gradients: the reconstruction loss on the whole batch first (PPRL+Aux), then each part's
+    nn::zero_grad(encoder);
+    nn::zero_grad(q1);
+    nn::zero_grad(q2);
+    if constexpr (EncoderT::has_aux) {
+      info.aux_loss = encoder.aux_forward(batch.obs, nn::Mode::train, aux_cache_);
+      encoder.aux_backward(aux_cache_, static_cast<T>(config.aux_coeff));
+    }
+    for (int k = 0; k <= sync_points; ++k) {
+      parallel_for(S, 0, [&](std::int64_t s) {
+        Shard& sh = *shards_.v[static_cast<std::size_t>(s)];
+        const Eigen::Index n = sh.rows;
+        nn::MatMap<T> demb = sh.w_demb.view(n, E);
+        if (k == 0) {
+          nn::zero_grad(sh.encoder);
+          nn::zero_grad(sh.q1);
+          nn::zero_grad(sh.q2);
+          nn::MatMap<T> d1 = sh.w_d1.view(n, 1), d2 = sh.w_d2.view(n, 1);
+          const nn::MatMap<T> y = sh.w_y.view(n, 1);
+          d1 = (sh.w_q1.view(n, 1) - y) * inv_b;  // d/dQ1 of 0.5 mean (y - Q1)^2 over the whole batch
+          d2 = (sh.w_q2.view(n, 1) - y) * inv_b;
+          const nn::MatMap<T> xq = sh.w_xq.view(n, E + A);
+          nn::MatMap<T> dx1 = sh.w_dx1.view(n, E + A), dx2 = sh.w_dx2.view(n, E + A);
+          nn::Out<T> dx1o(dx1), dx2o(dx2);
+          sh.q1.backward(xq, d1, sh.q1_cache, &dx1o);
+          sh.q2.backward(xq, d2, sh.q2_cache, &dx2o);
+          demb = dx1.leftCols(E) + dx2.leftCols(E);
+        }
+        sh.encoder.backward_stage(k, demb, sh.enc_cache, k > 0 ? &grad_batch_ : nullptr,
+                                  k < sync_points ? &grad_parts_[static_cast<std::size_t>(s)] : nullptr);
+      });
+      if (k < sync_points) nn::ChannelGradSums::combine(grad_parts_.data(), static_cast<std::size_t>(S), grad_batch_);
+    }
+    sum_grads(kQ1);
+    sum_grads(kQ2);
+    sum_grads(kEncoder);
+    clip(q1);
+    clip(q2);
+    clip(encoder);
+    critic_opt.step(q1, q2, encoder);
+    // the actor step on the detached embeddings, through the critics as they are now
+    copy_values(kQ1);
+    copy_values(kQ2);
+    nn::zero_grad(actor);
+    parallel_for(S, 0, [&](std::int64_t s) {
+      Shard& sh = *shards_.v[static_cast<std::size_t>(s)];
+      const Eigen::Index n = sh.rows;
+      const nn::MatMap<T> emb = sh.w_emb.view(n, E);
+      nn::MatMap<T> params = sh.w_params.view(n, 2 * A), a = sh.w_a.view(n, A), lp = sh.w_lp.view(n, 1);
+      nn::zero_grad(sh.actor);
+      sh.actor.forward(emb, params, nn::Mode::train, &sh.actor_cache);
+      Policy::sample(params, sh.rng, a, lp, &sh.policy_cache);
+      nn::MatMap<T> xa = sh.w_xa.view(n, E + A), v1 = sh.w_qa1.view(n, 1), v2 = sh.w_qa2.view(n, 1);
+      xa.leftCols(E) = emb;
+      xa.rightCols(A) = a;
+      sh.q1.forward(xa, v1, nn::Mode::train, &sh.qa1_cache);
+      sh.q2.forward(xa, v2, nn::Mode::train, &sh.qa2_cache);
+      nn::MatMap<T> d1 = sh.w_d1.view(n, 1), d2 = sh.w_d2.view(n, 1);
+      actor_objective(v1, v2, lp, alpha_now, inv_b, d1, d2, sh.loss_sum, sh.q_sum);
+      nn::MatMap<T> dx1 = sh.w_dx1.view(n, E + A), dx2 = sh.w_dx2.view(n, E + A);
+      nn::Out<T> dx1o(dx1), dx2o(dx2);
+      sh.q1.backward(xa, d1, sh.qa1_cache, &dx1o, /*param_grads=*/false);
+      sh.q2.backward(xa, d2, sh.qa2_cache, &dx2o, /*param_grads=*/false);
+      nn::MatMap<T> da = sh.w_da.view(n, A), dlp = sh.w_dlp.view(n, 1), dparams = sh.w_dparams.view(n, 2 * A);
+      da = dx1.rightCols(A) + dx2.rightCols(A);
+      dlp.setConstant(alpha_now * inv_b);
+      Policy::backward(sh.policy_cache, da, dlp, dparams);
+      sh.actor.backward(emb, dparams, sh.actor_cache, nullptr);
+    });
+    double la = 0, lpm = 0;
+    for (auto& sh : shards_.v) {
+      la += sh->loss_sum;
+      lpm += sh->q_sum;
+    }
+    info.actor_loss = la / static_cast<double>(B);
+    info.log_prob_mean = lpm / static_cast<double>(B);
+    sum_grads(kActor);
+    clip(actor);
+    actor_opt.step(actor);
     info.alpha_loss = alpha_step(info.log_prob_mean);
     update_targets();
     return info;
@@ -357,6 +512,185 @@ class Sac {
   }
 
  private:
+  // y = r + gamma (1 - terminated) (min(t1, t2) - alpha lp_next)
+  template <class BatchT, class Y>
+  static void soft_target(const BatchT& b, const nn::MatMap<T>& t1, const nn::MatMap<T>& t2, const nn::MatMap<T>& lp_next,
+                          T alpha_now, T gamma, Y&& y) {
+    for (Eigen::Index i = 0; i < y.rows(); ++i) {
+      const T soft = std::min(t1(i, 0), t2(i, 0)) - alpha_now * lp_next(i, 0);
+      y(i, 0) = static_cast<T>(b.rewards(i, 0)) + gamma * (T(1) - static_cast<T>(b.terminated(i, 0))) * soft;
+    }
+  }
+  // sum over rows of (Q1 - y)^2 + (Q2 - y)^2
+  template <class V, class Y>
+  static double squared_errors(const V& v1, const V& v2, const Y& y) {
+    double l = 0.0;
+    for (Eigen::Index b = 0; b < v1.rows(); ++b) {
+      const double e1 = static_cast<double>(v1(b, 0) - y(b, 0)), e2 = static_cast<double>(v2(b, 0) - y(b, 0));
+      l += e1 * e1 + e2 * e2;
+    }
+    return l;
+  }
+  // the actor's objective on these rows: loss_sum = sum (alpha lp - min(Q1, Q2)), lp_sum = sum lp, and the
+  // gradients in Q1 and Q2 of the loss's mean over `scale` = 1 / (the whole batch's rows)
+  template <class V>
+  static void actor_objective(const V& v1, const V& v2, const V& lp, T alpha_now, T scale, nn::MatMap<T>& d1,
+                              nn::MatMap<T>& d2, double& loss_sum, double& lp_sum) {
+    loss_sum = lp_sum = 0.0;
+    for (Eigen::Index b = 0; b < v1.rows(); ++b) {
+      const bool first = v1(b, 0) <= v2(b, 0);
+      loss_sum += static_cast<double>(alpha_now * lp(b, 0) - (first ? v1(b, 0) : v2(b, 0)));
+      lp_sum += static_cast<double>(lp(b, 0));
+      d1(b, 0) = first ? -scale : T(0);
+      d2(b, 0) = first ? T(0) : -scale;
+    }
+  }
+
+  // One part of a sharded update: copies of the networks (their values refreshed from the agent's), its rows of
+  // the batch, its generator of policy samples, and its caches and workspaces.
+  struct Shard {
+    EncoderT encoder, target_encoder;
+    Actor actor;
+    Critic q1, q2, q1_target, q2_target;
+    Rng rng{0};
+    Batch batch;
+    Eigen::Index rows = 0;
+    double q_sum = 0, loss_sum = 0;
+    typename EncoderT::Cache enc_cache;
+    typename Critic::Cache q1_cache, q2_cache, qa1_cache, qa2_cache;
+    typename Actor::Cache actor_cache;
+    typename Policy::Cache policy_cache;
+    nn::Workspace<T> w_emb, w_emb_next, w_temb_next, w_params, w_a_next, w_lp_next, w_xt, w_t1, w_t2, w_y, w_xq, w_q1,
+        w_q2, w_d1, w_d2, w_dx1, w_dx2, w_demb, w_a, w_lp, w_xa, w_qa1, w_qa2, w_da, w_dlp, w_dparams;
+    // where each encoder pass writes its embedding
+    nn::MatMap<T> out_of(EncoderT Shard::*which, bool next) {
+      if (which == &Shard::target_encoder) return w_temb_next.view(rows, E);
+      return next ? w_emb_next.view(rows, E) : w_emb.view(rows, E);
+    }
+  };
+
+  // The networks of a shard, by number: 0 encoder, 1 target encoder, 2 actor, 3, 4 critics, 5, 6 target critics.
+  template <class F>
+  static void for_each_net(Sac& sac, Shard& sh, F&& f) {
+    f(0, sac.encoder, sh.encoder);
+    f(1, sac.target_encoder, sh.target_encoder);
+    f(2, sac.actor, sh.actor);
+    f(3, sac.q1, sh.q1);
+    f(4, sac.q2, sh.q2);
+    f(5, sac.q1_target, sh.q1_target);
+    f(6, sac.q2_target, sh.q2_target);
+  }
+  static constexpr int kEncoder = 0, kTargetEncoder = 1, kActor = 2, kQ1 = 3, kQ2 = 4;
+  // (the agent's parameter, a shard's copy of it) for every shard in order, per network; and the generators
+  void pair_up() {
+    for (auto& p : param_pairs_) p.clear();
+    rng_pairs_.clear();
+    for (auto& sh : shards_.v) {
+      for_each_net(*this, *sh, [&](int i, auto& master, auto& copy) {
+        std::vector<nn::Param<T>*> ms, cs;
+        master.for_each_param([&](const std::string&, nn::Param<T>& p) { ms.push_back(&p); });
+        copy.for_each_param([&](const std::string&, nn::Param<T>& p) { cs.push_back(&p); });
+        for (std::size_t k = 0; k < ms.size(); ++k) param_pairs_[static_cast<std::size_t>(i)].emplace_back(ms[k], cs[k]);
+      });
+      for (auto [master, copy] : {std::pair<EncoderT*, EncoderT*>{&encoder, &sh->encoder},
+                                  std::pair<EncoderT*, EncoderT*>{&target_encoder, &sh->target_encoder}}) {
+        std::vector<Rng*> ms, cs;
+        master->for_each_rng([&](const std::string&, Rng& r) { ms.push_back(&r); });
+        copy->for_each_rng([&](const std::string&, Rng& r) { cs.push_back(&r); });
+        for (std::size_t k = 0; k < ms.size(); ++k) rng_pairs_.emplace_back(ms[k], cs[k]);
+      }
+    }
+    paired_for_ = this;
+  }
+  void copy_values(int net) {
+    for (auto [m, c] : param_pairs_[static_cast<std::size_t>(net)]) c->value = m->value;
+  }
+  // the agent's gradients += the shards' in shard order
+  void sum_grads(int net) {
+    for (auto [m, c] : param_pairs_[static_cast<std::size_t>(net)]) m->grad += c->grad;
+  }
+
+  // the shards' networks, rows and generators for this update
+  void prepare_shards(const Batch& batch, int S) {
+    if (static_cast<int>(shards_.v.size()) != S) {
+      shards_.v.clear();
+      for (int s = 0; s < S; ++s) {
+        auto sh = std::make_unique<Shard>();
+        for_each_net(*this, *sh, [](int, auto& master, auto& copy) { copy = master; });
+        shards_.v.push_back(std::move(sh));
+      }
+      moment_parts_.resize(static_cast<std::size_t>(S));
+      grad_parts_.resize(static_cast<std::size_t>(S));
+      paired_for_ = nullptr;
+    }
+    if (paired_for_ != this) pair_up();  // new shards, or this agent was copied or moved
+    for (int net = 0; net < 7; ++net) copy_values(net);
+    // every generator of a shard's copies starts from a draw of the agent's (so that the agent's generators, which
+    // the checkpoints keep, decide everything), in shard order
+    for (auto [m, c] : rng_pairs_) c->reseed((*m)());
+    for (auto& sh : shards_.v) sh->rng.reseed(rng());
+    const Eigen::Index B = batch.size();
+    parallel_for(S, 0, [&](std::int64_t s) {
+      Shard& sh = *shards_.v[static_cast<std::size_t>(s)];
+      const Eigen::Index b0 = B * s / S, b1 = B * (s + 1) / S;
+      sh.rows = b1 - b0;
+      copy_rows(batch.obs, b0, b1, sh.batch.obs);
+      copy_rows(batch.next_obs, b0, b1, sh.batch.next_obs);
+      sh.batch.actions = batch.actions.middleRows(b0, sh.rows);
+      sh.batch.rewards = batch.rewards.middleRows(b0, sh.rows);
+      sh.batch.terminated = batch.terminated.middleRows(b0, sh.rows);
+    });
+  }
+  static void copy_rows(const Obs& from, Eigen::Index b0, Eigen::Index b1, Obs& to) {
+    to.clear();
+    if constexpr (cloud_width > 0) {
+      const auto v = from.clouds.view();
+      for (Eigen::Index b = b0; b < b1; ++b) to.clouds.push_back(v.cloud(b));
+    }
+    to.states = from.state_rows().middleRows(b0, b1 - b0);
+    to.batch = b1 - b0;
+  }
+
+  // one encoder pass (train mode) over every shard's obs (or next_obs) in the encoder's stages, the BatchNorm
+  // statistics combined between them and tracked on `master`; then after(shard) on each shard
+  template <class After>
+  void staged_forward(EncoderT Shard::*which, EncoderT& master, bool next, After&& after) {
+    const int S = static_cast<int>(shards_.v.size());
+    for (int k = 0; k <= sync_points; ++k) {
+      parallel_for(S, 0, [&](std::int64_t s) {
+        Shard& sh = *shards_.v[static_cast<std::size_t>(s)];
+        ((sh).*which).forward_stage(k, next ? sh.batch.next_obs : sh.batch.obs, sh.out_of(which, next), sh.enc_cache,
+                                    k > 0 ? &moment_batch_ : nullptr,
+                                    k < sync_points ? &moment_parts_[static_cast<std::size_t>(s)] : nullptr);
+        if (k == sync_points) after(sh);
+      });
+      if (k < sync_points) {
+        nn::ChannelMoments::combine(moment_parts_.data(), static_cast<std::size_t>(S), moment_batch_);
+        master.track_stage(k, moment_batch_);
+      }
+    }
+  }
+
+  // the shards (a copy of the agent starts without them: they are made again on its first sharded update)
+  struct Shards {
+    std::vector<std::unique_ptr<Shard>> v;
+    Shards() = default;
+    Shards(const Shards&) {}
+    Shards& operator=(const Shards&) {
+      v.clear();
+      return *this;
+    }
+    Shards(Shards&&) = default;
+    Shards& operator=(Shards&&) = default;
+  } shards_;
+  std::array<std::vector<std::pair<nn::Param<T>*, nn::Param<T>*>>, 7> param_pairs_;
+  std::vector<std::pair<Rng*, Rng*>> rng_pairs_;
+  const Sac* paired_for_ = nullptr;
+  std::vector<nn::ChannelMoments> moment_parts_;
+  std::vector<nn::ChannelGradSums> grad_parts_;
+  nn::ChannelMoments moment_batch_;
+  nn::ChannelGradSums grad_batch_;
+
   template <class M>
   void clip(M& m) {
     if (config.max_grad_norm > 0.0 && std::isfinite(config.max_grad_norm)) nn::clip_grad_norm(config.max_grad_norm, m);
