@@ -6,7 +6,8 @@
 //   with its backward, the online and target encoders on s', both critics, the actor, alpha, Polyak);
 //   acting: one environment step's policy evaluation at batch 1 (the encoder in eval mode and the actor), and
 //   the point-cloud pendulum's own step.
-// One thread unless --threads N is given (through OMP_NUM_THREADS).
+// The paper-size updates with the batch whole and in 8 shards (SacConfig::shards). One thread unless
+// OMP_NUM_THREADS says otherwise (real time is reported: with threads, CPU time sums them).
 #include <benchmark/benchmark.h>
 
 #include "cpu_info.hpp"  // the CPU model and ISA extensions in the run's context
@@ -87,19 +88,27 @@ using PaperAuxNet = aux::AuxPointPatchEncoder<
 using PprlSac = Sac<CloudEncoder<PaperNet, 6>, 12>;
 using AuxSac = Sac<AuxCloudEncoder<PaperAuxNet, 6>, 12>;
 
+// range(0): batch; range(1): SacConfig::shards (1: the whole batch, each product cut among the threads)
+SacConfig with_shards(std::int64_t shards) {
+  SacConfig c;
+  c.shards = static_cast<int>(shards);
+  return c;
+}
 void BM_SacUpdate_PPRL(benchmark::State& state) {
   Rng init(1);
-  PprlSac sac(SacConfig{}, CloudEncoder<PaperNet, 6>(init, 2), init, 1);
+  PprlSac sac(with_shards(state.range(1)), CloudEncoder<PaperNet, 6>(init, 2), init, 1);
   run_updates(state, sac, cloud_batch<PprlSac>(state.range(0), 3));
 }
-BENCHMARK(BM_SacUpdate_PPRL)->Arg(128)->Arg(512)->Iterations(2)->Unit(benchmark::kSecond);
+BENCHMARK(BM_SacUpdate_PPRL)->Args({128, 1})->Args({128, 8})->Args({512, 1})->ArgNames({"B", "shards"})
+    ->Iterations(2)->Unit(benchmark::kSecond)->UseRealTime();
 
 void BM_SacUpdate_PPRLAux(benchmark::State& state) {
   Rng init(1);
-  AuxSac sac(SacConfig{}, AuxCloudEncoder<PaperAuxNet, 6>(init, 2, 0.1), init, 1);
+  AuxSac sac(with_shards(state.range(1)), AuxCloudEncoder<PaperAuxNet, 6>(init, 2, 0.1), init, 1);
   run_updates(state, sac, cloud_batch<AuxSac>(state.range(0), 3));
 }
-BENCHMARK(BM_SacUpdate_PPRLAux)->Arg(128)->Iterations(2)->Unit(benchmark::kSecond);
+BENCHMARK(BM_SacUpdate_PPRLAux)->Args({128, 1})->Args({128, 8})->ArgNames({"B", "shards"})->Iterations(2)
+    ->Unit(benchmark::kSecond)->UseRealTime();
 
 template <class SacT>
 void run_acting(benchmark::State& state, SacT& sac, const typename SacT::Batch& b) {

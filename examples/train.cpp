@@ -6,13 +6,19 @@
 //
 //   train [--task reach|push|open_drawer] [--encoder pprl|aux|pointnet] [--steps N] [--seed S] [--out DIR]
 //         [--resume] [--envs N] [--camera PIXELS] [--max-points N] [--frame world|base|camera] [--warmup N]
-//         [--eval-episodes N] [--eval-every N] [--checkpoint-every N] [--quiet]
+//         [--eval-episodes N] [--eval-every N] [--checkpoint-every N] [--threads N] [--shards N] [--quiet]
+// Prints, at the end, where the time went (acting, environment, replay, updates, evaluation, checkpoints) and
+// writes it to OUT/timing.txt.
 #include <chrono>
 #include <cstdio>
 #include <cstdlib>
 #include <filesystem>
 #include <fstream>
 #include <string>
+
+#if defined(_OPENMP)
+#include <omp.h>
+#endif
 
 #include <CLI/CLI.hpp>
 
@@ -30,7 +36,7 @@ struct Args {
   std::int64_t steps = -1, eval_every = -1, checkpoint_every = 10000;
   std::uint64_t seed = 0;
   bool resume = false, quiet = false;
-  int envs = 1, camera = 48, max_points = 0, eval_episodes = 20;
+  int envs = 1, camera = 48, max_points = 0, eval_episodes = 20, threads = 0, shards = -1;
   std::int64_t warmup = -1;
 };
 
@@ -56,6 +62,12 @@ Args parse(int argc, char** argv) {
       ->check(CLI::Range(0, 1000000000));
   app.add_option("--checkpoint-every", a.checkpoint_every, "steps between checkpoints (0: only at the end)")
       ->check(CLI::Range(0, 1000000000));
+  app.add_option("--threads", a.threads, "threads of the updates (0: OMP_NUM_THREADS, else every core)")
+      ->check(CLI::Range(0, 4096));
+  app.add_option("--shards", a.shards,
+                 "parts each update's batch is cut into, one thread each (default: the agent's; 1: the whole batch "
+                 "with each product cut among the threads; the numbers depend on it, not on --threads)")
+      ->check(CLI::Range(1, 1 << 20));
   std::string precision;
   app.add_option("--precision", precision, "matmul precision, fp32 or bf16")->check(CLI::IsMember({"fp32", "bf16"}));
   try {
@@ -64,6 +76,9 @@ Args parse(int argc, char** argv) {
     std::exit(app.exit(e));  // --help prints the usage and exits 0; a bad value names its option, exit 2
   }
   if (!precision.empty()) pprl::nn::set_matmul_precision(pprl::nn::parse_matmul_precision(precision));
+#if defined(_OPENMP)
+  if (a.threads > 0) omp_set_num_threads(a.threads);
+#endif
   if (a.out.empty()) a.out = "runs/" + a.task + "-" + a.encoder + "-s" + std::to_string(a.seed);
   return a;
 }
@@ -99,7 +114,9 @@ int run(const Args& a, const EnvOptions& opt, MakeEnc&& make_encoder) {
   using Replay = ReplayBuffer<6, kStateDim, kJoints>;
   Replay replay(200000, a.envs, std::size_t(3) << 30, a.seed + 7);
   Rng init(a.seed * 7919 + 1);
-  Agent<Enc> sac(sac_config(opt.task), make_encoder(init, a.seed + 1), init, a.seed);
+  SacConfig sc = sac_config(opt.task);
+  if (a.shards > 0) sc.shards = a.shards;
+  Agent<Enc> sac(sc, make_encoder(init, a.seed + 1), init, a.seed);
   Trainer<Agent<Enc>, DartEnv, Replay> trainer(tc, sac, venv, replay, make_env);
   const auto state = std::filesystem::path(a.out) / "training_state.safetensors";
   if (a.resume) {
@@ -108,10 +125,11 @@ int run(const Args& a, const EnvOptions& opt, MakeEnc&& make_encoder) {
     std::printf("resumed from %s at %lld steps, %lld updates\n", state.c_str(),
                 static_cast<long long>(trainer.env_steps), static_cast<long long>(sac.updates));
   }
-  std::printf("task %s, encoder %s, seed %llu: %lld steps, camera %dx%d, at most %d scene points -> %s\n",
+  std::printf("task %s, encoder %s, seed %llu: %lld steps, camera %dx%d, at most %d scene points, %d threads, %d "
+              "shards -> %s\n",
               task_name(opt.task), a.encoder.c_str(), static_cast<unsigned long long>(a.seed),
               static_cast<long long>(tc.total_steps), opt.camera_width, opt.camera_height, opt.max_points,
-              a.out.c_str());
+              pprl::default_threads(), sc.shards, a.out.c_str());
   std::fflush(stdout);
   const auto t0 = std::chrono::steady_clock::now();
   const std::int64_t steps0 = trainer.env_steps;
@@ -127,6 +145,13 @@ int run(const Args& a, const EnvOptions& opt, MakeEnc&& make_encoder) {
               static_cast<long long>(trainer.env_steps), static_cast<long long>(sac.updates), secs,
               static_cast<double>(trainer.env_steps - steps0) / secs, 100 * e.success.mean, 100 * e.success.low,
               100 * e.success.high, e.ret.mean, e.ret.low, e.ret.high, e.returns.size(), svg.c_str());
+  const std::string timing = trainer.timing().table();
+  std::printf("where the time went:\n%s", timing.c_str());
+  const auto timing_path = std::filesystem::path(a.out) / "timing.txt";
+  std::ofstream tf(timing_path, std::ios::app);
+  tf << "run to " << trainer.env_steps << " steps (" << steps0 << " at the start), " << pprl::default_threads()
+     << " threads, " << sac.config.shards << " shards:\n" << timing;
+  require<IoError>(tf.good(), "cannot write ", timing_path.string());
   return 0;
 }
 

@@ -35,6 +35,7 @@
 #include "pprl/aux/reconstruction.hpp"
 #include "pprl/encoder/encoder.hpp"
 #include "pprl/nn/frozen.hpp"
+#include "pprl/rl/encoders.hpp"
 
 #if defined(__SANITIZE_ADDRESS__)
 #define PPRL_TEST_ASAN 1
@@ -349,6 +350,73 @@ TEST_CASE("a PPRL+Aux training step allocates nothing after the first, on a busy
   });
   CHECK(std::isfinite(loss));
   CHECK(out.allFinite());
+}
+
+TEST_CASE("the encoder's sharded passes (SacConfig::shards) allocate nothing after the first, on a busy machine") {
+  // what a sharded SAC update runs: each shard's clouds through its own copy of the encoder in stages, on the
+  // team's threads, with the shards' BatchNorm statistics combined between the stages, forward and backward
+  using Net = PointPatchEncoder<FarthestPointSampler<Ratio<1, 8>, RandomStart>, KnnGrouper<8, kernels::ShortCloud::repeat_nearest>,
+                                MiniPointNet<6, 16, float, 8, 16, 32>, Transformer<16, 1, 2, 2>, nn::SequencePooling<16>, 3,
+                                MaskedPadding>;
+  using Enc = rl::CloudEncoder<Net, 6>;
+  using Obs = rl::ObsBatch<6, 3>;
+  constexpr int S = 3, K = Enc::sync_points;
+  Rng init(4);
+  const Enc master(init, 5);
+  std::vector<Enc> copies(S, master);
+  std::vector<Enc::Cache> caches(S);
+  auto make = [](std::initializer_list<Index> sizes, std::uint64_t seed) {
+    Obs o;
+    const auto clouds = test::make_uniform_batch<6>(sizes, seed);
+    for (Index i = 0; i < clouds.size(); ++i) o.clouds.push_back(clouds.view().cloud(i));
+    o.batch = clouds.size();
+    o.states = nn::Mat<float>::Constant(o.batch, 3, 0.2f);
+    return o;
+  };
+  const std::vector<Obs> a = {make({40, 33, 48}, 11), make({25, 40}, 12), make({36, 29, 44}, 13)};
+  const std::vector<Obs> b = {make({48, 40, 33}, 21), make({40, 25}, 22), make({29, 44, 36}, 23)};
+  std::vector<nn::Mat<float>> out(S), dout(S);
+  std::array<std::vector<nn::ChannelMoments>, K> mp;
+  std::array<std::vector<nn::ChannelGradSums>, K> gp;
+  std::array<nn::ChannelMoments, K> mb;
+  std::array<nn::ChannelGradSums, K> gb;
+  for (int k = 0; k < K; ++k) {
+    mp[k].resize(S);
+    gp[k].resize(S);
+  }
+  for (int s = 0; s < S; ++s) {
+    out[s].resize(a[s].size(), Enc::output_width);
+    dout[s] = nn::Mat<float>::Constant(a[s].size(), Enc::output_width, 1e-3f);
+  }
+  auto pass = [&](const std::vector<Obs>& obs) {
+    for (int k = 0; k <= K; ++k) {
+      nn::parallel_shards(S, [&](std::int64_t s) {
+        copies[s].forward_stage(k, obs[s], out[s], caches[s], k > 0 ? &mb[k - 1] : nullptr, k < K ? &mp[k][s] : nullptr);
+      });
+      if (k < K) nn::ChannelMoments::combine(mp[k].data(), S, mb[k]);
+    }
+    for (int k = 0; k <= K; ++k) {
+      nn::parallel_shards(S, [&](std::int64_t s) {
+        copies[s].backward_stage(k, dout[s], caches[s], k > 0 ? &gb[k - 1] : nullptr, k < K ? &gp[k][s] : nullptr);
+      });
+      if (k < K) nn::ChannelGradSums::combine(gp[k].data(), S, gb[k]);
+    }
+  };
+  BusyCores load;
+  for_each_team([&](const char* team) {
+    INFO("OpenMP team: ", team);
+    pass(a);
+    pass(b);
+    for (int round = 0; round < 3; ++round) {
+      CAPTURE(round);
+      const long n = allocations_in([&] {
+        pass(a);
+        pass(b);
+      });
+      check_zero(n, "sharded encoder passes");
+    }
+  });
+  for (int s = 0; s < S; ++s) CHECK(out[s].allFinite());
 }
 
 TEST_CASE("the counter sees an allocation") {

@@ -48,9 +48,11 @@ decltype(auto) with_encoder(const std::string& name, F&& f) {
 inline int default_max_points(Task t) { return t == Task::open_drawer ? 192 : 128; }
 
 /// SAC settings for the tasks: learning rates 1e-3 (actor, critics, alpha), tau 0.005, the task's discount,
-/// alpha from 1 toward -|A|.
+/// alpha from 1 toward -|A|, and each update's batch in 8 shards (whole clouds per thread; the same numbers on
+/// any number of threads; SacConfig::shards).
 inline rl::SacConfig sac_config(Task t) {
   rl::SacConfig sc;
+  sc.shards = 8;
   sc.gamma = task_spec(t).discount;
   sc.tau = 0.005;
   sc.actor_lr = sc.critic_lr = sc.alpha_lr = 1e-3;

@@ -16,11 +16,13 @@
 #include <set>
 #include <utility>
 
+#include <omp.h>
 #include <unistd.h>
 
 #include "camera.hpp"
 #include "pictures.hpp"
 #include "pprl/core/random.hpp"
+#include "pprl/rl/evaluation.hpp"
 #include "tasks.hpp"
 
 using namespace pprl::dart_env;
@@ -538,4 +540,30 @@ TEST_CASE("the output frame: the camera frame's cloud is the base frame's, rotat
   CHECK(moved);
   CHECK(a.state == b.state);
   CHECK_THROWS_AS(parse_frame("table"), pprl::InvalidArgument);
+}
+
+TEST_CASE("evaluation steps its episodes on threads with the same results as on one thread") {
+  // every task, a fixed action sequence per observation (a function of the state, so that the episodes differ)
+  for (const Task task : {Task::reach, Task::push, Task::open_drawer}) {
+    CAPTURE(task_name(task));
+    EnvOptions opt;
+    opt.task = task;
+    opt.camera_width = opt.camera_height = 16;
+    opt.time_limit = 12;
+    const std::function<DartEnv()> make = [opt] { return DartEnv(opt); };
+    auto policy = [](const auto& obs, pprl::nn::Out<float> a) {
+      for (Eigen::Index b = 0; b < obs.size(); ++b)
+        for (int k = 0; k < kJoints; ++k) a(b, k) = std::sin(3.0f * obs.states(b, k) + static_cast<float>(k));
+    };
+    const int saved = omp_get_max_threads();
+    omp_set_num_threads(1);
+    const auto one = pprl::rl::evaluate<DartEnv>(make, 6, 11, policy);
+    omp_set_num_threads(2);
+    const auto two = pprl::rl::evaluate<DartEnv>(make, 6, 11, policy);
+    omp_set_num_threads(saved);
+    CHECK(one.returns == two.returns);
+    CHECK(one.successes == two.successes);
+    std::set<double> distinct(one.returns.begin(), one.returns.end());
+    CHECK(distinct.size() > 1);  // the episodes differ, so a mix-up between them would show
+  }
 }

@@ -99,6 +99,21 @@ void parallel_for(std::int64_t n, int num_threads, F&& f) {
 #endif
 }
 
+/// Calls f() once on every thread of a team of the default size (or on the calling thread, with one thread,
+/// inside a region already, or without OpenMP): for per-thread scratch that must be grown on every thread
+/// before work items are dealt to them.
+template <class F>
+void on_every_thread(F&& f) {
+  if (parallel_team(2) == 1) {
+    f();
+    return;
+  }
+#if defined(PPRL_HAVE_OPENMP) && defined(_OPENMP)
+#pragma omp parallel num_threads(default_threads())
+  f();
+#endif
+}
+
 /// How many values of an element-wise pass one thread should get before a parallel region repays its cost.
 inline constexpr std::int64_t kMinValuesPerThread = std::int64_t(1) << 16;
 

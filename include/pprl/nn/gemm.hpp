@@ -917,6 +917,26 @@ void gemm(Eigen::Index M, Eigen::Index N, Eigen::Index K, Operand<T> A, Operand<
   if (bias) detail::add_bias_rows(M, N, C, ldc, bias);
 }
 
+/// Grows the calling thread's packing buffers of the built-in kernel to the current blocking (what its first
+/// product would do). A region whose items each run their products serially on one thread (the shards of a
+/// sharded SAC update: parallel_shards) calls it on every thread first, so that which thread gets which item
+/// never decides whether a product allocates.
+inline void reserve_gemm_scratch() {
+#if defined(__AVX512F__)
+  const GemmBlocking blk = gemm_blocking();
+  detail::pack_buffer(0).reserve(static_cast<std::size_t>(blk.mc * blk.kc));
+  detail::pack_buffer(1).reserve(static_cast<std::size_t>(blk.kc * blk.nc));
+#endif
+}
+
+/// f(s) for s in [0, n) on the default team (pprl::parallel_for), each item's work serial on its thread, after
+/// every thread's product scratch is grown (reserve_gemm_scratch).
+template <class F>
+void parallel_shards(std::int64_t n, F&& f) {
+  on_every_thread([] { reserve_gemm_scratch(); });
+  parallel_for(n, 0, std::forward<F>(f));
+}
+
 /// y (=|+=) x W^T (+ bias, N values, when given) for row-major x [M, K], W [N, K] (any Eigen expression with
 /// data() and outerStride()).
 template <class T, class X, class W, class Y>

@@ -37,6 +37,7 @@
 #include "pprl/core/error.hpp"
 #include "pprl/core/random.hpp"
 #include "pprl/rl/distributions.hpp"
+#include "pprl/core/parallel.hpp"
 #include "pprl/rl/environment.hpp"
 
 namespace pprl::rl {
@@ -343,7 +344,9 @@ EvalResult evaluate(const std::function<Env()>& make_env, int episodes, std::uin
     for (auto i : live) batch.push_back(obs[i]);
     actions.resize(static_cast<Eigen::Index>(live.size()), Env::action_dim);
     act(batch, nn::Out<float>(actions));
-    for (std::size_t j = 0; j < live.size(); ++j) {
+    // the episodes' environments step on the team's threads (each its own; the results do not depend on it)
+    parallel_for(static_cast<std::int64_t>(live.size()), 0, [&](std::int64_t jj) {
+      const auto j = static_cast<std::size_t>(jj);
       const auto i = live[j];
       std::array<float, Env::action_dim> a{};
       for (int k = 0; k < Env::action_dim; ++k) a[static_cast<std::size_t>(k)] = actions(static_cast<Eigen::Index>(j), k);
@@ -352,7 +355,7 @@ EvalResult evaluate(const std::function<Env()>& make_env, int episodes, std::uin
       if (r.success) success[i] = 1;
       if (r.terminated || r.truncated) done[i] = 1;
       obs[i] = std::move(r.observation);
-    }
+    });
   }
   EvalResult out;
   out.returns = ret;

@@ -240,7 +240,7 @@ class Sac {
       encoder.aux_backward(aux_cache_, static_cast<T>(config.aux_coeff));
     }
     for (int k = 0; k <= sync_points; ++k) {
-      parallel_for(S, 0, [&](std::int64_t s) {
+      nn::parallel_shards(S, [&](std::int64_t s) {
         Shard& sh = *shards_.v[static_cast<std::size_t>(s)];
         const Eigen::Index n = sh.rows;
         nn::MatMap<T> demb = sh.w_demb.view(n, E);
@@ -259,10 +259,12 @@ class Sac {
           sh.q2.backward(xq, d2, sh.q2_cache, &dx2o);
           demb = dx1.leftCols(E) + dx2.leftCols(E);
         }
-        sh.encoder.backward_stage(k, demb, sh.enc_cache, k > 0 ? &grad_batch_ : nullptr,
-                                  k < sync_points ? &grad_parts_[static_cast<std::size_t>(s)] : nullptr);
+        sh.encoder.backward_stage(k, demb, sh.enc_cache, k > 0 ? &grad_batch_[stage_slot(k - 1)] : nullptr,
+                                  k < sync_points ? &grad_parts_[stage_slot(k)][static_cast<std::size_t>(s)] : nullptr);
       });
-      if (k < sync_points) nn::ChannelGradSums::combine(grad_parts_.data(), static_cast<std::size_t>(S), grad_batch_);
+      if (k < sync_points)
+        nn::ChannelGradSums::combine(grad_parts_[stage_slot(k)].data(), static_cast<std::size_t>(S),
+                                     grad_batch_[stage_slot(k)]);
     }
     sum_grads(kQ1);
     sum_grads(kQ2);
@@ -275,7 +277,7 @@ class Sac {
     copy_values(kQ1);
     copy_values(kQ2);
     nn::zero_grad(actor);
-    parallel_for(S, 0, [&](std::int64_t s) {
+    nn::parallel_shards(S, [&](std::int64_t s) {
       Shard& sh = *shards_.v[static_cast<std::size_t>(s)];
       const Eigen::Index n = sh.rows;
       const nn::MatMap<T> emb = sh.w_emb.view(n, E);
@@ -602,12 +604,22 @@ class Sac {
     }
     paired_for_ = this;
   }
+  // every shard's copy of the network takes the agent's values (the copies on the team's threads)
   void copy_values(int net) {
-    for (auto [m, c] : param_pairs_[static_cast<std::size_t>(net)]) c->value = m->value;
+    const auto& pairs = param_pairs_[static_cast<std::size_t>(net)];
+    parallel_for(static_cast<std::int64_t>(pairs.size()), 0, [&](std::int64_t i) {
+      const auto [m, c] = pairs[static_cast<std::size_t>(i)];
+      c->value = m->value;
+    });
   }
-  // the agent's gradients += the shards' in shard order
+  // the agent's gradients += the shards' in shard order (the parameters on the team's threads)
   void sum_grads(int net) {
-    for (auto [m, c] : param_pairs_[static_cast<std::size_t>(net)]) m->grad += c->grad;
+    const auto& pairs = param_pairs_[static_cast<std::size_t>(net)];
+    const std::size_t S = shards_.v.size(), P = S > 0 ? pairs.size() / S : 0;  // pairs: shard-major
+    parallel_for(static_cast<std::int64_t>(P), 0, [&](std::int64_t k) {
+      nn::Param<T>& m = *pairs[static_cast<std::size_t>(k)].first;
+      for (std::size_t sh = 0; sh < S; ++sh) m.grad += pairs[sh * P + static_cast<std::size_t>(k)].second->grad;
+    });
   }
 
   // the shards' networks, rows and generators for this update
@@ -619,8 +631,8 @@ class Sac {
         for_each_net(*this, *sh, [](int, auto& master, auto& copy) { copy = master; });
         shards_.v.push_back(std::move(sh));
       }
-      moment_parts_.resize(static_cast<std::size_t>(S));
-      grad_parts_.resize(static_cast<std::size_t>(S));
+      for (auto& p : moment_parts_) p.resize(static_cast<std::size_t>(S));
+      for (auto& p : grad_parts_) p.resize(static_cast<std::size_t>(S));
       paired_for_ = nullptr;
     }
     if (paired_for_ != this) pair_up();  // new shards, or this agent was copied or moved
@@ -630,7 +642,7 @@ class Sac {
     for (auto [m, c] : rng_pairs_) c->reseed((*m)());
     for (auto& sh : shards_.v) sh->rng.reseed(rng());
     const Eigen::Index B = batch.size();
-    parallel_for(S, 0, [&](std::int64_t s) {
+    nn::parallel_shards(S, [&](std::int64_t s) {
       Shard& sh = *shards_.v[static_cast<std::size_t>(s)];
       const Eigen::Index b0 = B * s / S, b1 = B * (s + 1) / S;
       sh.rows = b1 - b0;
@@ -657,16 +669,17 @@ class Sac {
   void staged_forward(EncoderT Shard::*which, EncoderT& master, bool next, After&& after) {
     const int S = static_cast<int>(shards_.v.size());
     for (int k = 0; k <= sync_points; ++k) {
-      parallel_for(S, 0, [&](std::int64_t s) {
+      nn::parallel_shards(S, [&](std::int64_t s) {
         Shard& sh = *shards_.v[static_cast<std::size_t>(s)];
         ((sh).*which).forward_stage(k, next ? sh.batch.next_obs : sh.batch.obs, sh.out_of(which, next), sh.enc_cache,
-                                    k > 0 ? &moment_batch_ : nullptr,
-                                    k < sync_points ? &moment_parts_[static_cast<std::size_t>(s)] : nullptr);
+                                    k > 0 ? &moment_batch_[stage_slot(k - 1)] : nullptr,
+                                    k < sync_points ? &moment_parts_[stage_slot(k)][static_cast<std::size_t>(s)] : nullptr);
         if (k == sync_points) after(sh);
       });
       if (k < sync_points) {
-        nn::ChannelMoments::combine(moment_parts_.data(), static_cast<std::size_t>(S), moment_batch_);
-        master.track_stage(k, moment_batch_);
+        nn::ChannelMoments::combine(moment_parts_[stage_slot(k)].data(), static_cast<std::size_t>(S),
+                                    moment_batch_[stage_slot(k)]);
+        master.track_stage(k, moment_batch_[stage_slot(k)]);
       }
     }
   }
@@ -686,10 +699,13 @@ class Sac {
   std::array<std::vector<std::pair<nn::Param<T>*, nn::Param<T>*>>, 7> param_pairs_;
   std::vector<std::pair<Rng*, Rng*>> rng_pairs_;
   const Sac* paired_for_ = nullptr;
-  std::vector<nn::ChannelMoments> moment_parts_;
-  std::vector<nn::ChannelGradSums> grad_parts_;
-  nn::ChannelMoments moment_batch_;
-  nn::ChannelGradSums grad_batch_;
+  // the shards' and the batch's statistics, one slot per synchronisation point (the BatchNorms differ in width)
+  static constexpr std::size_t kSlots = sync_points > 0 ? static_cast<std::size_t>(sync_points) : 1;
+  static constexpr std::size_t stage_slot(int k) { return k > 0 && static_cast<std::size_t>(k) < kSlots ? static_cast<std::size_t>(k) : 0; }
+  std::array<std::vector<nn::ChannelMoments>, kSlots> moment_parts_;
+  std::array<std::vector<nn::ChannelGradSums>, kSlots> grad_parts_;
+  std::array<nn::ChannelMoments, kSlots> moment_batch_;
+  std::array<nn::ChannelGradSums, kSlots> grad_batch_;
 
   template <class M>
   void clip(M& m) {

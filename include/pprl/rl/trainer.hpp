@@ -60,6 +60,32 @@ struct TrainerConfig {
   }
 };
 
+/// Where the wall-clock time of a training run went (seconds, this process's run() calls): the policy choosing
+/// actions, the environments' steps (physics and sensing), the replay buffer (storing and sampling), the SAC
+/// updates, the evaluations, the checkpoints, and the rest (logs, progress, the loop itself).
+struct TimeBreakdown {
+  double acting = 0, environment = 0, replay = 0, updates = 0, evaluation = 0, checkpoints = 0, total = 0;
+  double other() const { return total - acting - environment - replay - updates - evaluation - checkpoints; }
+  /// One line per part with its share of the total, as `train` prints it and writes to timing.txt.
+  std::string table() const {
+    std::string out;
+    char buf[128];
+    auto row = [&](const char* name, double t) {
+      std::snprintf(buf, sizeof buf, "%-12s %9.1f s  %5.1f %%\n", name, t, total > 0 ? 100.0 * t / total : 0.0);
+      out += buf;
+    };
+    row("acting", acting);
+    row("environment", environment);
+    row("replay", replay);
+    row("updates", updates);
+    row("evaluation", evaluation);
+    row("checkpoints", checkpoints);
+    row("other", other());
+    row("total", total);
+    return out;
+  }
+};
+
 /// Trains a Sac agent on a VectorEnv of Env, storing transitions in a ReplayT.
 template <class SacT, Environment Env, class ReplayT>
 class Trainer {
@@ -103,13 +129,17 @@ class Trainer {
     const auto N = static_cast<std::int64_t>(envs.size());
     nn::Mat<float> actions(N, SacT::A);
     while (env_steps < config.total_steps) {
+      auto t0 = Clock::now();
       obs_.assign(current_observations());
       if (env_steps < config.warmup_steps)
         agent.act(obs_, actions, config.warmup_mode, act_rng_, config.warmup_std);
       else
         agent.act(obs_, actions, ActMode::stochastic, act_rng_);
+      lap(t0, timing_.acting);
       const auto& results = envs.step(actions);
+      lap(t0, timing_.environment);
       replay.add(actions, results, [&](int e) -> const Obs& { return envs.final_observation(static_cast<std::size_t>(e)); });
+      lap(t0, timing_.replay);
       const std::int64_t before = env_steps;
       env_steps += N;
       for (const auto& ep : envs.episodes()) {
@@ -121,22 +151,38 @@ class Trainer {
         debt_ += config.updates_per_step * static_cast<double>(N);
         while (debt_ >= 1.0) {
           replay.sample(config.batch_size, batch_);
+          lap(t0, timing_.replay);
           accumulate(agent.update(batch_));
+          lap(t0, timing_.updates);
           debt_ -= 1.0;
         }
       }
       if (crossed(before, config.log_every)) log_losses();
-      if (config.eval_every > 0 && crossed(before, config.eval_every)) run_evaluation();
-      if (!config.checkpoint_dir.empty() && config.checkpoint_every > 0 && crossed(before, config.checkpoint_every))
+      if (config.eval_every > 0 && crossed(before, config.eval_every)) {
+        lap(t0, scratch_time_);
+        run_evaluation();
+        lap(t0, timing_.evaluation);
+      }
+      if (!config.checkpoint_dir.empty() && config.checkpoint_every > 0 && crossed(before, config.checkpoint_every)) {
+        lap(t0, scratch_time_);
         save_checkpoint();
+        lap(t0, timing_.checkpoints);
+      }
       show_progress(false);
     }
+    auto t0 = Clock::now();
     if (!last_eval || last_eval_step_ != env_steps) run_evaluation();
+    lap(t0, timing_.evaluation);
     if (!config.checkpoint_dir.empty()) save_checkpoint();
+    lap(t0, timing_.checkpoints);
+    timing_.total += elapsed();
     show_progress(true);
     if (tty_) std::printf("\n");
     std::fflush(stdout);
   }
+
+  /// Where this process's training time went so far (every run() call; not saved in checkpoints).
+  const TimeBreakdown& timing() const { return timing_; }
 
   /// Evaluates the current policy (eval_episodes episodes) and logs the result.
   EvalResult run_evaluation() {
@@ -278,6 +324,12 @@ class Trainer {
       }
     }
   }
+  // adds the time since t0 to `to` and restarts t0
+  static void lap(Clock::time_point& t0, double& to) {
+    const auto now = Clock::now();
+    to += std::chrono::duration<double>(now - t0).count();
+    t0 = now;
+  }
   bool crossed(std::int64_t before, std::int64_t every) const { return before / every != env_steps / every; }
   double elapsed() const { return std::chrono::duration<double>(Clock::now() - start_).count(); }
 
@@ -382,6 +434,8 @@ class Trainer {
   std::int64_t n_sum_ = 0;
   std::ofstream eval_file_, loss_file_;
   Clock::time_point start_{}, last_draw_{};
+  TimeBreakdown timing_;
+  double scratch_time_ = 0;  // the log and progress time before an evaluation or a checkpoint (counted as other)
 };
 
 }  // namespace pprl::rl
