@@ -5,10 +5,12 @@
 // the same bits on 1, 2 and 3 threads (PPRL and PPRL+Aux); and a clear error for an encoder that cannot be cut.
 #include <doctest/doctest.h>
 
-#include <omp.h>
-
 #include <cstring>
 #include <vector>
+
+#if defined(_OPENMP)
+#include <omp.h>
+#endif
 
 #include "pprl/aux/reconstruction.hpp"
 #include "pprl/encoder/encoder.hpp"
@@ -123,21 +125,30 @@ void check_against_whole(int shards) {
   CHECK(std::sqrt(diff) < 1e-3 * std::sqrt(change));
 }
 
+// Sets the OpenMP team size (a no-op without OpenMP, where everything runs on one thread).
+void set_threads(int n) {
+#if defined(_OPENMP)
+  omp_set_num_threads(n);
+#else
+  (void)n;
+#endif
+}
+
 // The same agent and batches on 1, 2 and 3 threads: the same bits.
 template <class SacT, class Make>
 void check_threads(Make make) {
   std::vector<std::vector<float>> results;
   std::vector<double> losses;
-  const int saved = omp_get_max_threads();
+  const int saved = default_threads();
   for (int threads : {1, 2, 3}) {
-    omp_set_num_threads(threads);
+    set_threads(threads);
     SacT sac = make();
     double l = 0;
     for (int u = 0; u < 3; ++u) l += sac.update(make_batch<SacT>(29, 200 + static_cast<std::uint64_t>(u))).critic_loss;
     results.push_back(state_of(sac));
     losses.push_back(l);
   }
-  omp_set_num_threads(saved);
+  set_threads(saved);
   CHECK(results[0] == results[1]);
   CHECK(results[0] == results[2]);
   CHECK(losses[0] == losses[1]);

@@ -5,7 +5,12 @@
 // runs whole clouds; SacConfig::shards). Prints the CPU model. No DART: only the agents' types.
 #include <benchmark/benchmark.h>
 
+#if defined(_OPENMP)
 #include <omp.h>
+#else
+inline int omp_get_max_threads() { return 1; }  // without OpenMP everything runs on one thread
+inline void omp_set_num_threads(int) {}
+#endif
 
 #include "../../bench/cpu_info.hpp"
 #include "../../bench/gemm_mode.hpp"

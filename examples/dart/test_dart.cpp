@@ -16,7 +16,12 @@
 #include <set>
 #include <utility>
 
+#if defined(_OPENMP)
 #include <omp.h>
+#else
+inline int omp_get_max_threads() { return 1; }  // without OpenMP everything runs on one thread
+inline void omp_set_num_threads(int) {}
+#endif
 #include <unistd.h>
 
 #include "camera.hpp"
