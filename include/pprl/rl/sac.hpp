@@ -338,11 +338,7 @@ class Sac {
     nn::MatMap<T> t1 = w_t1_.view(B, 1), t2 = w_t2_.view(B, 1);
     q1_target.forward(xt, t1, nn::Mode::train);
     q2_target.forward(xt, t2, nn::Mode::train);
-    const T gamma = static_cast<T>(config.gamma);
-    for (Eigen::Index b = 0; b < B; ++b) {
-      const T soft = std::min(t1(b, 0), t2(b, 0)) - alpha_now * lp_next(b, 0);
-      y(b, 0) = static_cast<T>(batch.rewards(b, 0)) + gamma * (T(1) - static_cast<T>(batch.terminated(b, 0))) * soft;
-    }
+    soft_target(batch, t1, t2, lp_next, alpha_now, static_cast<T>(config.gamma), y);
   }
 
   /// The critic pass: e = enc(s) in train mode, Q1 and Q2 on [e ; a] (the loss needs the target: see
@@ -363,12 +359,7 @@ class Sac {
   /// L_Q = 0.5 mean((y - Q1)^2 + (y - Q2)^2) of the last critic_forward.
   double critic_loss(nn::In<T> y) const {
     const CMatMap v1(w_q1_.data(), rows_, 1), v2(w_q2_.data(), rows_, 1);
-    double l = 0.0;
-    for (Eigen::Index b = 0; b < rows_; ++b) {
-      const double e1 = static_cast<double>(v1(b, 0) - y(b, 0)), e2 = static_cast<double>(v2(b, 0) - y(b, 0));
-      l += e1 * e1 + e2 * e2;
-    }
-    return 0.5 * l / static_cast<double>(rows_);
+    return 0.5 * squared_errors(v1, v2, y) / static_cast<double>(rows_);
   }
   /// The critic step's gradients (set, not accumulated): of L_Q into Q1, Q2 and the encoder, plus, with
   /// PPRL+Aux, of aux_coeff times the reconstruction loss (whose value is returned; 0 otherwise).
@@ -414,13 +405,7 @@ class Sac {
     q2.forward(xa, v2, nn::Mode::train, &qa2_cache_);
     double la = 0.0, lpm = 0.0;
     nn::MatMap<T> d1 = w_d1_.view(B, 1), d2 = w_d2_.view(B, 1);
-    for (Eigen::Index b = 0; b < B; ++b) {
-      const bool first = v1(b, 0) <= v2(b, 0);
-      la += static_cast<double>(alpha_now * lp(b, 0) - (first ? v1(b, 0) : v2(b, 0)));
-      lpm += static_cast<double>(lp(b, 0));
-      d1(b, 0) = first ? T(-1) / static_cast<T>(B) : T(0);
-      d2(b, 0) = first ? T(0) : T(-1) / static_cast<T>(B);
-    }
+    actor_objective(v1, v2, lp, alpha_now, T(1) / static_cast<T>(B), d1, d2, la, lpm);
     if (log_prob_mean) *log_prob_mean = lpm / static_cast<double>(B);
     if (backward) {
       nn::zero_grad(actor);
