@@ -10,9 +10,15 @@ if(PPRL_SANITIZE)
 endif()
 
 find_package(PNG REQUIRED)  # pictures.hpp writes PNG through libpng
-add_library(pprl_dart STATIC camera.cpp tasks.cpp)
+# The cameras intersect triangle meshes with Embree 3 (libembree-dev); robots come from URDF through DART's
+# URDF loader (libdart-utils-urdf-dev). Both are required with the DART examples (scripts/setup.sh --with-dart).
+# (assimp, whose scenes meshes.cpp builds in memory, comes with the dart target.)
+find_package(embree 3 REQUIRED CONFIG)
+find_package(DART 6.12 REQUIRED COMPONENTS collision-bullet utils-urdf CONFIG)
+add_library(pprl_dart STATIC camera.cpp meshes.cpp robot.cpp tasks.cpp)
 target_include_directories(pprl_dart PUBLIC ${CMAKE_CURRENT_SOURCE_DIR})
-target_link_libraries(pprl_dart PUBLIC pprl::pprl PNG::PNG PRIVATE dart dart-collision-bullet pprl_dart_flags)
+target_link_libraries(pprl_dart PUBLIC pprl::pprl PNG::PNG
+                      PRIVATE dart dart-collision-bullet dart-utils-urdf embree pprl_dart_flags)
 target_compile_features(pprl_dart PUBLIC cxx_std_20)
 
 foreach(prog train evaluate look)
@@ -23,14 +29,16 @@ endforeach()
 if(PPRL_BUILD_TESTS)
   find_package(doctest REQUIRED)
   add_executable(test_dart test_dart.cpp)
-  target_link_libraries(test_dart PRIVATE pprl_dart dart dart-collision-bullet doctest::doctest pprl_dart_flags)
+  target_link_libraries(test_dart PRIVATE pprl_dart dart dart-collision-bullet dart-utils-urdf doctest::doctest
+                        pprl_dart_flags)
   add_test(NAME test_dart COMMAND test_dart)
 endif()
 
 if(PPRL_BUILD_BENCHMARKS)
   find_package(benchmark REQUIRED)
   add_executable(bench_camera bench_camera.cpp)
-  target_link_libraries(bench_camera PRIVATE pprl_dart dart dart-collision-bullet benchmark::benchmark pprl_dart_flags)
+  target_link_libraries(bench_camera PRIVATE pprl_dart dart dart-collision-bullet dart-utils-urdf benchmark::benchmark
+                        pprl_dart_flags)
   # the agents' update alone (includes no DART header: native flags)
   add_executable(bench_agents bench_agents.cpp)
   target_link_libraries(bench_agents PRIVATE pprl_dart benchmark::benchmark pprl_build_flags)

@@ -2,11 +2,18 @@
 
 #include <cmath>
 #include <limits>
+#include <mutex>
+#include <stdexcept>
+#include <unordered_map>
+
+#include <assimp/scene.h>
+#include <embree3/rtcore.h>
 
 #include <dart/collision/bullet/BulletCollisionObject.hpp>
 #include <dart/dynamics/BoxShape.hpp>
 #include <dart/dynamics/CapsuleShape.hpp>
 #include <dart/dynamics/CylinderShape.hpp>
+#include <dart/dynamics/MeshShape.hpp>
 #include <dart/dynamics/ShapeFrame.hpp>
 #include <dart/dynamics/SphereShape.hpp>
 
@@ -90,23 +97,290 @@ double hit_cylinder(const Eigen::Vector3d& o, const Eigen::Vector3d& d, double r
     }
   return best;
 }
+
+// ---- Embree: triangle meshes ----------------------------------------------------------------------------------
+//
+// Each MeshShape's triangles (every mesh of its assimp scene, through the node hierarchy's transforms, times the
+// shape's scale) are built once into an Embree scene of their own, in the shape's frame; every shape frame that
+// shows it is one instance of that scene in the top-level scene, with world_T_shape as its transform. sync()
+// sets the instance transforms and commits the top scene once per frame; cast() traces one ray with rtcIntersect1
+// (thread-safe on a committed scene, so the rows of a frame can be cast on several threads).
+//
+// Precision. Embree stores the vertices and the instance transforms in float and intersects in float: the ray
+// enters the instance's frame through a float matrix, and the hit distance comes from float arithmetic, good to
+// a few 1e-7 relative, i.e. several 1e-7 m at 1 m. That decides *which* triangle is hit (and whether a ray grazing
+// an edge hits), but the depth is then recomputed in double: the ray is taken into the shape's frame with the
+// double world_T_shape, and intersected with the plane of the hit triangle, kept in double (its normal n and
+// n . v0, from the vertices in double before they were rounded to float). The depth is thus exact for the
+// triangle Embree found, to double rounding: a box as 12 triangles and the same BoxShape give the same depths to
+// about 1e-12 m over a frame (test "camera: a box as a mesh and as a BoxShape give the same depths"), where the
+// float depth alone would differ by up to a few 1e-7 m. Where the double plane intersection disagrees with
+// Embree's float one by more than float error could explain (a ray almost parallel to the triangle), Embree's
+// distance is kept.
+struct MeshGeometry {
+  std::shared_ptr<const dart::dynamics::Shape> shape;  // keeps the shape (and its aiScene) alive while cached
+  const aiScene* ai = nullptr;
+  std::size_t version = 0;
+  Eigen::Vector3d scale = Eigen::Vector3d::Ones();
+  RTCScene scene = nullptr;  // null for a mesh without triangles
+  std::vector<Eigen::Vector4d> planes;  // per triangle: n (unnormalised) and n . v0, in the shape's frame
+  MeshGeometry() = default;
+  MeshGeometry(const MeshGeometry&) = delete;
+  MeshGeometry& operator=(const MeshGeometry&) = delete;
+  ~MeshGeometry() {
+    if (scene) rtcReleaseScene(scene);
+  }
+};
+
+// Embree's error callback keeps the last message of the thread, for the exception check() throws.
+thread_local std::string embree_message;
+void on_embree_error(void*, RTCError, const char* str) { embree_message = str ? str : ""; }
+
+const char* embree_error_name(RTCError e) {
+  switch (e) {
+    case RTC_ERROR_NONE: return "none";
+    case RTC_ERROR_UNKNOWN: return "unknown";
+    case RTC_ERROR_INVALID_ARGUMENT: return "invalid argument";
+    case RTC_ERROR_INVALID_OPERATION: return "invalid operation";
+    case RTC_ERROR_OUT_OF_MEMORY: return "out of memory";
+    case RTC_ERROR_UNSUPPORTED_CPU: return "unsupported CPU";
+    case RTC_ERROR_CANCELLED: return "cancelled";
+  }
+  return "?";
+}
+
+void check(RTCDevice device, const char* what) {
+  const RTCError e = rtcGetDeviceError(device);
+  if (e != RTC_ERROR_NONE)
+    throw std::runtime_error(pprl::detail::cat("SensingScene: Embree failed in ", what, ": ", embree_error_name(e), " (",
+                                         embree_message, ")"));
+}
+
+// One Embree device for the process, shared by every SensingScene (a device is heavy: its own thread pool). Its
+// builds run on one thread ("threads=1"): each mesh is built once, the per-frame top-level build is a handful of
+// instances, and the cameras' rays are cast on the callers' threads, so Embree keeps no worker threads of its
+// own competing with the program's.
+std::shared_ptr<RTCDeviceTy> shared_device() {
+  static std::mutex mutex;
+  static std::weak_ptr<RTCDeviceTy> weak;
+  std::lock_guard<std::mutex> lock(mutex);
+  if (auto d = weak.lock()) return d;
+  RTCDevice device = rtcNewDevice("threads=1");
+  if (!device)
+    throw std::runtime_error(pprl::detail::cat("SensingScene: Embree could not create a device: ",
+                                         embree_error_name(rtcGetDeviceError(nullptr))));
+  rtcSetDeviceErrorFunction(device, on_embree_error, nullptr);
+  std::shared_ptr<RTCDeviceTy> d(device, rtcReleaseDevice);
+  weak = d;
+  return d;
+}
+
+Eigen::Matrix4d to_eigen(const aiMatrix4x4& m) {
+  Eigen::Matrix4d e;
+  for (unsigned r = 0; r < 4; ++r)
+    for (unsigned c = 0; c < 4; ++c) e(r, c) = m[r][c];
+  return e;
+}
+
+// The triangles of the assimp scene in the shape's frame: each node's meshes through the product of the node
+// transforms from the root (identity for what DART loads from STL and Collada), then scaled. Faces of more than
+// three vertices are split into fans; points and lines are skipped.
+void collect(const aiScene* ai, const aiNode* node, const Eigen::Matrix4d& parent, const Eigen::Vector3d& scale,
+             std::vector<Eigen::Vector3d>& vertices, std::vector<std::array<std::uint32_t, 3>>& triangles) {
+  const Eigen::Matrix4d m = parent * to_eigen(node->mTransformation);
+  for (unsigned k = 0; k < node->mNumMeshes; ++k) {
+    const aiMesh* mesh = ai->mMeshes[node->mMeshes[k]];
+    const auto base = static_cast<std::uint32_t>(vertices.size());
+    for (unsigned i = 0; i < mesh->mNumVertices; ++i) {
+      const aiVector3D& v = mesh->mVertices[i];
+      const Eigen::Vector4d p = m * Eigen::Vector4d(v.x, v.y, v.z, 1.0);
+      vertices.push_back(p.head<3>().cwiseProduct(scale));
+    }
+    for (unsigned f = 0; f < mesh->mNumFaces; ++f) {
+      const aiFace& face = mesh->mFaces[f];
+      for (unsigned j = 2; j < face.mNumIndices; ++j)
+        triangles.push_back({base + face.mIndices[0], base + face.mIndices[j - 1], base + face.mIndices[j]});
+    }
+  }
+  for (unsigned c = 0; c < node->mNumChildren; ++c) collect(ai, node->mChildren[c], m, scale, vertices, triangles);
+}
+
+void build(RTCDevice device, MeshGeometry& g) {
+  std::vector<Eigen::Vector3d> v;
+  std::vector<std::array<std::uint32_t, 3>> t;
+  if (g.ai->mRootNode) {
+    collect(g.ai, g.ai->mRootNode, Eigen::Matrix4d::Identity(), g.scale, v, t);
+  } else {  // no hierarchy: every mesh as it is
+    aiNode root;
+    std::vector<unsigned> all(g.ai->mNumMeshes);
+    for (unsigned i = 0; i < g.ai->mNumMeshes; ++i) all[i] = i;
+    root.mNumMeshes = g.ai->mNumMeshes;
+    root.mMeshes = all.data();
+    collect(g.ai, &root, Eigen::Matrix4d::Identity(), g.scale, v, t);
+    root.mNumMeshes = 0;
+    root.mMeshes = nullptr;  // not aiNode's to free
+  }
+  g.planes.resize(t.size());
+  for (std::size_t i = 0; i < t.size(); ++i) {
+    const Eigen::Vector3d &a = v[t[i][0]], &b = v[t[i][1]], &c = v[t[i][2]];
+    const Eigen::Vector3d n = (b - a).cross(c - a);
+    g.planes[i] << n, n.dot(a);
+  }
+  if (t.empty()) return;
+  RTCGeometry geom = rtcNewGeometry(device, RTC_GEOMETRY_TYPE_TRIANGLE);
+  auto* vb = static_cast<float*>(
+      rtcSetNewGeometryBuffer(geom, RTC_BUFFER_TYPE_VERTEX, 0, RTC_FORMAT_FLOAT3, 3 * sizeof(float), v.size()));
+  auto* ib = static_cast<std::uint32_t*>(
+      rtcSetNewGeometryBuffer(geom, RTC_BUFFER_TYPE_INDEX, 0, RTC_FORMAT_UINT3, 3 * sizeof(std::uint32_t), t.size()));
+  check(device, "rtcSetNewGeometryBuffer");
+  for (std::size_t i = 0; i < v.size(); ++i)
+    for (int c = 0; c < 3; ++c) vb[3 * i + static_cast<std::size_t>(c)] = static_cast<float>(v[i][c]);
+  for (std::size_t i = 0; i < t.size(); ++i)
+    for (int c = 0; c < 3; ++c) ib[3 * i + static_cast<std::size_t>(c)] = t[i][static_cast<std::size_t>(c)];
+  rtcSetGeometryBuildQuality(geom, RTC_BUILD_QUALITY_HIGH);  // built once, traced every frame
+  rtcCommitGeometry(geom);
+  g.scene = rtcNewScene(device);
+  rtcSetSceneFlags(g.scene, RTC_SCENE_FLAG_ROBUST);  // no shortcuts that could let a ray slip between triangles
+  rtcSetSceneBuildQuality(g.scene, RTC_BUILD_QUALITY_HIGH);
+  rtcAttachGeometryByID(g.scene, geom, 0);
+  rtcReleaseGeometry(geom);
+  rtcCommitScene(g.scene);
+  check(device, "building a mesh");
+}
 }  // namespace
 
-SensingScene::SensingScene() : BulletCollisionGroup(dart::collision::BulletCollisionDetector::create()) {}
+struct SensingScene::Embree {
+  struct Instance {
+    RTCGeometry geom;
+    const MeshGeometry* mesh;
+    std::uint32_t object;  // index into objects_
+  };
+  std::shared_ptr<RTCDeviceTy> device = shared_device();
+  std::unordered_map<const dart::dynamics::Shape*, std::unique_ptr<MeshGeometry>> meshes;
+  RTCScene top = nullptr;
+  std::vector<Instance> instances;  // by instance ID
 
-void SensingScene::add(const dart::dynamics::SkeletonPtr& skeleton) {
+  void release_top() {
+    for (auto& i : instances) rtcReleaseGeometry(i.geom);
+    instances.clear();
+    if (top) rtcReleaseScene(top);
+    top = nullptr;
+  }
+  ~Embree() {
+    release_top();
+    meshes.clear();
+  }
+  static bool current(const MeshGeometry& g, const dart::dynamics::MeshShape& shape) {
+    return g.ai == shape.getMesh() && g.version == shape.getVersion() && g.scale == shape.getScale();
+  }
+  // The instances for the mesh objects (kind mesh) of `objects`, rebuilt when they are not those of the last
+  // frame; then every instance's transform, and one commit of the top scene.
+  void sync(const std::vector<Object>& objects) {
+    using dart::dynamics::MeshShape;
+    auto mesh_of = [](const Object& o) { return static_cast<const MeshShape*>(o.frame->getShape().get()); };
+    bool rebuild = top == nullptr;
+    std::size_t wanted = 0;
+    for (std::uint32_t i = 0; i < objects.size(); ++i) {
+      if (objects[i].kind != Kind::mesh) continue;
+      const MeshShape* shape = mesh_of(objects[i]);
+      const auto it = meshes.find(shape);
+      if (it == meshes.end() || !current(*it->second, *shape)) {
+        rebuild = true;
+        continue;
+      }
+      if (!it->second->scene) continue;  // no triangles: no instance
+      if (wanted >= instances.size() || instances[wanted].object != i || instances[wanted].mesh != it->second.get())
+        rebuild = true;
+      ++wanted;
+    }
+    if (wanted != instances.size()) rebuild = true;
+    if (rebuild) {
+      release_top();  // before any mesh scene it instances goes
+      std::unordered_map<const dart::dynamics::Shape*, std::unique_ptr<MeshGeometry>> kept;
+      for (std::uint32_t i = 0; i < objects.size(); ++i) {
+        if (objects[i].kind != Kind::mesh) continue;
+        const MeshShape* shape = mesh_of(objects[i]);
+        if (kept.count(shape)) continue;
+        auto it = meshes.find(shape);
+        if (it != meshes.end() && current(*it->second, *shape)) {
+          kept.emplace(shape, std::move(it->second));
+          continue;
+        }
+        auto g = std::make_unique<MeshGeometry>();
+        g->shape = objects[i].frame->getShape();
+        g->ai = shape->getMesh();
+        g->version = shape->getVersion();
+        g->scale = shape->getScale();
+        build(device.get(), *g);
+        kept.emplace(shape, std::move(g));
+      }
+      meshes = std::move(kept);  // the meshes no longer shown go
+      top = rtcNewScene(device.get());
+      rtcSetSceneFlags(top, static_cast<RTCSceneFlags>(RTC_SCENE_FLAG_DYNAMIC | RTC_SCENE_FLAG_ROBUST));
+      rtcSetSceneBuildQuality(top, RTC_BUILD_QUALITY_LOW);
+      for (std::uint32_t i = 0; i < objects.size(); ++i) {
+        if (objects[i].kind != Kind::mesh) continue;
+        const MeshGeometry* g = meshes.at(mesh_of(objects[i])).get();
+        if (!g->scene) continue;
+        RTCGeometry inst = rtcNewGeometry(device.get(), RTC_GEOMETRY_TYPE_INSTANCE);
+        rtcSetGeometryInstancedScene(inst, g->scene);
+        rtcAttachGeometryByID(top, inst, static_cast<unsigned>(instances.size()));
+        instances.push_back({inst, g, i});
+      }
+      check(device.get(), "creating the instances");
+    }
+    for (auto& inst : instances) {
+      const Eigen::Matrix4d m = objects[inst.object].pose.matrix();
+      float xfm[12];  // 3 x 4, column-major
+      for (int c = 0; c < 4; ++c)
+        for (int r = 0; r < 3; ++r) xfm[3 * c + r] = static_cast<float>(m(r, c));
+      rtcSetGeometryTransform(inst.geom, 0, RTC_FORMAT_FLOAT3X4_COLUMN_MAJOR, xfm);
+      rtcCommitGeometry(inst.geom);
+    }
+    rtcCommitScene(top);
+    check(device.get(), "committing the frame");
+  }
+  std::size_t triangles() const {
+    std::size_t n = 0;
+    for (const auto& i : instances) n += i.mesh->planes.size();
+    return n;
+  }
+};
+
+SensingScene::SensingScene(MeshBackend meshes)
+    : BulletCollisionGroup(dart::collision::BulletCollisionDetector::create()), mesh_backend_(meshes) {
+  if (mesh_backend_ == MeshBackend::embree) embree_ = std::make_unique<Embree>();
+}
+
+SensingScene::~SensingScene() = default;
+
+void SensingScene::add(const dart::dynamics::SkeletonPtr& skeleton, Geometry which) {
   require(skeleton != nullptr, "SensingScene::add: null skeleton");
-  addShapeFramesOf(skeleton.get());
+  if (which == Geometry::collision) {
+    addShapeFramesOf(skeleton.get());
+    return;
+  }
+  for (std::size_t b = 0; b < skeleton->getNumBodyNodes(); ++b)
+    for (auto* node : skeleton->getBodyNode(b)->getShapeNodesWith<dart::dynamics::VisualAspect>())
+      if (!node->getVisualAspect()->isHidden()) addShapeFrame(node);
 }
 
 void SensingScene::clear() {
   removeAllShapeFrames();
   objects_.clear();
+  direct_.clear();
+  if (embree_) {
+    embree_->release_top();
+    embree_->meshes.clear();
+  }
 }
+
+std::size_t SensingScene::mesh_triangles() const { return embree_ ? embree_->triangles() : 0; }
 
 void SensingScene::sync() {
   updateEngineData();
   objects_.clear();
+  direct_.clear();
   objects_.reserve(mObjectInfoList.size());
   for (const auto& info : mObjectInfoList) {
     auto* object = static_cast<dart::collision::BulletCollisionObject*>(info->mObject.get());
@@ -116,7 +390,8 @@ void SensingScene::sync() {
     Eigen::Vector3f rgb(0.5f, 0.5f, 0.5f);
     if (const auto* visual = info->mFrame->getVisualAspect()) rgb = visual->getRGB().cast<float>();
     const Eigen::Isometry3d pose = info->mFrame->getWorldTransform();
-    Object o{bt, to_eigen(lo), to_eigen(hi), rgb, Kind::other, Eigen::Vector3d::Zero(), pose, pose.inverse(Eigen::Isometry)};
+    Object o{bt, to_eigen(lo), to_eigen(hi), rgb, Kind::other, Eigen::Vector3d::Zero(), pose, pose.inverse(Eigen::Isometry),
+             info->mFrame};
     const auto* shape = info->mFrame->getShape().get();
     using namespace dart::dynamics;
     if (shape->is<BoxShape>()) {
@@ -133,9 +408,16 @@ void SensingScene::sync() {
       o.kind = Kind::capsule;
       o.param = {static_cast<const CapsuleShape*>(shape)->getRadius(),
                  0.5 * static_cast<const CapsuleShape*>(shape)->getHeight(), 0.0};
+    } else if (shape->is<MeshShape>() && embree_) {  // exactly MeshShape (SoftMeshShape and others: Bullet)
+      require(static_cast<const MeshShape*>(shape)->getMesh() != nullptr, "SensingScene: the MeshShape of '",
+              info->mFrame->getName(), "' has no mesh (did '", static_cast<const MeshShape*>(shape)->getMeshPath(),
+              "' load?)");
+      o.kind = Kind::mesh;
     }
+    if (o.kind != Kind::mesh) direct_.push_back(static_cast<std::uint32_t>(objects_.size()));
     objects_.push_back(o);
   }
+  if (embree_) embree_->sync(objects_);
 }
 
 bool SensingScene::cast(const Eigen::Vector3d& from, const Eigen::Vector3d& to, Hit& hit) const {
@@ -149,7 +431,7 @@ bool SensingScene::cast(const Eigen::Vector3d& from, const Eigen::Vector3d& to, 
   btCollisionWorld::ClosestRayResultCallback cb(bfrom, bto);
   int best = -1;
   double best_t = 1.0;
-  for (std::size_t i = 0; i < objects_.size(); ++i) {
+  for (const std::uint32_t i : direct_) {
     const auto& o = objects_[i];
     if (!segment_hits_box(from, d, o.lo, o.hi, best_t)) continue;
     double t = kInf;
@@ -169,6 +451,7 @@ bool SensingScene::cast(const Eigen::Vector3d& from, const Eigen::Vector3d& to, 
                         hit_sphere(lo - Eigen::Vector3d(0, 0, o.param.y()), ld, o.param.x()),
                         hit_sphere(lo + Eigen::Vector3d(0, 0, o.param.y()), ld, o.param.x())});
           break;
+        case Kind::mesh:
         case Kind::other: break;
       }
     }
@@ -177,10 +460,50 @@ bool SensingScene::cast(const Eigen::Vector3d& from, const Eigen::Vector3d& to, 
       best = static_cast<int>(i);
     }
   }
+  if (embree_ && !embree_->instances.empty()) {  // the meshes: nearest triangle by Embree, depth in double
+    RTCRayHit rh;
+    rh.ray.org_x = static_cast<float>(from.x());
+    rh.ray.org_y = static_cast<float>(from.y());
+    rh.ray.org_z = static_cast<float>(from.z());
+    rh.ray.dir_x = static_cast<float>(d.x());
+    rh.ray.dir_y = static_cast<float>(d.y());
+    rh.ray.dir_z = static_cast<float>(d.z());
+    rh.ray.tnear = 0.0f;
+    // a little past the nearest primitive (or the segment's end): the double depth below decides
+    rh.ray.tfar = static_cast<float>(best_t) * (1.0f + 1e-5f);
+    rh.ray.time = 0.0f;
+    rh.ray.mask = 0xFFFFFFFFu;
+    rh.ray.id = 0;
+    rh.ray.flags = 0;
+    rh.hit.geomID = RTC_INVALID_GEOMETRY_ID;
+    rh.hit.instID[0] = RTC_INVALID_GEOMETRY_ID;
+    RTCIntersectContext context;
+    rtcInitIntersectContext(&context);
+    rtcIntersect1(embree_->top, &context, &rh);
+    if (rh.hit.geomID != RTC_INVALID_GEOMETRY_ID) {
+      const auto& inst = embree_->instances[rh.hit.instID[0]];
+      const Object& o = objects_[inst.object];
+      double t = rh.ray.tfar;
+      // the exact intersection with the hit triangle's plane, in double, in the shape's frame
+      const Eigen::Vector4d& plane = inst.mesh->planes[rh.hit.primID];
+      const Eigen::Vector3d n = plane.head<3>(), lo = o.inv * from, ld = o.inv.linear() * d;
+      const double den = n.dot(ld);
+      if (den != 0.0) {
+        const double exact = (plane[3] - n.dot(lo)) / den;
+        if (std::abs(exact - t) <= 1e-4 * std::max(1.0, t)) t = exact;  // else a ray along the triangle: keep Embree's
+      }
+      if (t >= 0.0 && t <= best_t && (t < best_t || best < 0)) {
+        best_t = t;
+        best = static_cast<int>(inst.object);
+      }
+    }
+  }
   if (best < 0) return false;
+  const Object& o = objects_[static_cast<std::size_t>(best)];
   hit.fraction = best_t;
   hit.point = from + hit.fraction * d;
-  hit.rgb = objects_[static_cast<std::size_t>(best)].rgb;
+  hit.rgb = o.rgb;
+  hit.frame = o.frame;
   return true;
 }
 

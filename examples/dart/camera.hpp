@@ -1,35 +1,59 @@
 #pragma once
 // Virtual depth cameras over a DART world: pinhole cameras (resolution, vertical field of view, range) fixed in
-// the world or mounted on a body, whose rays are cast against the primitive collision shapes of the scene with
-// Bullet. A frame synchronises the shapes' transforms once, then casts every ray directly (Bullet's narrow
-// phase per candidate object, after a ray-box test against each object's bounding box), split over threads;
-// the result is the hit points with the colour of the hit shape's VisualAspect. DART's primitives (box, sphere,
-// cylinder, capsule) are intersected in closed form in double precision: Debian's Bullet is built in single
-// precision and its convex cast is off by up to 4 mm on a sphere; other shapes (meshes) go through Bullet's
-// btCollisionWorld::rayTestSingle.
+// the world or mounted on a body, whose rays are cast against the shapes of a SensingScene, split over threads;
+// the result is the hit points with the colour of the hit shape's VisualAspect. A frame synchronises the shapes'
+// transforms once (SensingScene::sync), then casts every ray (SensingScene::cast, const and thread-safe).
+//
+// - DART's primitives (box, sphere, cylinder, capsule) are intersected in closed form in double precision, after
+//   a ray-box test against each one's bounding box (Debian's Bullet is single precision: its convex cast is off by
+//   up to 4 mm on a sphere).
+// - Triangle meshes (dart::dynamics::MeshShape: every mesh of its assimp scene, at the shape's scale) go to
+//   Embree 3: each shape's triangles are built once into an Embree scene of their own, instanced into one top
+//   scene whose instance transforms sync() updates (one commit per frame). Embree works in float; the depth of
+//   its hit is recomputed in double from the hit triangle's plane (see camera.cpp), so that a box given as a
+//   mesh and the same box as a BoxShape give the same depths to well below 1e-5 m.
+// - Any other shape (SoftMeshShape, ellipsoid, cone, plane, ...) and, on request (MeshBackend::bullet), the
+//   meshes too, go through Bullet's btCollisionWorld::rayTestSingle (about 70 us per ray on a mesh).
 //
 // Camera frame convention (OpenCV): x right, y down, z forward; depth is the z coordinate in that frame.
 #include <Eigen/Geometry>
+#include <cstdint>
 #include <memory>
 #include <vector>
 
 #include <dart/collision/bullet/BulletCollisionDetector.hpp>
 #include <dart/collision/bullet/BulletCollisionGroup.hpp>
 #include <dart/dynamics/BodyNode.hpp>
+#include <dart/dynamics/ShapeFrame.hpp>
 #include <dart/dynamics/Skeleton.hpp>
 
 namespace pprl::dart_env {
 
-/// The collision shapes a camera can see, kept in a Bullet world of their own (not the physics one).
+/// The shapes a camera can see. Primitives and Bullet-path shapes are kept in a Bullet world of their own (not the
+/// physics one), meshes in Embree scenes. Neither copyable nor movable (hold it where it stays).
 class SensingScene : public dart::collision::BulletCollisionGroup {
  public:
-  SensingScene();
-  /// Adds every shape of the skeleton that has a collision aspect.
-  void add(const dart::dynamics::SkeletonPtr& skeleton);
+  /// Where triangle meshes are intersected: Embree (the default), or Bullet's narrow phase (slow; kept for
+  /// comparison).
+  enum class MeshBackend { embree, bullet };
+  /// Which shapes of a skeleton add() takes: those with a collision aspect (what the physics sees: for a URDF
+  /// robot, its <collision> geometry), or those with a visual aspect that is not hidden (its <visual> geometry).
+  enum class Geometry { collision, visual };
+
+  explicit SensingScene(MeshBackend meshes = MeshBackend::embree);
+  ~SensingScene() override;
+  SensingScene(const SensingScene&) = delete;
+  SensingScene& operator=(const SensingScene&) = delete;
+
+  /// Adds every shape of the skeleton that has a collision aspect (or, with Geometry::visual, a visible visual
+  /// aspect).
+  void add(const dart::dynamics::SkeletonPtr& skeleton, Geometry which = Geometry::collision);
   /// Removes every shape.
   void clear();
-  /// Copies the current transforms of every shape into the Bullet objects, and their bounding boxes and colours
-  /// into flat arrays: call once per frame (after the physics steps), before casting.
+  /// Copies the current transforms of every shape into the Bullet objects and the Embree instances (building the
+  /// Embree geometry of a mesh shape the first time it is seen, or again when its scale or version changed), and
+  /// their bounding boxes and colours into flat arrays: call once per frame (after the physics steps), before
+  /// casting. Throws InvalidArgument for a MeshShape without a mesh (a file that did not load).
   void sync();
 
   /// The nearest hit of the segment from -> to (after sync): the point and the hit shape's colour.
@@ -37,12 +61,16 @@ class SensingScene : public dart::collision::BulletCollisionGroup {
     Eigen::Vector3d point;
     Eigen::Vector3f rgb;
     double fraction;  ///< along the segment, in [0, 1]
+    const dart::dynamics::ShapeFrame* frame = nullptr;  ///< the shape frame hit
   };
   bool cast(const Eigen::Vector3d& from, const Eigen::Vector3d& to, Hit& hit) const;
+  /// Shapes seen by the last sync (primitives, meshes and others).
   std::size_t objects() const { return objects_.size(); }
+  /// Triangles in Embree after the last sync (each instance counted once per shape instanced).
+  std::size_t mesh_triangles() const;
 
  private:
-  enum class Kind { box, sphere, cylinder, capsule, other };
+  enum class Kind { box, sphere, cylinder, capsule, mesh, other };
   struct Object {
     btCollisionObject* bt;
     Eigen::Vector3d lo, hi;  // world bounding box (Bullet's, with its margin)
@@ -50,8 +78,13 @@ class SensingScene : public dart::collision::BulletCollisionGroup {
     Kind kind;
     Eigen::Vector3d param;  // box: half extents; sphere: radius; cylinder, capsule: radius, half height
     Eigen::Isometry3d pose, inv;  // world_T_shape and its inverse
+    const dart::dynamics::ShapeFrame* frame;
   };
+  struct Embree;  // the Embree device, scenes and the per-instance data (camera.cpp)
+  MeshBackend mesh_backend_;
   std::vector<Object> objects_;
+  std::vector<std::uint32_t> direct_;  // the objects cast one by one (primitives, Bullet path), indices
+  std::unique_ptr<Embree> embree_;
 };
 
 /// Resolution, vertical field of view and range of a pinhole camera.

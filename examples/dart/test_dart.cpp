@@ -4,8 +4,10 @@
 
 #include <cmath>
 
+#include <assimp/scene.h>
 #include <dart/dynamics/BoxShape.hpp>
 #include <dart/dynamics/FreeJoint.hpp>
+#include <dart/dynamics/MeshShape.hpp>
 #include <dart/dynamics/ShapeNode.hpp>
 #include <dart/dynamics/SphereShape.hpp>
 #include <dart/dynamics/WeldJoint.hpp>
@@ -13,6 +15,7 @@
 #include <filesystem>
 #include <fstream>
 #include <iterator>
+#include <map>
 #include <set>
 #include <utility>
 
@@ -25,9 +28,11 @@ inline void omp_set_num_threads(int) {}
 #include <unistd.h>
 
 #include "camera.hpp"
+#include "meshes.hpp"
 #include "pictures.hpp"
 #include "pprl/core/random.hpp"
 #include "pprl/rl/evaluation.hpp"
+#include "robot.hpp"
 #include "tasks.hpp"
 
 using namespace pprl::dart_env;
@@ -571,4 +576,332 @@ TEST_CASE("evaluation steps its episodes on threads with the same results as on 
     std::set<double> distinct(one.returns.begin(), one.returns.end());
     CHECK(distinct.size() > 1);  // the episodes differ, so a mix-up between them would show
   }
+}
+
+// ---- triangle meshes (Embree) and URDF robots ------------------------------------------------------------------
+namespace {
+
+// A pose with a generic rotation (no face or edge parallel to a pixel grid line) and a translation.
+Isometry3d posed(const Vector3d& axis, double angle, const Vector3d& where) {
+  Isometry3d t = Isometry3d::Identity();
+  t.linear() = Eigen::AngleAxisd(angle, axis.normalized()).toRotationMatrix();
+  t.translation() = where;
+  return t;
+}
+
+Intrinsics frame64() {
+  Intrinsics k;
+  k.width = k.height = 64;
+  k.fov_y = 1.0;
+  k.max_depth = 3.0;
+  return k;
+}
+
+// Distance from p to the triangle abc.
+double point_triangle(const Vector3d& p, const Vector3d& a, const Vector3d& b, const Vector3d& c) {
+  const Vector3d n = (b - a).cross(c - a);
+  if (n.squaredNorm() == 0) return std::min({(p - a).norm(), (p - b).norm(), (p - c).norm()});
+  // inside the prism over the triangle: the distance to its plane
+  const Vector3d q = p - n.dot(p - a) / n.squaredNorm() * n;
+  const bool inside = n.dot((b - a).cross(q - a)) >= 0 && n.dot((c - b).cross(q - b)) >= 0 &&
+                      n.dot((a - c).cross(q - c)) >= 0;
+  if (inside) return (p - q).norm();
+  auto seg = [&](const Vector3d& u, const Vector3d& v) {
+    const double s = std::clamp((p - u).dot(v - u) / (v - u).squaredNorm(), 0.0, 1.0);
+    return (p - (u + s * (v - u))).norm();
+  };
+  return std::min({seg(a, b), seg(b, c), seg(c, a)});
+}
+
+// Distance from p (world) to the triangles of a MeshShape's assimp scene (root node's transform: identity) on
+// a shape frame.
+double distance_to_mesh(const Vector3d& p, const dart::dynamics::ShapeFrame& frame) {
+  const auto* mesh = dynamic_cast<const dart::dynamics::MeshShape*>(frame.getShape().get());
+  REQUIRE(mesh != nullptr);
+  const Vector3d local = frame.getWorldTransform().inverse() * p;
+  const aiScene* ai = mesh->getMesh();
+  double best = 1e300;
+  for (unsigned m = 0; m < ai->mNumMeshes; ++m) {
+    const aiMesh* am = ai->mMeshes[m];
+    auto vertex = [&](unsigned i) -> Vector3d {
+      const aiVector3D& v = am->mVertices[i];
+      return Vector3d(v.x, v.y, v.z).cwiseProduct(mesh->getScale());
+    };
+    for (unsigned f = 0; f < am->mNumFaces; ++f) {
+      const aiFace& face = am->mFaces[f];
+      if (face.mNumIndices != 3) continue;
+      best = std::min(best, point_triangle(local, vertex(face.mIndices[0]), vertex(face.mIndices[1]),
+                                           vertex(face.mIndices[2])));
+    }
+  }
+  return best;
+}
+
+// Compares the depth images of two scenes: the pixels hit in both, and the largest depth difference over them.
+struct DepthComparison {
+  int hit_a = 0, hit_b = 0, mismatched = 0;
+  double worst = 0;
+};
+DepthComparison compare_depths(const std::vector<double>& a, const std::vector<double>& b) {
+  REQUIRE(a.size() == b.size());
+  DepthComparison c;
+  for (std::size_t i = 0; i < a.size(); ++i) {
+    c.hit_a += a[i] > 0;
+    c.hit_b += b[i] > 0;
+    if ((a[i] > 0) != (b[i] > 0)) ++c.mismatched;
+    if (a[i] > 0 && b[i] > 0) c.worst = std::max(c.worst, std::abs(a[i] - b[i]));
+  }
+  return c;
+}
+
+}  // namespace
+
+TEST_CASE("camera: a box as a mesh (12 triangles) and as a BoxShape give the same depths over a 64x64 frame") {
+  const Intrinsics k = frame64();
+  const Isometry3d cam_pose = look_at({0, 0, 0.4}, {1, 0, 0});
+  const RayCastCamera cam(k, cam_pose);
+  struct Case {
+    Vector3d size;
+    Isometry3d pose;
+  };
+  // table-like boxes of 0.5 - 1 m about 1 m away, at generic orientations
+  const Case cases[] = {
+      {{0.8, 0.6, 0.5}, posed({0.3, -0.5, 1.0}, 0.7, {1.1, 0.05, 0.3})},
+      {{1.0, 0.5, 0.05}, posed({0.1, 1.0, 0.2}, 0.6, {0.8, -0.1, 0.2})},
+      {{0.55, 0.9, 0.7}, posed({-0.6, 0.2, 0.4}, 2.1, {1.3, 0.2, 0.45})},
+  };
+  for (const auto& c : cases) {
+    CAPTURE(c.size.transpose());
+    const Vector3d rgb(0.2, 0.5, 0.8);
+    Thing prim(std::make_shared<dart::dynamics::BoxShape>(c.size), c.pose, rgb);
+    Thing mesh(mesh_shape(box_mesh(c.size)), c.pose, rgb);
+    SensingScene a, b;
+    a.add(prim.skel);
+    b.add(mesh.skel);
+    a.sync();
+    b.sync();
+    CHECK(b.mesh_triangles() == 12u);
+    CHECK(a.mesh_triangles() == 0u);
+    const auto da = cam.depth(a), db = cam.depth(b);
+    const auto cmp = compare_depths(da, db);
+    MESSAGE("box " << c.size.transpose() << ": " << cmp.hit_a << " pixels hit, depths differ by at most "
+                   << cmp.worst << " m");
+    CHECK(cmp.hit_a > 400);
+    CHECK(cmp.hit_a < 64 * 64);  // the silhouette is in the frame
+    CHECK(cmp.mismatched == 0);  // the same pixels
+    CHECK(cmp.worst < 1e-5);
+    // the cloud: the same points and colours; and threads give the same frame
+    std::vector<float> ca, cb, cb2;
+    cam.capture(a, ca);
+    cam.capture(b, cb);
+    cam.capture(b, cb2, 2);
+    REQUIRE(ca.size() == cb.size());
+    double worst = 0;
+    for (std::size_t i = 0; i < ca.size(); ++i) worst = std::max(worst, static_cast<double>(std::abs(ca[i] - cb[i])));
+    CHECK(worst < 1e-5);
+    CHECK(cb == cb2);
+  }
+}
+
+TEST_CASE("camera: a scaled mesh moved between frames is seen where it is now") {
+  const RayCastCamera cam(frame64(), look_at({0, 0, 0}, {1, 0, 0}));
+  // a box mesh of unit size drawn at a non-uniform scale, against the BoxShape of the scaled size
+  const Vector3d size(0.3, 0.5, 0.2);
+  Thing mesh(mesh_shape(box_mesh(Vector3d::Ones()), size), Isometry3d::Identity(), {0.9, 0.9, 0.1});
+  Thing prim(std::make_shared<dart::dynamics::BoxShape>(size), Isometry3d::Identity(), {0.9, 0.9, 0.1});
+  // and a sphere mesh (unit radius, 40 x 80) scaled to r = 0.15
+  const double r = 0.15;
+  const int stacks = 40, slices = 80;
+  Thing ball(mesh_shape(sphere_mesh(1.0, stacks, slices), Vector3d::Constant(r)), Isometry3d::Identity(),
+             {0.1, 0.9, 0.1});
+  SensingScene meshes, prims;
+  meshes.add(mesh.skel);
+  meshes.add(ball.skel);
+  prims.add(prim.skel);
+  const Isometry3d box_at[] = {posed({1, 1, 0}, 0.4, {1.2, 0.25, 0.05}), posed({0.2, 0.1, 1}, 1.3, {1.0, -0.1, -0.2}),
+                               posed({1, 0, 0.3}, -0.8, {1.6, 0.3, 0.2})};
+  const Vector3d ball_at[] = {{1.1, -0.3, 0.0}, {1.3, 0.3, 0.25}, {0.9, -0.2, -0.25}};
+  // the flat triangles lie between the sphere and the sphere of radius r cos(the largest half-angle of an edge)
+  const double inner = r * std::cos(M_PI / std::min(stacks, slices / 2));
+  std::vector<double> previous;
+  for (int f = 0; f < 3; ++f) {
+    CAPTURE(f);
+    mesh.move(box_at[f]);
+    prim.move(box_at[f]);
+    ball.move(at(ball_at[f].x(), ball_at[f].y(), ball_at[f].z()));
+    meshes.sync();
+    prims.sync();
+    // the box: where the primitive is, to 1e-5, in every pixel the ball does not cover
+    const auto dm = cam.depth(meshes), dp = cam.depth(prims);
+    int box_pixels = 0, ball_points = 0, off = 0, bad_box = 0;
+    double worst = 0;
+    for (int v = 0; v < 64; ++v)
+      for (int u = 0; u < 64; ++u) {
+        const std::size_t i = static_cast<std::size_t>(v * 64 + u);
+        // the ray of this pixel, to find out what the mesh scene hit
+        const Isometry3d t = cam.world_pose();
+        const Vector3d dir = t.linear() * Vector3d((u + 0.5 - 32) / cam.intrinsics().focal(),
+                                                   (v + 0.5 - 32) / cam.intrinsics().focal(), 1.0);
+        SensingScene::Hit hit;
+        const bool ok = meshes.cast(t.translation(), t.translation() + 3.0 * dir, hit);
+        CHECK(ok == (dm[i] > 0));
+        if (!ok) {
+          if (dp[i] > 0) ++bad_box;  // the box was there and nothing was seen
+          continue;
+        }
+        if (hit.frame == ball.body->getShapeNode(0)) {
+          ++ball_points;
+          const double d = (hit.point - ball_at[f]).norm();
+          if (d > r + 1e-9 || d < inner - 1e-9) ++off;
+          if (dp[i] > 0 && dp[i] < dm[i] - 1e-9) ++bad_box;  // the box in front, but the ball was seen
+        } else {
+          ++box_pixels;
+          CHECK(hit.frame == mesh.body->getShapeNode(0));
+          if (dp[i] == 0) ++bad_box;
+          else worst = std::max(worst, std::abs(dm[i] - dp[i]));
+        }
+      }
+    CHECK(box_pixels > 100);
+    CHECK(ball_points > 50);
+    CHECK(off == 0);
+    CHECK(bad_box == 0);
+    CHECK(worst < 1e-5);
+    CHECK(dm != previous);
+    previous = dm;
+  }
+}
+
+TEST_CASE("camera: a mesh and a primitive overlapping: the nearer surface is seen, with its colour") {
+  const Intrinsics k = frame64();
+  const RayCastCamera cam(k, look_at({0, 0, 0.1}, {1, 0, 0}));
+  const Vector3d wall_rgb(0.8, 0.8, 0.8), ball_rgb(0.9, 0.1, 0.1);
+  const Vector3d size(0.1, 1.2, 1.2);
+  const Isometry3d wall_pose = posed({0, 0, 1}, 0.3, {1.2, 0, 0});
+  const double r = 0.35;
+  // a ball half sunk into a wall, both ways round: mesh wall + primitive ball, primitive wall + mesh box ball
+  for (const bool mesh_wall : {true, false}) {
+    CAPTURE(mesh_wall);
+    Thing wall(mesh_wall ? dart::dynamics::ShapePtr(mesh_shape(box_mesh(size)))
+                         : dart::dynamics::ShapePtr(std::make_shared<dart::dynamics::BoxShape>(size)),
+               wall_pose, wall_rgb);
+    // the ball's stand-in when it is the mesh: a cube of side 2r, the reference a BoxShape of the same
+    const Vector3d cube = Vector3d::Constant(2 * r);
+    Thing ball(mesh_wall ? dart::dynamics::ShapePtr(std::make_shared<dart::dynamics::SphereShape>(r))
+                         : dart::dynamics::ShapePtr(mesh_shape(box_mesh(cube))),
+               posed({1, 2, 3}, 0.5, {1.15, 0.1, 0.05}), ball_rgb);
+    Thing wall_ref(std::make_shared<dart::dynamics::BoxShape>(size), wall_pose, wall_rgb);
+    Thing ball_ref(mesh_wall ? dart::dynamics::ShapePtr(std::make_shared<dart::dynamics::SphereShape>(r))
+                             : dart::dynamics::ShapePtr(std::make_shared<dart::dynamics::BoxShape>(cube)),
+                   posed({1, 2, 3}, 0.5, {1.15, 0.1, 0.05}), ball_rgb);
+    SensingScene mixed, ref;
+    mixed.add(wall.skel);
+    mixed.add(ball.skel);
+    ref.add(wall_ref.skel);
+    ref.add(ball_ref.skel);
+    mixed.sync();
+    ref.sync();
+    CHECK(mixed.mesh_triangles() == 12u);
+    std::vector<float> a, b;
+    REQUIRE(cam.capture(mixed, a) == cam.capture(ref, b));
+    REQUIRE(a.size() == b.size());
+    int walls = 0, balls = 0, colour_mismatch = 0;
+    double worst = 0;
+    for (std::size_t i = 0; i < a.size(); i += 6) {
+      for (int c = 0; c < 3; ++c) worst = std::max(worst, static_cast<double>(std::abs(a[i + c] - b[i + c])));
+      const Eigen::Vector3f ca(a[i + 3], a[i + 4], a[i + 5]), cb(b[i + 3], b[i + 4], b[i + 5]);
+      if (ca != cb) ++colour_mismatch;
+      if ((ca - ball_rgb.cast<float>()).norm() < 1e-6f) ++balls;
+      else if ((ca - wall_rgb.cast<float>()).norm() < 1e-6f) ++walls;
+    }
+    CHECK(walls > 500);
+    CHECK(balls > 200);
+    CHECK(colour_mismatch == 0);
+    CHECK(worst < 1e-5);
+  }
+}
+
+TEST_CASE("camera: meshes through Bullet (the old path) and through Embree agree to Bullet's precision") {
+  const RayCastCamera cam(small(32, 24, 0.9), look_at({0, 0, 0}, {1, 0, 0}));
+  Thing box(mesh_shape(box_mesh({0.6, 0.5, 0.4})), posed({0.3, -0.5, 1.0}, 0.7, {1.1, 0.05, 0.0}), {1, 1, 1});
+  SensingScene embree, bullet(SensingScene::MeshBackend::bullet);
+  embree.add(box.skel);
+  bullet.add(box.skel);
+  embree.sync();
+  bullet.sync();
+  CHECK(embree.mesh_triangles() == 12u);
+  CHECK(bullet.mesh_triangles() == 0u);
+  const auto cmp = compare_depths(cam.depth(embree), cam.depth(bullet));
+  CHECK(cmp.hit_a > 100);
+  CHECK(cmp.mismatched <= 2);  // grazing rays at the silhouette
+  CHECK(cmp.worst < 5e-3);     // Bullet in single precision
+}
+
+TEST_CASE("camera: a URDF robot (Barrett WAM) loads with its root fixed, and the camera sees its mesh links") {
+  const auto wam = find_wam();
+  REQUIRE_MESSAGE(wam.has_value(), "the WAM URDF of DART's data (Debian dart-doc) is not installed");
+  const auto skel = load_urdf(wam->urdf, wam->packages);
+  REQUIRE(skel != nullptr);
+  CHECK(skel->getNumDofs() == 7u);
+  CHECK(skel->getRootJoint()->getType() == dart::dynamics::WeldJoint::getStaticType());
+  // a table below it and a box beside it, as primitives
+  Thing table(std::make_shared<dart::dynamics::BoxShape>(Vector3d(1.2, 1.0, 0.05)), at(0.4, 0.1, -0.025),
+              {0.6, 0.5, 0.4});
+  SensingScene scene;
+  scene.add(skel, SensingScene::Geometry::visual);
+  scene.add(table.skel);
+  scene.sync();
+  CHECK(scene.mesh_triangles() > 5000u);  // the Collada visual meshes
+  const RayCastCamera cam(frame64(), look_at({1.1, 0.85, 0.85}, {0.22, 0.14, 0.6}));
+  for (int pose = 0; pose < 2; ++pose) {
+    CAPTURE(pose);
+    if (pose == 1) {  // bend the arm: sync must see the links' new transforms
+      Eigen::VectorXd q = Eigen::VectorXd::Zero(7);
+      q << 0.6, -0.8, 0.3, 1.4, -0.5, 0.7, 0.2;
+      skel->setPositions(q);
+      scene.sync();
+    }
+    std::map<std::string, int> seen;
+    int off = 0, table_hits = 0;
+    const Isometry3d t = cam.world_pose();
+    for (int v = 0; v < 64; v += 2)
+      for (int u = 0; u < 64; u += 2) {
+        const Vector3d dir = t.linear() * Vector3d((u + 0.5 - 32) / cam.intrinsics().focal(),
+                                                   (v + 0.5 - 32) / cam.intrinsics().focal(), 1.0);
+        SensingScene::Hit hit;
+        if (!scene.cast(t.translation(), t.translation() + 3.0 * dir, hit)) continue;
+        const auto* node = dynamic_cast<const dart::dynamics::ShapeNode*>(hit.frame);
+        REQUIRE(node != nullptr);
+        if (node->getSkeleton() != skel) {
+          ++table_hits;
+          continue;
+        }
+        ++seen[node->getBodyNodePtr()->getName()];
+        const double dist_to_link = distance_to_mesh(hit.point, *hit.frame);
+        if (dist_to_link > 1e-6) ++off;  // the point lies on the link's surface
+        CHECK((hit.rgb - Eigen::Vector3f(0.792157f, 0.819608f, 0.933333f)).norm() < 1e-5f);  // the URDF material
+      }
+    int arm = 0;
+    for (const auto& [name, n] : seen) arm += n;
+    MESSAGE("pose " << pose << ": " << arm << " of 1024 sampled rays on " << seen.size() << " links, " << table_hits
+                    << " on the table");
+    CHECK(seen.size() >= 5);
+    CHECK(arm > 100);
+    CHECK(table_hits > 50);
+    CHECK(off == 0);
+  }
+  // the collision geometry instead: the URDF's coarse hulls
+  SensingScene coarse;
+  coarse.add(skel);
+  coarse.sync();
+  CHECK(coarse.mesh_triangles() > 100u);
+  CHECK(coarse.mesh_triangles() < 1000u);
+  // failures name the file
+  const auto missing = std::filesystem::temp_directory_path() / "pprl_no_such_robot.urdf";
+  CHECK_THROWS_WITH_AS(load_urdf(missing), doctest::Contains("pprl_no_such_robot.urdf"), pprl::IoError);
+  const auto broken = std::filesystem::temp_directory_path() / ("pprl_broken_" + std::to_string(::getpid()) + ".urdf");
+  std::ofstream(broken) << "<robot name=\"x\"><link name=\"a\"><visual><geometry><mesh "
+                           "filename=\"package://nowhere/a.stl\"/></geometry></visual></link></robot>\n";
+  const std::string broken_name = broken.filename().string();
+  CHECK_THROWS_WITH_AS(load_urdf(broken), doctest::Contains(broken_name.c_str()), pprl::IoError);
+  std::filesystem::remove(broken);
 }
