@@ -1,10 +1,14 @@
 // The virtual depth camera's cost: one 64 x 64 frame (4,096 rays) over a scene of primitive shapes like the
 // tasks' (a floor, a 4-joint arm of boxes, cylinders and a sphere, a cabinet with a drawer and a handle, a box),
-// synchronising the transforms once and casting every ray, on 1 and 2 threads; and a whole environment step of
-// each task (physics, two cameras for open_drawer, post-processing). Prints the CPU model.
+// synchronising the transforms once and casting every ray, on 1 and 2 threads; the same over triangle meshes
+// (BM_MeshFrame64, one thread): the Barrett WAM arm of DART's data with its visual meshes (9,433 triangles) over
+// a table and an object box, and a single 40,032-triangle sphere filling the frame, through Embree (the default)
+// and through the old Bullet path for the ratio; and a whole environment step of each task (physics, two cameras
+// for open_drawer, post-processing). Prints the CPU model.
 #include <benchmark/benchmark.h>
 
 #include <fstream>
+#include <stdexcept>
 #include <string>
 
 #include <dart/dynamics/BoxShape.hpp>
@@ -14,6 +18,8 @@
 #include <dart/dynamics/SphereShape.hpp>
 
 #include "camera.hpp"
+#include "meshes.hpp"
+#include "robot.hpp"
 #include "tasks.hpp"
 
 using namespace pprl::dart_env;
@@ -71,6 +77,93 @@ void BM_Frame64(benchmark::State& state) {
       benchmark::Counter(static_cast<double>(state.iterations()) * 4096, benchmark::Counter::kIsRate | benchmark::Counter::kInvert);
 }
 BENCHMARK(BM_Frame64)->Arg(1)->Arg(2)->Unit(benchmark::kMillisecond)->UseRealTime();
+
+// The mesh scenes: the WAM arm (visual meshes, a bent pose reaching over the table) with a table and an object box
+// as primitives, or one finely tessellated sphere (140 stacks x 144 slices: 40,032 triangles) filling the view.
+struct MeshScene {
+  std::vector<dart::dynamics::SkeletonPtr> skeletons;
+  const dart::dynamics::Skeleton* arm = nullptr;
+  const dart::dynamics::Skeleton* object = nullptr;
+  Isometry3d camera;
+  SensingScene::Geometry geometry = SensingScene::Geometry::visual;
+};
+MeshScene mesh_scene(int which) {
+  MeshScene s;
+  auto body = [&](const dart::dynamics::ShapePtr& shape, const Vector3d& at, const Vector3d& rgb) {
+    auto skel = dart::dynamics::Skeleton::create("thing");
+    auto* b = skel->createJointAndBodyNodePair<dart::dynamics::FreeJoint>(nullptr).second;
+    auto* node = b->createShapeNodeWith<dart::dynamics::VisualAspect, dart::dynamics::CollisionAspect>(shape);
+    node->getVisualAspect()->setColor(rgb);
+    Isometry3d t = Isometry3d::Identity();
+    t.translation() = at;
+    static_cast<dart::dynamics::FreeJoint*>(b->getParentJoint())->setTransform(t);
+    s.skeletons.push_back(skel);
+  };
+  if (which == 0) {
+    const auto wam = find_wam();
+    if (!wam) throw std::runtime_error("bench_camera: the WAM URDF of DART's data (dart-doc) is not installed");
+    auto arm = load_urdf(wam->urdf, wam->packages);
+    Eigen::VectorXd q(7);
+    q << 0.2, 0.7, 0.0, 1.3, 0.0, 0.6, 0.0;
+    arm->setPositions(q);
+    s.arm = arm.get();
+    s.skeletons.push_back(arm);
+    body(std::make_shared<dart::dynamics::BoxShape>(Vector3d(1.0, 1.0, 0.05)), {0.6, 0.14, -0.025}, {0.6, 0.5, 0.4});
+    body(std::make_shared<dart::dynamics::BoxShape>(Vector3d(0.1, 0.1, 0.15)), {0.45, 0.0, 0.075}, {0.9, 0.15, 0.15});
+    s.object = s.skeletons.back().get();
+    s.camera = look_at({1.1, 0.3, 0.8}, {0.3, 0.15, 0.45});
+  } else {
+    body(mesh_shape(sphere_mesh(0.5, 140, 144)), {0, 0, 0}, {0.3, 0.6, 0.9});
+    s.camera = look_at({0.9, 0.05, 0.1}, {0, 0, 0});
+  }
+  return s;
+}
+
+// One frame of a mesh scene on one thread: sync, then every ray. range(0): 0 the WAM, 1 the sphere; range(1): 0
+// Embree, 1 Bullet.
+void BM_MeshFrame64(benchmark::State& state) {
+  const auto s = mesh_scene(static_cast<int>(state.range(0)));
+  SensingScene scene(state.range(1) == 0 ? SensingScene::MeshBackend::embree : SensingScene::MeshBackend::bullet);
+  for (const auto& skel : s.skeletons) scene.add(skel, s.skeletons.size() > 1 && skel.get() != s.arm
+                                                          ? SensingScene::Geometry::collision
+                                                          : s.geometry);
+  Intrinsics k;
+  k.width = k.height = 64;
+  k.fov_y = 1.0;
+  k.max_depth = 3.0;
+  RayCastCamera cam(k, s.camera);
+  std::vector<float> cloud;
+  std::size_t points = 0;
+  scene.sync();  // the first sync builds the meshes' Embree scenes (once)
+  for (auto _ : state) {
+    scene.sync();
+    cloud.clear();
+    points = cam.capture(scene, cloud, 1);
+    benchmark::DoNotOptimize(cloud.data());
+  }
+  // the pixels that see the arm and the object (the WAM scene), by casting the frame once more
+  if (s.arm) {
+    const Isometry3d t = cam.world_pose();
+    int arm = 0, object = 0;
+    for (int v = 0; v < 64; ++v)
+      for (int u = 0; u < 64; ++u) {
+        const Vector3d dir = t.linear() * Vector3d((u + 0.5 - 32) / k.focal(), (v + 0.5 - 32) / k.focal(), 1.0);
+        SensingScene::Hit hit;
+        if (!scene.cast(t.translation(), t.translation() + k.max_depth * dir, hit)) continue;
+        const auto* skel = static_cast<const dart::dynamics::ShapeNode*>(hit.frame)->getSkeleton().get();
+        arm += skel == s.arm;
+        object += skel == s.object;
+      }
+    state.counters["arm_pixels"] = arm;
+    state.counters["object_pixels"] = object;
+  }
+  state.counters["points"] = static_cast<double>(points);
+  state.counters["triangles"] = static_cast<double>(scene.mesh_triangles());
+  state.counters["us_per_ray"] =
+      benchmark::Counter(static_cast<double>(state.iterations()) * 4096, benchmark::Counter::kIsRate | benchmark::Counter::kInvert);
+  state.SetLabel(std::string(state.range(0) == 0 ? "wam" : "sphere40k") + (state.range(1) == 0 ? "/embree" : "/bullet"));
+}
+BENCHMARK(BM_MeshFrame64)->ArgsProduct({{0, 1}, {0, 1}})->Unit(benchmark::kMillisecond)->UseRealTime();
 
 void BM_EnvStep(benchmark::State& state) {
   EnvOptions o;

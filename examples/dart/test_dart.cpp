@@ -689,7 +689,11 @@ TEST_CASE("camera: a box as a mesh (12 triangles) and as a BoxShape give the sam
     CHECK(cmp.hit_a > 400);
     CHECK(cmp.hit_a < 64 * 64);  // the silhouette is in the frame
     CHECK(cmp.mismatched == 0);  // the same pixels
-    CHECK(cmp.worst < 1e-5);
+    CHECK(cmp.worst < 1e-5);     // the requirement
+    // Tighter: with the depth recomputed in double from the hit triangle's plane, what is left is assimp's float
+    // rounding of the vertices (at most 7e-7 m here, on faces seen at grazing angles); Embree's float depth alone
+    // is off by up to 8e-6 m on the third box.
+    CHECK(cmp.worst < 2e-6);
     // the cloud: the same points and colours; and threads give the same frame
     std::vector<float> ca, cb, cb2;
     cam.capture(a, ca);
