@@ -13,6 +13,7 @@ option(PPRL_BUILD_EXAMPLES "Build the examples" ${PPRL_IS_TOP_LEVEL})
 option(PPRL_NATIVE "Compile tests, benchmarks and examples with -march=native" ON)
 option(PPRL_OPENMP "Spread clouds of a batch over threads with OpenMP" ON)
 option(PPRL_WITH_ONEDNN "Offer oneDNN (libdnnl-dev) as a GEMM backend (pprl::nn::set_gemm_backend)" OFF)
+option(PPRL_WITH_MPI "Offer data-parallel training over MPI ranks (libopenmpi-dev): the pprl::mpi target" OFF)
 set(PPRL_SANITIZE "" CACHE STRING "Sanitizers for tests/benches/examples, e.g. 'address;undefined'")
 
 include(GNUInstallDirs)
@@ -27,6 +28,9 @@ if(PPRL_OPENMP)
 endif()
 if(PPRL_WITH_ONEDNN)
   find_package(dnnl 2.6 REQUIRED CONFIG)
+endif()
+if(PPRL_WITH_MPI)
+  find_package(MPI REQUIRED COMPONENTS CXX)
 endif()
 
 add_library(pprl INTERFACE)
@@ -47,6 +51,15 @@ if(PPRL_WITH_ONEDNN)
 endif()
 set_target_properties(pprl PROPERTIES EXPORT_NAME pprl)
 
+# pprl/mpi/mpi.hpp, the Collective over MPI: a target of its own, so that the core stays free of MPI.
+if(PPRL_WITH_MPI)
+  add_library(pprl_mpi INTERFACE)
+  add_library(pprl::mpi ALIAS pprl_mpi)
+  target_link_libraries(pprl_mpi INTERFACE pprl MPI::MPI_CXX)
+  target_compile_definitions(pprl_mpi INTERFACE PPRL_HAVE_MPI=1)
+  set_target_properties(pprl_mpi PROPERTIES EXPORT_NAME mpi)
+endif()
+
 # Flags for our own binaries (tests, benches, examples); the library itself imposes none.
 add_library(pprl_build_flags INTERFACE)
 target_compile_options(pprl_build_flags INTERFACE -Wall -Wextra -Wpedantic)
@@ -66,6 +79,9 @@ endif()
 
 install(DIRECTORY include/pprl DESTINATION ${CMAKE_INSTALL_INCLUDEDIR})
 install(TARGETS pprl EXPORT pprlTargets)
+if(PPRL_WITH_MPI)
+  install(TARGETS pprl_mpi EXPORT pprlTargets)
+endif()
 set(PPRL_CMAKE_DIR ${CMAKE_INSTALL_LIBDIR}/cmake/pprl)
 install(EXPORT pprlTargets NAMESPACE pprl:: DESTINATION ${PPRL_CMAKE_DIR})
 configure_package_config_file(cmake/pprlConfig.cmake.in ${PROJECT_BINARY_DIR}/pprlConfig.cmake

@@ -17,10 +17,13 @@ pkgs=(build-essential cmake ninja-build pkg-config
       libeigen3-dev xtl-dev libxsimd-dev libboost-dev doctest-dev libbenchmark-dev libnanoflann-dev
       libdnnl-dev ocl-icd-opencl-dev  # oneDNN, the optional GEMM backend (PPRL_WITH_ONEDNN), which the tests also
       # run on; its CMake config requires OpenCL (Debian builds it with the OpenCL GPU runtime), only Recommended
-      clang libclang-rt-14-dev)  # clang++ with libFuzzer and its sanitizers, for scripts/fuzz.sh
+      clang libclang-rt-14-dev  # clang++ with libFuzzer and its sanitizers, for scripts/fuzz.sh
+      libopenmpi-dev openmpi-bin)  # MPI, the optional data-parallel layer (PPRL_WITH_MPI), which the tests run
+      # on loopback with mpirun
 if [ "$want_examples" = 1 ]; then
   pkgs+=(libdart-dev libdart-collision-bullet-dev libdart-utils-urdf-dev libdart-utils-dev libdart-external-ikfast-dev
-         libpng-dev libcli11-dev)  # PNG pictures of clouds (examples/dart/pictures.hpp), command lines
+         libpng-dev libcli11-dev  # PNG pictures of clouds (examples/dart/pictures.hpp), command lines
+         libembree-dev dart-doc)  # the cameras' triangle-mesh back end; dart-doc has the URDF robots' files
 fi
 if [ "$want_torch" = 1 ]; then
   pkgs+=(python3-torch python3-numpy libopenblas0-pthread)  # OpenBLAS, else torch falls back to reference BLAS

@@ -27,3 +27,23 @@ if(PPRL_WITH_ONEDNN)
     set_tests_properties(${name}_onednn PROPERTIES ENVIRONMENT "PPRL_GEMM_BACKEND=onednn")
   endforeach()
 endif()
+
+# Data-parallel training over MPI ranks (PPRL_WITH_MPI): the same test binary on 2 and on 3 ranks over loopback,
+# one thread each, and a rank killed in the middle of a run (tests/mpi/kill_rank.sh).
+if(PPRL_WITH_MPI)
+  add_executable(test_mpi mpi/test_mpi.cpp)
+  target_include_directories(test_mpi PRIVATE ${CMAKE_CURRENT_SOURCE_DIR})
+  target_link_libraries(test_mpi PRIVATE pprl::mpi doctest::doctest pprl_build_flags)
+  target_compile_options(test_mpi PRIVATE -Werror)
+  # Open MPI's mpiexec: --oversubscribe runs more ranks than cores, --allow-run-as-root lets CI (root) run it
+  set(PPRL_MPIEXEC_FLAGS "--oversubscribe;--allow-run-as-root" CACHE STRING "mpiexec flags of the MPI tests")
+  foreach(np IN ITEMS 2 3)
+    add_test(NAME test_mpi_np${np}
+             COMMAND ${MPIEXEC_EXECUTABLE} ${PPRL_MPIEXEC_FLAGS} ${MPIEXEC_NUMPROC_FLAG} ${np} $<TARGET_FILE:test_mpi>)
+    set_tests_properties(test_mpi_np${np} PROPERTIES ENVIRONMENT "OMP_NUM_THREADS=1" TIMEOUT 900 PROCESSORS ${np})
+  endforeach()
+  add_test(NAME test_mpi_kill_rank
+           COMMAND bash ${CMAKE_CURRENT_SOURCE_DIR}/mpi/kill_rank.sh ${MPIEXEC_EXECUTABLE} "${PPRL_MPIEXEC_FLAGS}"
+                   $<TARGET_FILE:test_mpi>)
+  set_tests_properties(test_mpi_kill_rank PROPERTIES ENVIRONMENT "OMP_NUM_THREADS=1" TIMEOUT 600 PROCESSORS 2)
+endif()

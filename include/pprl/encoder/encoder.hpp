@@ -133,6 +133,12 @@ class PointPatchEncoder {
   nn::SinusoidalEmbedding<D, T> pos_embedder;
   Rng rng{0};  ///< draws random FPS starts
 
+  /// Synchronised BatchNorm over the ranks of `world` in the tokenizer's training-mode forward and backward (when
+  /// the tokenizer has BatchNorms; null: off).
+  void set_batch_sync(Collective* world) {
+    if constexpr (requires { tokenizer.set_batch_sync(world); }) tokenizer.set_batch_sync(world);
+  }
+
   /// Everything backward needs.
   struct Cache {
     typename Tokenizer::Cache tokenizer;

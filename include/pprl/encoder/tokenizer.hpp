@@ -47,6 +47,11 @@ struct MiniPointNet {
   };
 
   MiniPointNet() = default;
+  /// Synchronised BatchNorms over the ranks of `world` in training-mode forward() and backward() (null: off).
+  void set_batch_sync(Collective* world) {
+    bn1.sync = world;
+    bn3.sync = world;
+  }
   /// PyG Linear's default (kaiming-uniform) initialisation, as the reference keeps it.
   explicit MiniPointNet(Rng& rng) { reset(rng); }
   void reset(Rng& rng) {

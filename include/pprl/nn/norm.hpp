@@ -5,6 +5,7 @@
 #include <cstddef>
 #include <string>
 
+#include "pprl/core/collective.hpp"
 #include "pprl/nn/tensor.hpp"
 
 namespace pprl::nn {
@@ -118,6 +119,29 @@ struct ChannelMoments {
       out.n += p.n;
     }
   }
+  /// The moments over every rank of `world` (each rank's in, the whole's out, the same bits on every rank):
+  /// two sums, of n * mean (and n), then of m2 + n (mean - the whole's mean)^2.
+  void allreduce(Collective& world) {
+    const Eigen::Index C = mean.size();
+    buf_.resize(C + 1);
+    buf_[0] = static_cast<double>(n);
+    buf_.tail(C) = mean * static_cast<double>(n);
+    world.allreduce_sum({buf_.data(), static_cast<std::size_t>(C + 1)});
+    const double total = buf_[0];
+    if (total <= 0) {
+      n = 0;
+      return;
+    }
+    const Eigen::ArrayXd whole = buf_.tail(C) / total;
+    buf_.head(C) = m2 + static_cast<double>(n) * (mean - whole).square();
+    world.allreduce_sum({buf_.data(), static_cast<std::size_t>(C)});
+    m2 = buf_.head(C).max(0.0);
+    mean = whole;
+    n = static_cast<Eigen::Index>(total);
+  }
+
+ private:
+  Eigen::ArrayXd buf_;
 };
 /// Per-channel gradient sums of a part of a batch for BatchNorm's backward: sum dy and sum dy * xhat (double);
 /// combine() adds the parts in the order given.
@@ -136,6 +160,21 @@ struct ChannelGradSums {
       out.dy_xhat += parts[i].dy_xhat;
     }
   }
+  /// The sums over every rank of `world`, the same bits on every rank.
+  void allreduce(Collective& world) {
+    const Eigen::Index C = dy.size();
+    buf_.resize(2 * C + 1);
+    buf_[0] = static_cast<double>(n);
+    buf_.segment(1, C) = dy;
+    buf_.tail(C) = dy_xhat;
+    world.allreduce_sum({buf_.data(), static_cast<std::size_t>(2 * C + 1)});
+    n = static_cast<Eigen::Index>(buf_[0]);
+    dy = buf_.segment(1, C);
+    dy_xhat = buf_.tail(C);
+  }
+
+ private:
+  Eigen::ArrayXd buf_;
 };
 
 /// BatchNorm over rows for C channels (PyTorch BatchNorm1d on [rows, C]): in training, batch statistics
@@ -152,6 +191,10 @@ struct BatchNorm {
   std::int64_t num_batches_tracked = 0;
   T eps = T(1e-5);
   T momentum = T(0.1);
+  /// Synchronised BatchNorm: with a collective, training-mode forward() and backward() take the statistics and
+  /// the gradient sums over the rows of every rank (PyTorch's SyncBatchNorm); every rank must then call them
+  /// together. Null (the default): this process's rows alone.
+  Collective* sync = nullptr;
 
   /// Per-channel mean and 1/std used in the forward, and the mode.
   struct Cache {
@@ -159,6 +202,7 @@ struct BatchNorm {
     Mat<T> rstd = Mat<T>::Zero(1, C);
     Mode mode = Mode::train;
     Eigen::Index rows = 0;
+    Eigen::Index batch_rows = 0;  ///< > 0: a synchronised forward over this many rows of every rank
   };
 
   BatchNorm() { weight.value.setOnes(); }
@@ -169,6 +213,14 @@ struct BatchNorm {
     check_cols(x, C, "BatchNorm::forward input");
     check_shape(y, x.rows(), C, "BatchNorm::forward output");
     const Eigen::Index n = x.rows();
+    if (mode == Mode::train && sync) {
+      moments(x, sync_moments_);
+      sync_moments_.allreduce(*sync);
+      forward_with(x, y, sync_moments_, cache);
+      if (cache) cache->batch_rows = sync_moments_.n;
+      track(sync_moments_);
+      return;
+    }
     if (mode == Mode::train) {
       require(n > 1, "BatchNorm::forward: training needs more than one row per channel, got ", n);
       const double* sq = moments_of(x, nullptr);
@@ -213,6 +265,14 @@ struct BatchNorm {
     check_shape(dy, cache.rows, C, "BatchNorm::backward output gradient");
     check_shape(x, cache.rows, C, "BatchNorm::backward input");
     if (dx) check_shape(*dx, cache.rows, C, "BatchNorm::backward input gradient");
+    if (cache.batch_rows > 0 && cache.mode == Mode::train) {
+      require(sync != nullptr, "BatchNorm::backward: the forward was synchronised over the ranks, this module no "
+              "longer is");
+      grad_sums(x, dy, cache, sync_grads_);
+      sync_grads_.allreduce(*sync);
+      if (dx) backward_with(x, dy, cache, sync_grads_, *dx);
+      return;
+    }
     const double* sums = grad_sums_of(x, dy, cache);
     for (Eigen::Index c = 0; c < C; ++c) {
       mean_(c) = static_cast<T>(sums[c]);      // sum dy
@@ -322,6 +382,7 @@ struct BatchNorm {
       cache->rstd.row(0) = rstd_.matrix();
       cache->mode = mode;
       cache->rows = n;
+      cache->batch_rows = 0;
     }
   }
   // reduce_.sums: [sum dy ; sum dy * xhat] (2C values, double)
@@ -369,6 +430,8 @@ struct BatchNorm {
   RowArray mean_ = RowArray::Zero(C), rstd_ = RowArray::Zero(C), var_ = RowArray::Zero(C), scale_ = RowArray::Zero(C),
            shift_ = RowArray::Zero(C);
   ReduceScratch reduce_;  // the column sums (statistics in forward, gradients in backward)
+  ChannelMoments sync_moments_;  // a synchronised forward's statistics over every rank
+  ChannelGradSums sync_grads_;   // and its backward's gradient sums
 };
 
 }  // namespace pprl::nn

@@ -126,6 +126,10 @@ struct CloudEncoder : WrapsNet<Net> {
     net.backward_stage(stage, dout, cache, batch, part);
   }
   void track_stage(int stage, const nn::ChannelMoments& batch) { net.track_stage(stage, batch); }
+  /// Synchronised BatchNorm over the ranks of `world` in training-mode forward()/backward() (null: off).
+  void set_batch_sync(Collective* world) {
+    if constexpr (requires { net.set_batch_sync(world); }) net.set_batch_sync(world);
+  }
 };
 
 /// The PPRL+Aux encoder: the embedding as CloudEncoder, plus aux_forward / aux_backward for the reconstruction
@@ -158,6 +162,10 @@ struct AuxCloudEncoder : WrapsNet<AuxNet> {
     net.encoder.backward_stage(stage, dout, cache, batch, part);
   }
   void track_stage(int stage, const nn::ChannelMoments& batch) { net.encoder.track_stage(stage, batch); }
+  /// Synchronised BatchNorm over the ranks of `world` in training-mode passes, the reconstruction's included.
+  void set_batch_sync(Collective* world) {
+    if constexpr (requires { net.encoder.set_batch_sync(world); }) net.encoder.set_batch_sync(world);
+  }
   /// The reconstruction loss of the batch's clouds (its own patching, as the reference).
   double aux_forward(const ObsBatch<CloudWidth, state_dim>& obs, nn::Mode mode, AuxCache& cache) {
     return static_cast<double>(net.aux.forward(net.encoder, obs.clouds.view(), mode, cache).total);

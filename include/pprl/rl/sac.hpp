@@ -17,8 +17,10 @@
 #include <cstdint>
 #include <algorithm>
 #include <array>
+#include <initializer_list>
 #include <limits>
 #include <memory>
+#include <span>
 #include <string>
 #include <utility>
 #include <vector>
@@ -134,6 +136,24 @@ class Sac {
     alpha_opt = nn::Adam<T>(config.alpha_lr, config.adam_beta1, config.adam_beta2, config.adam_eps);
   }
 
+  /// Data-parallel training over the ranks of `world` (null or one rank: this process alone). Every rank holds
+  /// a replica of the agent, built the same way, and calls update() together on its share of the global batch
+  /// (the same number of rows on every rank): each rank's rows run in config.shards parts as in a sharded
+  /// update, numbered globally (rank r holds parts r * shards, ...), so that R ranks compute what one process
+  /// with R * shards parts computes on the whole batch, up to the order of the sums. The encoders' BatchNorm
+  /// statistics and gradient sums, the losses and every parameter gradient are summed over the ranks before
+  /// the (identical) optimiser steps, so that the replicas stay identical. The collective must outlive the
+  /// agent's updates; it is not saved in checkpoints.
+  void set_collective(Collective* world) {
+    if (world_size(world) > 1)
+      require(shardable, "Sac: this encoder cannot train over ", world->size(), " ranks: its normalisation needs the "
+              "whole batch between layers");
+    world_ = world_size(world) > 1 ? world : nullptr;
+    encoder.set_batch_sync(world_);
+  }
+  /// The collective of set_collective (null: this process alone).
+  Collective* collective() const { return world_; }
+
   double alpha() const { return std::exp(static_cast<double>(log_alpha.value.value(0, 0))); }
   double target_entropy() const { return std::isnan(config.target_entropy) ? -double(A) : config.target_entropy; }
 
@@ -158,7 +178,7 @@ class Sac {
   UpdateInfo update(const Batch& batch) {
     const Eigen::Index B = batch.size();
     require(B > 0, "Sac::update: empty batch");
-    if (config.shards > 1) {
+    if (config.shards > 1 || world_) {
       if constexpr (shardable)
         return update_sharded(batch);
       else
@@ -190,12 +210,15 @@ class Sac {
   /// in a fixed order, and the optimiser steps once, on the agent's networks.
   UpdateInfo update_sharded(const Batch& batch) {
     const Eigen::Index B = batch.size();
+    const int R = world_size(world_);
+    if (world_) check_shares(B);
     const int S = static_cast<int>(std::min<Eigen::Index>(config.shards, B));
     prepare_shards(batch, S);
     UpdateInfo info;
     info.alpha = alpha();
     const T alpha_now = static_cast<T>(info.alpha), gamma = static_cast<T>(config.gamma);
-    const T inv_b = T(1) / static_cast<T>(B);
+    const double rows = static_cast<double>(B) * R;  // the global batch
+    const T inv_b = T(1) / static_cast<T>(rows);
     // the TD target: the online encoder and the actor on s', the target encoder and target critics on s'
     staged_forward(&Shard::encoder, encoder, /*next=*/true, [&](Shard& sh) {
       const Eigen::Index n = sh.rows;
@@ -224,20 +247,31 @@ class Sac {
       sh.q_sum = static_cast<double>((v1 + v2).sum());
       sh.loss_sum = squared_errors(v1, v2, y);
     });
-    double q_sum = 0, loss_sum = 0;
+    std::array<double, 2> sums{};  // Q1 + Q2, squared errors
     for (auto& sh : shards_.v) {
-      q_sum += sh->q_sum;
-      loss_sum += sh->loss_sum;
+      sums[0] += sh->q_sum;
+      sums[1] += sh->loss_sum;
     }
-    info.q_mean = 0.5 * q_sum / static_cast<double>(B);
-    info.critic_loss = 0.5 * loss_sum / static_cast<double>(B);
+    if (world_) world_->allreduce_sum(sums);
+    info.q_mean = 0.5 * sums[0] / rows;
+    info.critic_loss = 0.5 * sums[1] / rows;
     // the critic step's gradients: the reconstruction loss on the whole batch first (PPRL+Aux), then each part's
     nn::zero_grad(encoder);
     nn::zero_grad(q1);
     nn::zero_grad(q2);
     if constexpr (EncoderT::has_aux) {
+      // over ranks: each rank's loss is the mean over its rows (the tokenizer's BatchNorm synchronised), the
+      // loss of the global batch their mean; the encoder's generators (patch starts, masks, dropout), whose draws
+      // depend on the rank's clouds, run on a rank's stream and are put back as every rank leaves them
+      if (world_) rank_streams_begin();
       info.aux_loss = encoder.aux_forward(batch.obs, nn::Mode::train, aux_cache_);
-      encoder.aux_backward(aux_cache_, static_cast<T>(config.aux_coeff));
+      encoder.aux_backward(aux_cache_, static_cast<T>(config.aux_coeff / R));
+      if (world_) rank_streams_end();
+      if (world_) {
+        std::array<double, 1> a{info.aux_loss};
+        world_->allreduce_sum(a);
+        info.aux_loss = a[0] / R;
+      }
     }
     for (int k = 0; k <= sync_points; ++k) {
       nn::parallel_shards(S, [&](std::int64_t s) {
@@ -262,13 +296,16 @@ class Sac {
         sh.encoder.backward_stage(k, demb, sh.enc_cache, k > 0 ? &grad_batch_[stage_slot(k - 1)] : nullptr,
                                   k < sync_points ? &grad_parts_[stage_slot(k)][static_cast<std::size_t>(s)] : nullptr);
       });
-      if (k < sync_points)
+      if (k < sync_points) {
         nn::ChannelGradSums::combine(grad_parts_[stage_slot(k)].data(), static_cast<std::size_t>(S),
                                      grad_batch_[stage_slot(k)]);
+        if (world_) grad_batch_[stage_slot(k)].allreduce(*world_);
+      }
     }
     sum_grads(kQ1);
     sum_grads(kQ2);
     sum_grads(kEncoder);
+    allreduce_grads({kQ1, kQ2, kEncoder});
     clip(q1);
     clip(q2);
     clip(encoder);
@@ -302,14 +339,16 @@ class Sac {
       Policy::backward(sh.policy_cache, da, dlp, dparams);
       sh.actor.backward(emb, dparams, sh.actor_cache, nullptr);
     });
-    double la = 0, lpm = 0;
+    std::array<double, 2> actor_sums{};  // the loss, log pi
     for (auto& sh : shards_.v) {
-      la += sh->loss_sum;
-      lpm += sh->q_sum;
+      actor_sums[0] += sh->loss_sum;
+      actor_sums[1] += sh->q_sum;
     }
-    info.actor_loss = la / static_cast<double>(B);
-    info.log_prob_mean = lpm / static_cast<double>(B);
+    if (world_) world_->allreduce_sum(actor_sums);
+    info.actor_loss = actor_sums[0] / rows;
+    info.log_prob_mean = actor_sums[1] / rows;
     sum_grads(kActor);
+    allreduce_grads({kActor});
     clip(actor);
     actor_opt.step(actor);
     info.alpha_loss = alpha_step(info.log_prob_mean);
@@ -607,6 +646,60 @@ class Sac {
     });
   }
 
+  // over ranks: every gradient of these networks summed over the ranks (one all-reduce)
+  void allreduce_grads(std::initializer_list<int> nets) {
+    if (!world_) return;
+    const std::size_t S = shards_.v.size();
+    std::size_t n = 0;
+    for (int net : nets) {
+      const auto& pairs = param_pairs_[static_cast<std::size_t>(net)];
+      for (std::size_t k = 0; k < pairs.size() / S; ++k) n += static_cast<std::size_t>(pairs[k].first->grad.size());
+    }
+    flat_.resize(n);
+    auto each = [&](auto&& f) {
+      std::size_t at = 0;
+      for (int net : nets) {
+        const auto& pairs = param_pairs_[static_cast<std::size_t>(net)];
+        for (std::size_t k = 0; k < pairs.size() / S; ++k) {  // shard 0's pairs: every master parameter once
+          auto& g = pairs[k].first->grad;
+          f(g.data(), static_cast<std::size_t>(g.size()), flat_.data() + at);
+          at += static_cast<std::size_t>(g.size());
+        }
+      }
+    };
+    each([](const T* g, std::size_t m, T* to) { std::copy(g, g + m, to); });
+    world_->allreduce_sum(std::span<T>(flat_.data(), n));
+    each([](T* g, std::size_t m, const T* from) { std::copy(from, from + m, g); });
+  }
+  // over ranks: each of the encoder's generators draws one value per rank (the same on every rank), keeps its state
+  // after them, and restarts from this rank's value; rank_streams_end() puts the kept states back
+  void rank_streams_begin() {
+    stream_rngs_.clear();
+    encoder.for_each_rng([&](const std::string&, Rng& g) { stream_rngs_.push_back(&g); });
+    stream_states_.resize(stream_rngs_.size());
+    const int R = world_->size(), me = world_->rank();
+    for (std::size_t i = 0; i < stream_rngs_.size(); ++i) {
+      std::uint64_t mine = 0;
+      for (int k = 0; k < R; ++k) {
+        const std::uint64_t v = (*stream_rngs_[i])();
+        if (k == me) mine = v;
+      }
+      stream_states_[i] = stream_rngs_[i]->state();
+      stream_rngs_[i]->reseed(mine);
+    }
+  }
+  void rank_streams_end() {
+    for (std::size_t i = 0; i < stream_rngs_.size(); ++i) stream_rngs_[i]->set_state(stream_states_[i]);
+  }
+  // over ranks: every rank must bring the same number of rows (its generators' draws depend on it)
+  void check_shares(Eigen::Index B) {
+    shares_.resize(static_cast<std::size_t>(world_->size()));
+    world_->allgather(static_cast<std::uint64_t>(B), shares_);
+    for (std::size_t r = 0; r < shares_.size(); ++r)
+      require(shares_[r] == shares_[0], "Sac::update over ", shares_.size(), " ranks: rank ", r, " brings ", shares_[r],
+              " rows, rank 0 brings ", shares_[0], "; every rank must take the same share of the global batch");
+  }
+
   // the shards' networks, rows and generators for this update
   void prepare_shards(const Batch& batch, int S) {
     if (static_cast<int>(shards_.v.size()) != S) {
@@ -623,9 +716,22 @@ class Sac {
     if (paired_for_ != this) pair_up();  // new shards, or this agent was copied or moved
     for (int net = 0; net < 7; ++net) copy_values(net);
     // every generator of a shard's copies starts from a draw of the agent's (so that the agent's generators, which
-    // the checkpoints keep, decide everything), in shard order
-    for (auto [m, c] : rng_pairs_) c->reseed((*m)());
-    for (auto& sh : shards_.v) sh->rng.reseed(rng());
+    // the checkpoints keep, decide everything), in shard order; over R ranks the draws are those of R * S parts,
+    // this rank's taking theirs (parts rank * S, ..., rank * S + S - 1)
+    const std::size_t R = static_cast<std::size_t>(world_size(world_)), me = static_cast<std::size_t>(world_rank(world_));
+    const std::size_t K = rng_pairs_.size() / static_cast<std::size_t>(S);  // the generators of one part
+    for (std::size_t g = 0; g < R * static_cast<std::size_t>(S); ++g) {
+      const bool mine = g / static_cast<std::size_t>(S) == me;
+      for (std::size_t k = 0; k < K; ++k) {
+        const auto [m, c] = rng_pairs_[(g % static_cast<std::size_t>(S)) * K + k];
+        const auto v = (*m)();
+        if (mine) c->reseed(v);
+      }
+    }
+    for (std::size_t g = 0; g < R * static_cast<std::size_t>(S); ++g) {
+      const auto v = rng();
+      if (g / static_cast<std::size_t>(S) == me) shards_.v[g % static_cast<std::size_t>(S)]->rng.reseed(v);
+    }
     const Eigen::Index B = batch.size();
     nn::parallel_shards(S, [&](std::int64_t s) {
       Shard& sh = *shards_.v[static_cast<std::size_t>(s)];
@@ -664,6 +770,7 @@ class Sac {
       if (k < sync_points) {
         nn::ChannelMoments::combine(moment_parts_[stage_slot(k)].data(), static_cast<std::size_t>(S),
                                     moment_batch_[stage_slot(k)]);
+        if (world_) moment_batch_[stage_slot(k)].allreduce(*world_);
         master.track_stage(k, moment_batch_[stage_slot(k)]);
       }
     }
@@ -691,6 +798,12 @@ class Sac {
   std::array<std::vector<nn::ChannelGradSums>, kSlots> grad_parts_;
   std::array<nn::ChannelMoments, kSlots> moment_batch_;
   std::array<nn::ChannelGradSums, kSlots> grad_batch_;
+
+  Collective* world_ = nullptr;
+  std::vector<T> flat_;                 // the gradients of an all-reduce
+  std::vector<std::uint64_t> shares_;   // every rank's rows
+  std::vector<Rng*> stream_rngs_;       // the encoder's generators, and their states, in the reconstruction pass
+  std::vector<std::array<std::uint64_t, 6>> stream_states_;
 
   template <class M>
   void clip(M& m) {

@@ -5,8 +5,18 @@
 // 64 at batch 512 is 64 / 512 = 0.125 updates per step). Periodic evaluation, a one-line progress display on a
 // terminal (plain lines otherwise), CSV logs of the evaluations and of the losses, and checkpoints of the
 // training state (resumable bit-identically) and of the inference policy.
+//
+// Over the ranks of a Collective (the agent's: Sac::set_collective, set before the Trainer is made), every rank
+// runs this loop on its own environments (seeded rank_seed(seed, rank)) and its own replay buffer, in step: the
+// step counts are the whole group's (each loop step adds envs x ranks steps), each update takes the rank's share
+// (batch_size / ranks rows) of the global batch, and the agent's replicas stay identical (checked every log_every
+// steps). Rank 0 evaluates, logs, shows progress and writes the policy; checkpoints hold the agent once (rank 0's
+// file) and every rank's replay buffer, environments and generators (a file per rank), and resume bit-identically
+// at the same number of ranks.
 #include <unistd.h>
 
+#include <algorithm>
+#include <array>
 #include <chrono>
 #include <cstdio>
 #include <deque>
@@ -20,6 +30,7 @@
 #include <vector>
 
 #include "pprl/rl/checkpoint.hpp"
+#include "pprl/rl/distributed.hpp"
 #include "pprl/rl/evaluation.hpp"
 #include "pprl/rl/replay.hpp"
 
@@ -104,21 +115,29 @@ class Trainer {
   std::optional<EvalResult> last_eval;
 
   Trainer(const TrainerConfig& cfg, SacT& sac, VectorEnv<Env>& venv, ReplayT& rb, std::function<Env()> make_env)
-      : config(cfg), agent(sac), envs(venv), replay(rb), make_eval_env(std::move(make_env)), act_rng_(cfg.seed ^ 0xA5A5) {
+      : config(cfg), agent(sac), envs(venv), replay(rb), make_eval_env(std::move(make_env)),
+        world_(sac.collective()), ranks_(world_size(world_)), rank_(world_rank(world_)),
+        act_rng_(rank_seed(cfg.seed, world_rank(sac.collective())) ^ 0xA5A5) {
     config.validate();
     require(static_cast<int>(envs.size()) == replay.num_envs(), "Trainer: the replay buffer is for ",
             replay.num_envs(), " environments, the vector has ", envs.size());
+    require(config.batch_size % ranks_ == 0, "Trainer: batch_size ", config.batch_size, " does not divide among ",
+            ranks_, " ranks (each takes the same share of the global batch)");
   }
+
+  /// Whether this process is the one that evaluates, logs and writes the policy (rank 0; always without ranks).
+  bool leader() const { return rank_ == 0; }
 
   /// Trains until total_steps environment steps (continuing from a loaded checkpoint).
   void run() {
     start_ = Clock::now();
     steps_at_start_ = env_steps;
-    tty_ = config.progress && isatty(fileno(stdout));
+    tty_ = config.progress && leader() && isatty(fileno(stdout));
+    if (world_) check_replicas(agent, *world_, pprl::detail::cat("at the start of training (step ", env_steps, ")"));
     if (!started_) {
       // a fresh run, or a resumed one whose environments could not be restored: they start new episodes
       // (seeded past the ones already run)
-      const auto& first = envs.reset(config.seed + static_cast<std::uint64_t>(env_steps));
+      const auto& first = envs.reset(rank_seed(config.seed, rank_) + static_cast<std::uint64_t>(env_steps));
       if (replay.size() > 0 || replay_started_)
         replay.restart(first);
       else
@@ -127,6 +146,7 @@ class Trainer {
     }
     open_logs();
     const auto N = static_cast<std::int64_t>(envs.size());
+    const std::int64_t share = config.batch_size / ranks_;  // this rank's rows of each update's batch
     nn::Mat<float> actions(N, SacT::A);
     while (env_steps < config.total_steps) {
       auto t0 = Clock::now();
@@ -141,24 +161,27 @@ class Trainer {
       replay.add(actions, results, [&](int e) -> const Obs& { return envs.final_observation(static_cast<std::size_t>(e)); });
       lap(t0, timing_.replay);
       const std::int64_t before = env_steps;
-      env_steps += N;
+      env_steps += N * ranks_;
       for (const auto& ep : envs.episodes()) {
         recent_.push_back(ep);
         if (recent_.size() > 20) recent_.pop_front();
         ++episodes_;
       }
       if (env_steps > config.warmup_steps) {
-        debt_ += config.updates_per_step * static_cast<double>(N);
+        debt_ += config.updates_per_step * static_cast<double>(N * ranks_);
         while (debt_ >= 1.0) {
-          replay.sample(config.batch_size, batch_);
+          replay.sample(share, batch_);
           lap(t0, timing_.replay);
           accumulate(agent.update(batch_));
           lap(t0, timing_.updates);
           debt_ -= 1.0;
         }
       }
-      if (crossed(before, config.log_every)) log_losses();
-      if (config.eval_every > 0 && crossed(before, config.eval_every)) {
+      if (crossed(before, config.log_every)) {
+        log_losses();
+        if (world_) check_replicas(agent, *world_, pprl::detail::cat("at step ", env_steps));
+      }
+      if (leader() && config.eval_every > 0 && crossed(before, config.eval_every)) {
         lap(t0, scratch_time_);
         run_evaluation();
         lap(t0, timing_.evaluation);
@@ -171,7 +194,7 @@ class Trainer {
       show_progress(false);
     }
     auto t0 = Clock::now();
-    if (!last_eval || last_eval_step_ != env_steps) run_evaluation();
+    if (leader() && (!last_eval || last_eval_step_ != env_steps)) run_evaluation();
     lap(t0, timing_.evaluation);
     if (!config.checkpoint_dir.empty()) save_checkpoint();
     lap(t0, timing_.checkpoints);
@@ -215,17 +238,43 @@ class Trainer {
     return res;
   }
 
-  /// Writes training_state.safetensors and policy.safetensors into checkpoint_dir (each atomically).
+  /// Writes training_state.safetensors and policy.safetensors into checkpoint_dir (each atomically); over ranks,
+  /// also every other rank's training_state.rank<r>.safetensors, and the policy on rank 0 only.
   void save_checkpoint() {
     std::filesystem::create_directories(config.checkpoint_dir);
     save_state(std::filesystem::path(config.checkpoint_dir) / "training_state.safetensors");
-    save_policy(agent, std::filesystem::path(config.checkpoint_dir) / "policy.safetensors");
+    if (leader()) save_policy(agent, std::filesystem::path(config.checkpoint_dir) / "policy.safetensors");
   }
 
-  /// Saves the full training state to one file.
+  /// The file of rank r's training state beside rank 0's `path` (rank 0: path itself; rank r: the same name with
+  /// .rank<r> before the extension).
+  static std::filesystem::path rank_path(const std::filesystem::path& path, int r) {
+    if (r == 0) return path;
+    return path.parent_path() / (path.stem().string() + ".rank" + std::to_string(r) + path.extension().string());
+  }
+
+  /// Saves the full training state to one file (over ranks: rank 0's with the agent, every other rank's beside it,
+  /// see rank_path; each rank writes a new file, and once every rank has written its own they all replace the old
+  /// ones, so that a rank failing or dying while it writes leaves the last checkpoint as it was).
   void save_state(const std::filesystem::path& path) {
+    if (!world_) return write_state(path, true);
+    const auto mine = rank_path(path, rank_);
+    auto fresh = mine;
+    fresh += ".new";
+    std::string failed;
+    try {
+      write_state(fresh, leader());
+    } catch (const std::exception& e) {
+      failed = e.what();
+    }
+    agree(failed, "write its checkpoint");
+    std::filesystem::rename(fresh, mine);
+  }
+
+ private:
+  void write_state(const std::filesystem::path& path, bool with_agent) {
     TensorArchive ar;
-    archive_agent(agent, ar);
+    if (with_agent) archive_agent(agent, ar);
     const bool with_replay = config.checkpoint_replay;
     if (with_replay) archive_replay(replay, ar);
     if constexpr (CheckpointableEnvironment<Env>)
@@ -234,48 +283,112 @@ class Trainer {
     ar.add_copy<double>("trainer.debt", {debt_});
     ar.add_rng("trainer.act_rng", act_rng_);
     ar.save(path, {{"pprl", "training_state"}, {"env_steps", std::to_string(env_steps)},
-                   {"updates", std::to_string(agent.updates)}, {"replay", with_replay ? "yes" : "no"}});
+                   {"updates", std::to_string(agent.updates)}, {"replay", with_replay ? "yes" : "no"},
+                   {"ranks", std::to_string(ranks_)}, {"rank", std::to_string(rank_)}});
   }
+  // over ranks: every rank says whether its part went well (failed: empty or why not); when one did not, every rank
+  // throws (that rank its own reason, the others a DistributedError naming it)
+  void agree(const std::string& failed, const char* what) {
+    std::vector<std::uint64_t> ok(static_cast<std::size_t>(ranks_));
+    world_->allgather(failed.empty() ? 1 : 0, ok);
+    std::string bad;
+    for (std::size_t r = 0; r < ok.size(); ++r)
+      if (!ok[r]) bad += (bad.empty() ? "" : ", ") + std::to_string(r);
+    if (!failed.empty()) throw IoError(pprl::detail::cat("rank ", rank_, " of ", ranks_, " could not ", what, ": ", failed));
+    if (!bad.empty())
+      throw DistributedError(pprl::detail::cat("rank(s) ", bad, " of ", ranks_, " could not ", what,
+                                         "; this rank's part is unchanged"));
+  }
+
+ public:
 
   /// Restores a training state. Everything is checked before anything changes (the counters, the generators, the
   /// agent's values, the replay buffer's invariants and the environments' saved layout): a damaged or foreign file
   /// is an IoError naming the tensor, and the trainer, the agent, the buffer and the environments stay as they
   /// were. Without a saved replay buffer, or without saved environments, the environments restart their episodes.
+  /// Over ranks, every rank calls it with rank 0's path (rank_path finds its own file); the files must be of one
+  /// checkpoint at this number of ranks, and when a rank's cannot be restored no rank changes anything.
   void load_state(const std::filesystem::path& path) {
-    const auto st = io::SafeTensors::load(path);
-    const std::string& src = st.source();
-    // check
-    detail::require_tensor_of<std::int64_t>(st, "trainer.counters", 3);
-    const auto c = st.get<std::int64_t>("trainer.counters");
-    require<IoError>(c[0] >= 0 && c[0] <= detail::max_count, src, ": tensor 'trainer.counters' entry 0 (environment "
-                     "steps) is ", c[0], ", outside [0, 2^62]");
-    require<IoError>(c[1] >= 0 && c[1] <= detail::max_count, src, ": tensor 'trainer.counters' entry 1 (episodes) is ",
-                     c[1], ", outside [0, 2^62]");
-    require<IoError>(c[2] == 0 || c[2] == 1, src, ": tensor 'trainer.counters' entry 2 (started) is ", c[2],
-                     ", expected 0 or 1");
-    detail::require_tensor_of<double>(st, "trainer.debt", 1);
-    const double debt = st.get<double>("trainer.debt")[0];
-    require<IoError>(debt >= 0.0 && debt < 1.0, src, ": tensor 'trainer.debt' is ", debt,
-                     ", outside [0, 1) (the fraction of an update carried over)");
-    const Rng act = detail::read_rng(st, "trainer.act_rng");
-    restore_agent(agent, st, /*check_only=*/true);
-    const bool with_replay = st.contains("replay.counters");
-    typename ReplayT::Saved saved;
-    if (with_replay) {
-      saved = read_replay(replay, st);
-      require<IoError>(c[2] == 0 || saved.counters[1] >= 0, src, ": tensor 'trainer.counters' says the run had "
-                       "started, but the saved replay buffer has not");
+    if (!world_) {
+      auto st = io::SafeTensors::load(path);
+      const auto& meta = st.metadata();
+      const auto n = meta.find("ranks");
+      require<IoError>(n == meta.end() || n->second == "1", st.source(), ": a training state of rank ",
+                       meta.count("rank") ? meta.at("rank") : "?", " of ", n != meta.end() ? n->second : "?",
+                       " ranks, not of one process (resume at the number of ranks the run was saved at)");
+      return load_from(st, st);
     }
+    std::optional<io::SafeTensors> agent_file, own_file;
+    std::string failed;
+    try {
+      agent_file = io::SafeTensors::load(path);
+      own_file = rank_ == 0 ? *agent_file : io::SafeTensors::load(rank_path(path, rank_));
+      const auto& meta = own_file->metadata();
+      const auto n = meta.find("ranks"), r = meta.find("rank");
+      require<IoError>(n != meta.end() && n->second == std::to_string(ranks_) && r != meta.end() &&
+                           r->second == std::to_string(rank_),
+                       own_file->source(), ": a training state of rank ", r != meta.end() ? r->second : "?", " of ",
+                       n != meta.end() ? n->second : "1", " ranks, not of rank ", rank_, " of ", ranks_,
+                       " (resume at the number of ranks the run was saved at)");
+      const auto steps = own_file->metadata().find("env_steps"), at = agent_file->metadata().find("env_steps");
+      require<IoError>(steps != meta.end() && at != agent_file->metadata().end() && steps->second == at->second,
+                       own_file->source(), ": saved at step ", steps != meta.end() ? steps->second : "?",
+                       ", rank 0's file at step ", at != agent_file->metadata().end() ? at->second : "?",
+                       " (the files are of different checkpoints)");
+    } catch (const std::exception& e) {
+      failed = e.what();
+    }
+    agree(failed, "read its checkpoint");
+    load_from(*agent_file, *own_file, /*over_ranks=*/true);
+  }
+
+ private:
+  // restores the agent from agent_st and the rest from st (the same file without ranks)
+  void load_from(const io::SafeTensors& agent_st, const io::SafeTensors& st, bool over_ranks = false) {
+    const std::string& src = st.source();
+    std::array<std::int64_t, 3> c{};
+    double debt = 0;
+    Rng act;
+    bool with_replay = false;
+    typename ReplayT::Saved saved;
     [[maybe_unused]] bool restore_envs = false;
     std::vector<double> env_state;
-    if constexpr (CheckpointableEnvironment<Env>) {
-      if (with_replay && c[2] != 0 && st.contains("envs.state")) {
-        detail::require_tensor_of<double>(st, "envs.state", -1);
-        env_state = st.get<double>("envs.state");
-        detail::check_vector_env_state(env_state, envs.size(), src);
-        restore_envs = true;
+    std::string failed;
+    try {  // check (over ranks, every rank's checks end in agree() before anything changes)
+      detail::require_tensor_of<std::int64_t>(st, "trainer.counters", 3);
+      const auto cv = st.get<std::int64_t>("trainer.counters");
+      std::copy(cv.begin(), cv.end(), c.begin());
+      require<IoError>(c[0] >= 0 && c[0] <= detail::max_count, src, ": tensor 'trainer.counters' entry 0 (environment "
+                       "steps) is ", c[0], ", outside [0, 2^62]");
+      require<IoError>(c[1] >= 0 && c[1] <= detail::max_count, src, ": tensor 'trainer.counters' entry 1 (episodes) "
+                       "is ", c[1], ", outside [0, 2^62]");
+      require<IoError>(c[2] == 0 || c[2] == 1, src, ": tensor 'trainer.counters' entry 2 (started) is ", c[2],
+                       ", expected 0 or 1");
+      detail::require_tensor_of<double>(st, "trainer.debt", 1);
+      debt = st.get<double>("trainer.debt")[0];
+      require<IoError>(debt >= 0.0 && debt < 1.0, src, ": tensor 'trainer.debt' is ", debt,
+                       ", outside [0, 1) (the fraction of an update carried over)");
+      act = detail::read_rng(st, "trainer.act_rng");
+      restore_agent(agent, agent_st, /*check_only=*/true);
+      with_replay = st.contains("replay.counters");
+      if (with_replay) {
+        saved = read_replay(replay, st);
+        require<IoError>(c[2] == 0 || saved.counters[1] >= 0, src, ": tensor 'trainer.counters' says the run had "
+                         "started, but the saved replay buffer has not");
       }
+      if constexpr (CheckpointableEnvironment<Env>) {
+        if (with_replay && c[2] != 0 && st.contains("envs.state")) {
+          detail::require_tensor_of<double>(st, "envs.state", -1);
+          env_state = st.get<double>("envs.state");
+          detail::check_vector_env_state(env_state, envs.size(), src);
+          restore_envs = true;
+        }
+      }
+    } catch (const std::exception& e) {
+      if (!over_ranks) throw;
+      failed = e.what();
     }
+    if (over_ranks) agree(failed, "restore its checkpoint");
     // change: the replay buffer first (a swap, undone if the environments refuse their states), the environments
     // (on a copy where they can be copied), then what cannot fail any more
     if (with_replay) replay.swap(saved);
@@ -289,7 +402,7 @@ class Trainer {
         }
       }
     }
-    restore_agent(agent, st, /*check_only=*/false);
+    restore_agent(agent, agent_st, /*check_only=*/false);
     env_steps = c[0];
     episodes_ = c[1];
     debt_ = debt;
@@ -341,6 +454,7 @@ class Trainer {
   }
 
   void open_logs() {
+    if (!leader()) return;
     const auto mode = resumed_ ? std::ios::app : std::ios::trunc;
     if (!config.eval_csv.empty() && !eval_file_.is_open()) {
       const bool fresh = !resumed_ || !std::filesystem::exists(config.eval_csv);
@@ -393,7 +507,7 @@ class Trainer {
                  << steps_per_second() << '\n';
       loss_file_.flush();
     }
-    if (config.progress && !tty_) {
+    if (config.progress && !tty_ && leader()) {
       std::printf("%s\n", status_line().c_str());
       std::fflush(stdout);
     }
@@ -423,6 +537,8 @@ class Trainer {
     std::fflush(stdout);
   }
 
+  Collective* world_;  // the agent's ranks (null: this process alone)
+  int ranks_ = 1, rank_ = 0;
   Rng act_rng_;
   ObsBatch<Obs::cloud_width, Obs::state_dim> obs_;
   typename ReplayT::Batch batch_;
