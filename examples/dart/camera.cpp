@@ -103,20 +103,26 @@ double hit_cylinder(const Eigen::Vector3d& o, const Eigen::Vector3d& d, double r
 // Each MeshShape's triangles (every mesh of its assimp scene, through the node hierarchy's transforms, times the
 // shape's scale) are built once into an Embree scene of their own, in the shape's frame; every shape frame that
 // shows it is one instance of that scene in the top-level scene, with world_T_shape as its transform. sync()
-// sets the instance transforms and commits the top scene once per frame; cast() traces one ray with rtcIntersect1
-// (thread-safe on a committed scene, so the rows of a frame can be cast on several threads).
+// sets the instance transforms and commits the top scene once per frame. A single cast() traces its ray with
+// rtcIntersect1; a camera casts a row at a time, its rays one stream through rtcIntersect1M with the coherent
+// flag, which Embree traces in packets: 1.5-1.6x faster than ray by ray on the bench's WAM and 40k-triangle
+// sphere frames (bench/results/camera-embree). Both are thread-safe on a committed scene, so the rows of a frame
+// are cast on several threads. Each mesh ray's far end is the nearest primitive hit found first, so Embree stops
+// at it.
 //
 // Precision. Embree stores the vertices and the instance transforms in float and intersects in float: the ray
-// enters the instance's frame through a float matrix, and the hit distance comes from float arithmetic, good to
-// a few 1e-7 relative, i.e. several 1e-7 m at 1 m. That decides *which* triangle is hit (and whether a ray grazing
-// an edge hits), but the depth is then recomputed in double: the ray is taken into the shape's frame with the
-// double world_T_shape, and intersected with the plane of the hit triangle, kept in double (its normal n and
-// n . v0, from the vertices in double before they were rounded to float). The depth is thus exact for the
-// triangle Embree found, to double rounding: a box as 12 triangles and the same BoxShape give the same depths to
-// about 1e-12 m over a frame (test "camera: a box as a mesh and as a BoxShape give the same depths"), where the
-// float depth alone would differ by up to a few 1e-7 m. Where the double plane intersection disagrees with
-// Embree's float one by more than float error could explain (a ray almost parallel to the triangle), Embree's
-// distance is kept.
+// enters the instance's frame through a float matrix, and the hit distance comes from float arithmetic. Measured
+// on the test boxes (0.55-1 m, about 1 m away, 64 x 64), Embree's float depth differs from the exact BoxShape
+// depth by up to 7.7e-6 m, on faces seen at grazing angles (the error grows as 1 / cos(incidence)) - too close to
+// the 1e-5 m the camera promises. So Embree only decides *which* triangle a ray hits (and whether a ray grazing
+// an edge hits at all); the depth is then recomputed in double: the ray is taken into the shape's frame with the
+// double world_T_shape^-1 and intersected with the plane of the hit triangle, kept in double (its normal n and
+// n . v0, computed in double from the vertices before they were rounded to float for Embree). What remains is
+// the rounding of the mesh's own vertices: assimp (and so DART's MeshShape) stores them in float, about 1e-8 m
+// for coordinates below 1 m, which grazing faces magnify to at most 6.9e-7 m on the same boxes (test "camera: a
+// box as a mesh (12 triangles) and as a BoxShape give the same depths", which checks < 2e-6 m, a bound the float
+// depth alone fails). Where the double plane intersection disagrees with Embree's by more than float error could
+// explain (a ray almost in the triangle's plane), Embree's distance is kept.
 struct MeshGeometry {
   std::shared_ptr<const dart::dynamics::Shape> shape;  // keeps the shape (and its aiScene) alive while cached
   const aiScene* ai = nullptr;
@@ -420,22 +426,23 @@ void SensingScene::sync() {
   if (embree_) embree_->sync(objects_);
 }
 
-bool SensingScene::cast(const Eigen::Vector3d& from, const Eigen::Vector3d& to, Hit& hit) const {
-  const Eigen::Vector3d d = to - from;
-  const btVector3 bfrom = to_bt(from), bto = to_bt(to);
-  btTransform tf_from, tf_to;
-  tf_from.setIdentity();
-  tf_to.setIdentity();
-  tf_from.setOrigin(bfrom);
-  tf_to.setOrigin(bto);
-  btCollisionWorld::ClosestRayResultCallback cb(bfrom, bto);
-  int best = -1;
-  double best_t = 1.0;
+// The primitives and Bullet-path shapes along the segment from + t d, t in [0, 1]: the nearest (best, best_t), or
+// best = -1 and best_t = 1.
+void SensingScene::cast_direct(const Eigen::Vector3d& from, const Eigen::Vector3d& d, int& best, double& best_t) const {
+  best = -1;
+  best_t = 1.0;
   for (const std::uint32_t i : direct_) {
     const auto& o = objects_[i];
     if (!segment_hits_box(from, d, o.lo, o.hi, best_t)) continue;
     double t = kInf;
     if (o.kind == Kind::other) {  // Bullet's narrow phase (single precision in Debian's build)
+      const btVector3 bfrom = to_bt(from), bto = to_bt(from + d);
+      btTransform tf_from, tf_to;
+      tf_from.setIdentity();
+      tf_to.setIdentity();
+      tf_from.setOrigin(bfrom);
+      tf_to.setOrigin(bto);
+      btCollisionWorld::ClosestRayResultCallback cb(bfrom, bto);
       cb.m_closestHitFraction = static_cast<btScalar>(best_t);
       cb.m_collisionObject = nullptr;
       btCollisionWorld::rayTestSingle(tf_from, tf_to, o.bt, o.bt->getCollisionShape(), o.bt->getWorldTransform(), cb);
@@ -460,44 +467,52 @@ bool SensingScene::cast(const Eigen::Vector3d& from, const Eigen::Vector3d& to, 
       best = static_cast<int>(i);
     }
   }
-  if (embree_ && !embree_->instances.empty()) {  // the meshes: nearest triangle by Embree, depth in double
-    RTCRayHit rh;
-    rh.ray.org_x = static_cast<float>(from.x());
-    rh.ray.org_y = static_cast<float>(from.y());
-    rh.ray.org_z = static_cast<float>(from.z());
-    rh.ray.dir_x = static_cast<float>(d.x());
-    rh.ray.dir_y = static_cast<float>(d.y());
-    rh.ray.dir_z = static_cast<float>(d.z());
-    rh.ray.tnear = 0.0f;
-    // a little past the nearest primitive (or the segment's end): the double depth below decides
-    rh.ray.tfar = static_cast<float>(best_t) * (1.0f + 1e-5f);
-    rh.ray.time = 0.0f;
-    rh.ray.mask = 0xFFFFFFFFu;
-    rh.ray.id = 0;
-    rh.ray.flags = 0;
-    rh.hit.geomID = RTC_INVALID_GEOMETRY_ID;
-    rh.hit.instID[0] = RTC_INVALID_GEOMETRY_ID;
-    RTCIntersectContext context;
-    rtcInitIntersectContext(&context);
-    rtcIntersect1(embree_->top, &context, &rh);
-    if (rh.hit.geomID != RTC_INVALID_GEOMETRY_ID) {
-      const auto& inst = embree_->instances[rh.hit.instID[0]];
-      const Object& o = objects_[inst.object];
-      double t = rh.ray.tfar;
-      // the exact intersection with the hit triangle's plane, in double, in the shape's frame
-      const Eigen::Vector4d& plane = inst.mesh->planes[rh.hit.primID];
-      const Eigen::Vector3d n = plane.head<3>(), lo = o.inv * from, ld = o.inv.linear() * d;
-      const double den = n.dot(ld);
-      if (den != 0.0) {
-        const double exact = (plane[3] - n.dot(lo)) / den;
-        if (std::abs(exact - t) <= 1e-4 * std::max(1.0, t)) t = exact;  // else a ray along the triangle: keep Embree's
-      }
-      if (t >= 0.0 && t <= best_t && (t < best_t || best < 0)) {
-        best_t = t;
-        best = static_cast<int>(inst.object);
-      }
-    }
+}
+
+namespace {
+// An Embree ray for the segment from + t d, t in [0, t_max (1 + 1e-5)]: a little past the nearest primitive (or the
+// segment's end), since the double depth computed after decides.
+void embree_ray(const Eigen::Vector3d& from, const Eigen::Vector3d& d, double t_max, RTCRayHit& rh) {
+  rh.ray.org_x = static_cast<float>(from.x());
+  rh.ray.org_y = static_cast<float>(from.y());
+  rh.ray.org_z = static_cast<float>(from.z());
+  rh.ray.dir_x = static_cast<float>(d.x());
+  rh.ray.dir_y = static_cast<float>(d.y());
+  rh.ray.dir_z = static_cast<float>(d.z());
+  rh.ray.tnear = 0.0f;
+  rh.ray.tfar = static_cast<float>(t_max) * (1.0f + 1e-5f);
+  rh.ray.time = 0.0f;
+  rh.ray.mask = 0xFFFFFFFFu;
+  rh.ray.id = 0;
+  rh.ray.flags = 0;
+  rh.hit.geomID = RTC_INVALID_GEOMETRY_ID;
+  rh.hit.instID[0] = RTC_INVALID_GEOMETRY_ID;
+}
+}  // namespace
+
+// Embree's hit (if any) against the nearest direct one: the depth of the hit triangle recomputed in double.
+void SensingScene::merge_mesh_hit(const Eigen::Vector3d& from, const Eigen::Vector3d& d, const RTCRayHit& rh,
+                                  int& best, double& best_t) const {
+  if (rh.hit.geomID == RTC_INVALID_GEOMETRY_ID) return;
+  const auto& inst = embree_->instances[rh.hit.instID[0]];
+  const Object& o = objects_[inst.object];
+  double t = rh.ray.tfar;
+  // the exact intersection with the hit triangle's plane, in double, in the shape's frame
+  const Eigen::Vector4d& plane = inst.mesh->planes[rh.hit.primID];
+  const Eigen::Vector3d n = plane.head<3>(), lo = o.inv * from, ld = o.inv.linear() * d;
+  const double den = n.dot(ld);
+  if (den != 0.0) {
+    const double exact = (plane[3] - n.dot(lo)) / den;
+    if (std::abs(exact - t) <= 1e-4 * std::max(1.0, t)) t = exact;  // else a ray along the triangle: keep Embree's
   }
+  if (t >= 0.0 && t <= best_t && (t < best_t || best < 0)) {
+    best_t = t;
+    best = static_cast<int>(inst.object);
+  }
+}
+
+bool SensingScene::finish(const Eigen::Vector3d& from, const Eigen::Vector3d& d, int best, double best_t,
+                          Hit& hit) const {
   if (best < 0) return false;
   const Object& o = objects_[static_cast<std::size_t>(best)];
   hit.fraction = best_t;
@@ -505,6 +520,50 @@ bool SensingScene::cast(const Eigen::Vector3d& from, const Eigen::Vector3d& to, 
   hit.rgb = o.rgb;
   hit.frame = o.frame;
   return true;
+}
+
+bool SensingScene::cast(const Eigen::Vector3d& from, const Eigen::Vector3d& to, Hit& hit) const {
+  const Eigen::Vector3d d = to - from;
+  int best;
+  double best_t;
+  cast_direct(from, d, best, best_t);
+  if (embree_ && !embree_->instances.empty()) {  // the meshes: nearest triangle by Embree, depth in double
+    RTCRayHit rh;
+    embree_ray(from, d, best_t, rh);
+    RTCIntersectContext context;
+    rtcInitIntersectContext(&context);
+    rtcIntersect1(embree_->top, &context, &rh);
+    merge_mesh_hit(from, d, rh, best, best_t);
+  }
+  return finish(from, d, best, best_t, hit);
+}
+
+void SensingScene::cast(const Eigen::Vector3d& from, const Eigen::Vector3d* to, std::size_t n, Hit* hits,
+                        bool* ok) const {
+  constexpr std::size_t kChunk = 64;
+  int best[kChunk];
+  double best_t[kChunk];
+  alignas(16) RTCRayHit rh[kChunk];
+  const bool meshes = embree_ && !embree_->instances.empty();
+  for (std::size_t start = 0; start < n; start += kChunk) {
+    const std::size_t m = std::min(kChunk, n - start);
+    for (std::size_t j = 0; j < m; ++j) {
+      const Eigen::Vector3d d = to[start + j] - from;
+      cast_direct(from, d, best[j], best_t[j]);
+      if (meshes) embree_ray(from, d, best_t[j], rh[j]);
+    }
+    if (meshes) {  // one stream: Embree traces the coherent rays of a camera row in packets
+      RTCIntersectContext context;
+      rtcInitIntersectContext(&context);
+      context.flags = RTC_INTERSECT_CONTEXT_FLAG_COHERENT;
+      rtcIntersect1M(embree_->top, &context, rh, static_cast<unsigned>(m), sizeof(RTCRayHit));
+    }
+    for (std::size_t j = 0; j < m; ++j) {
+      const Eigen::Vector3d d = to[start + j] - from;
+      if (meshes) merge_mesh_hit(from, d, rh[j], best[j], best_t[j]);
+      ok[start + j] = finish(from, d, best[j], best_t[j], hits[start + j]);
+    }
+  }
 }
 
 void Intrinsics::validate() const {
@@ -559,14 +618,24 @@ void RayCastCamera::cast_all(const SensingScene& scene, int threads, F&& on_pixe
   const Eigen::Matrix3d r = t.linear();
   const double f = k_.focal(), cx = 0.5 * k_.width, cy = 0.5 * k_.height;
   parallel_for(k_.height, threads, [&](std::int64_t v) {
-    SensingScene::Hit hit;
+    // a row at a time (per thread, reused): the rays through the pixels' centres, ending at depth max_depth
+    thread_local std::vector<Eigen::Vector3d> to_storage;
+    thread_local std::vector<SensingScene::Hit> hit_storage;
+    thread_local std::vector<char> ok_storage;
+    std::vector<Eigen::Vector3d>& to = to_storage;
+    std::vector<SensingScene::Hit>& hits = hit_storage;
+    std::vector<char>& ok = ok_storage;
+    const auto w = static_cast<std::size_t>(k_.width);
+    to.resize(w);
+    hits.resize(w);
+    ok.resize(w);
     for (int u = 0; u < k_.width; ++u) {
-      // a ray through the pixel's centre, ending at depth max_depth
       const Eigen::Vector3d dir_cam((u + 0.5 - cx) / f, (static_cast<double>(v) + 0.5 - cy) / f, 1.0);
-      const Eigen::Vector3d to = eye + r * (dir_cam * k_.max_depth);
-      const bool ok = scene.cast(eye, to, hit);
-      on_pixel(static_cast<int>(v), u, ok, hit);
+      to[static_cast<std::size_t>(u)] = eye + r * (dir_cam * k_.max_depth);
     }
+    scene.cast(eye, to.data(), w, hits.data(), reinterpret_cast<bool*>(ok.data()));
+    for (int u = 0; u < k_.width; ++u)
+      on_pixel(static_cast<int>(v), u, ok[static_cast<std::size_t>(u)] != 0, hits[static_cast<std::size_t>(u)]);
   });
 }
 

@@ -9,9 +9,10 @@
 //   up to 4 mm on a sphere).
 // - Triangle meshes (dart::dynamics::MeshShape: every mesh of its assimp scene, at the shape's scale) go to
 //   Embree 3: each shape's triangles are built once into an Embree scene of their own, instanced into one top
-//   scene whose instance transforms sync() updates (one commit per frame). Embree works in float; the depth of
-//   its hit is recomputed in double from the hit triangle's plane (see camera.cpp), so that a box given as a
-//   mesh and the same box as a BoxShape give the same depths to well below 1e-5 m.
+//   scene whose instance transforms sync() updates (one commit per frame); a camera's rays go to Embree a row at
+//   a time, as one coherent stream (packets). Embree works in float; the depth of its hit is recomputed in double
+//   from the hit triangle's plane (see camera.cpp), so that a box given as a mesh and the same box as a BoxShape
+//   give the same depths to well below 1e-5 m.
 // - Any other shape (SoftMeshShape, ellipsoid, cone, plane, ...) and, on request (MeshBackend::bullet), the
 //   meshes too, go through Bullet's btCollisionWorld::rayTestSingle (about 70 us per ray on a mesh).
 //
@@ -26,6 +27,8 @@
 #include <dart/dynamics/BodyNode.hpp>
 #include <dart/dynamics/ShapeFrame.hpp>
 #include <dart/dynamics/Skeleton.hpp>
+
+struct RTCRayHit;  // Embree's (embree3/rtcore_ray.h), used by camera.cpp only
 
 namespace pprl::dart_env {
 
@@ -64,6 +67,9 @@ class SensingScene : public dart::collision::BulletCollisionGroup {
     const dart::dynamics::ShapeFrame* frame = nullptr;  ///< the shape frame hit
   };
   bool cast(const Eigen::Vector3d& from, const Eigen::Vector3d& to, Hit& hit) const;
+  /// The same for n segments from one point (a camera's rays): ok[i] says whether hits[i] is a hit. The meshes
+  /// are traced as coherent streams (Embree packets), the primitives one by one.
+  void cast(const Eigen::Vector3d& from, const Eigen::Vector3d* to, std::size_t n, Hit* hits, bool* ok) const;
   /// Shapes seen by the last sync (primitives, meshes and others).
   std::size_t objects() const { return objects_.size(); }
   /// Triangles in Embree after the last sync (each instance counted once per shape instanced).
@@ -81,6 +87,10 @@ class SensingScene : public dart::collision::BulletCollisionGroup {
     const dart::dynamics::ShapeFrame* frame;
   };
   struct Embree;  // the Embree device, scenes and the per-instance data (camera.cpp)
+  void cast_direct(const Eigen::Vector3d& from, const Eigen::Vector3d& d, int& best, double& best_t) const;
+  void merge_mesh_hit(const Eigen::Vector3d& from, const Eigen::Vector3d& d, const ::RTCRayHit& rh, int& best,
+                      double& best_t) const;
+  bool finish(const Eigen::Vector3d& from, const Eigen::Vector3d& d, int best, double best_t, Hit& hit) const;
   MeshBackend mesh_backend_;
   std::vector<Object> objects_;
   std::vector<std::uint32_t> direct_;  // the objects cast one by one (primitives, Bullet path), indices

@@ -748,7 +748,8 @@ TEST_CASE("camera: a scaled mesh moved between frames is seen where it is now") 
                                                    (v + 0.5 - 32) / cam.intrinsics().focal(), 1.0);
         SensingScene::Hit hit;
         const bool ok = meshes.cast(t.translation(), t.translation() + 3.0 * dir, hit);
-        CHECK(ok == (dm[i] > 0));
+        CHECK(ok == (dm[i] > 0));  // one ray (rtcIntersect1) as in the frame (streams of a row)
+        if (ok) CHECK(std::abs(hit.fraction * 3.0 - dm[i]) < 1e-9);
         if (!ok) {
           if (dp[i] > 0) ++bad_box;  // the box was there and nothing was seen
           continue;
