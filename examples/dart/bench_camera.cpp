@@ -2,8 +2,8 @@
 // tasks' (a floor, a 4-joint arm of boxes, cylinders and a sphere, a cabinet with a drawer and a handle, a box),
 // synchronising the transforms once and casting every ray, on 1 and 2 threads; the same over triangle meshes
 // (BM_MeshFrame64, one thread): the Barrett WAM arm of DART's data with its visual meshes (9,433 triangles) over
-// a table and an object box, and a single 40,032-triangle sphere filling the frame, through Embree (the default)
-// and through the old Bullet path for the ratio; and a whole environment step of each task (physics, two cameras
+// a table and an object box, and a single 40,032-triangle sphere filling the frame, through Embree (the default,
+// and one ray at a time for comparison) and through the old Bullet path for the ratio; and a whole environment step of each task (physics, two cameras
 // for open_drawer, post-processing). Prints the CPU model.
 #include <benchmark/benchmark.h>
 
@@ -120,10 +120,11 @@ MeshScene mesh_scene(int which) {
 }
 
 // One frame of a mesh scene on one thread: sync, then every ray. range(0): 0 the WAM, 1 the sphere; range(1): 0
-// Embree, 1 Bullet.
+// Embree (the camera: a row of rays at a time, one coherent stream), 1 Bullet (the old path), 2 Embree one ray at
+// a time (SensingScene::cast per pixel, rtcIntersect1).
 void BM_MeshFrame64(benchmark::State& state) {
   const auto s = mesh_scene(static_cast<int>(state.range(0)));
-  SensingScene scene(state.range(1) == 0 ? SensingScene::MeshBackend::embree : SensingScene::MeshBackend::bullet);
+  SensingScene scene(state.range(1) == 1 ? SensingScene::MeshBackend::bullet : SensingScene::MeshBackend::embree);
   for (const auto& skel : s.skeletons) scene.add(skel, s.skeletons.size() > 1 && skel.get() != s.arm
                                                           ? SensingScene::Geometry::collision
                                                           : s.geometry);
@@ -135,10 +136,25 @@ void BM_MeshFrame64(benchmark::State& state) {
   std::vector<float> cloud;
   std::size_t points = 0;
   scene.sync();  // the first sync builds the meshes' Embree scenes (once)
+  const bool one_by_one = state.range(1) == 2;
   for (auto _ : state) {
     scene.sync();
     cloud.clear();
-    points = cam.capture(scene, cloud, 1);
+    if (!one_by_one) {
+      points = cam.capture(scene, cloud, 1);
+    } else {  // what capture did before the row streams: one SensingScene::cast (rtcIntersect1) per pixel
+      const Isometry3d t = cam.world_pose();
+      points = 0;
+      for (int v = 0; v < 64; ++v)
+        for (int u = 0; u < 64; ++u) {
+          const Vector3d dir((u + 0.5 - 32) / k.focal(), (v + 0.5 - 32) / k.focal(), 1.0);
+          SensingScene::Hit hit;
+          if (!scene.cast(t.translation(), t.translation() + t.linear() * (dir * k.max_depth), hit)) continue;
+          for (int c = 0; c < 3; ++c) cloud.push_back(static_cast<float>(hit.point[c]));
+          for (int c = 0; c < 3; ++c) cloud.push_back(hit.rgb[c]);
+          ++points;
+        }
+    }
     benchmark::DoNotOptimize(cloud.data());
   }
   // the pixels that see the arm and the object (the WAM scene), by casting the frame once more
@@ -161,9 +177,10 @@ void BM_MeshFrame64(benchmark::State& state) {
   state.counters["triangles"] = static_cast<double>(scene.mesh_triangles());
   state.counters["us_per_ray"] =
       benchmark::Counter(static_cast<double>(state.iterations()) * 4096, benchmark::Counter::kIsRate | benchmark::Counter::kInvert);
-  state.SetLabel(std::string(state.range(0) == 0 ? "wam" : "sphere40k") + (state.range(1) == 0 ? "/embree" : "/bullet"));
+  static const char* backends[] = {"/embree", "/bullet", "/embree-ray-by-ray"};
+  state.SetLabel(std::string(state.range(0) == 0 ? "wam" : "sphere40k") + backends[state.range(1)]);
 }
-BENCHMARK(BM_MeshFrame64)->ArgsProduct({{0, 1}, {0, 1}})->Unit(benchmark::kMillisecond)->UseRealTime();
+BENCHMARK(BM_MeshFrame64)->ArgsProduct({{0, 1}, {0, 1, 2}})->Unit(benchmark::kMillisecond)->UseRealTime();
 
 void BM_EnvStep(benchmark::State& state) {
   EnvOptions o;
