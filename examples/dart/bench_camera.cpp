@@ -3,7 +3,8 @@
 // synchronising the transforms once and casting every ray, on 1 and 2 threads; the same over triangle meshes
 // (BM_MeshFrame64, one thread): the Barrett WAM arm of DART's data with its visual meshes (9,433 triangles) over
 // a table and an object box, and a single 40,032-triangle sphere filling the frame, through Embree (the default,
-// and one ray at a time for comparison) and through the old Bullet path for the ratio; and a whole environment step of each task (physics, two cameras
+// and one ray at a time for comparison) and through the old Bullet path for the ratio; the one-time cost of
+// building those scenes (BM_MeshSceneBuild); and a whole environment step of each task (physics, two cameras
 // for open_drawer, post-processing). Prints the CPU model.
 #include <benchmark/benchmark.h>
 
@@ -181,6 +182,21 @@ void BM_MeshFrame64(benchmark::State& state) {
   state.SetLabel(std::string(state.range(0) == 0 ? "wam" : "sphere40k") + backends[state.range(1)]);
 }
 BENCHMARK(BM_MeshFrame64)->ArgsProduct({{0, 1}, {0, 1, 2}})->Unit(benchmark::kMillisecond)->UseRealTime();
+
+// The one-time cost of a mesh scene: a SensingScene, the shapes added (DART makes their Bullet objects) and the
+// first sync (Embree builds each mesh's BVH, on one thread). range(0): 0 the WAM, 1 the sphere.
+void BM_MeshSceneBuild(benchmark::State& state) {
+  const auto s = mesh_scene(static_cast<int>(state.range(0)));
+  for (auto _ : state) {
+    SensingScene scene;
+    for (const auto& skel : s.skeletons)
+      scene.add(skel, s.skeletons.size() > 1 && skel.get() != s.arm ? SensingScene::Geometry::collision : s.geometry);
+    scene.sync();
+    benchmark::DoNotOptimize(scene.mesh_triangles());
+  }
+  state.SetLabel(state.range(0) == 0 ? "wam" : "sphere40k");
+}
+BENCHMARK(BM_MeshSceneBuild)->DenseRange(0, 1)->Unit(benchmark::kMillisecond)->UseRealTime();
 
 void BM_EnvStep(benchmark::State& state) {
   EnvOptions o;
