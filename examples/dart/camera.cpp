@@ -105,7 +105,7 @@ double hit_cylinder(const Eigen::Vector3d& o, const Eigen::Vector3d& d, double r
 // shows it is one instance of that scene in the top-level scene, with world_T_shape as its transform. sync()
 // sets the instance transforms and commits the top scene once per frame. A single cast() traces its ray with
 // rtcIntersect1; a camera casts a row at a time, its rays one stream through rtcIntersect1M with the coherent
-// flag, which Embree traces in packets: 1.5-1.6x faster than ray by ray on the bench's WAM and 40k-triangle
+// flag, which Embree traces in packets: about 2x faster than ray by ray on the bench's WAM and 40k-triangle
 // sphere frames (bench/results/camera-embree). Both are thread-safe on a committed scene, so the rows of a frame
 // are cast on several threads. Each mesh ray's far end is the nearest primitive hit found first, so Embree stops
 // at it.
