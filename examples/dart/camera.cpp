@@ -1,5 +1,6 @@
 #include "camera.hpp"
 
+#include <algorithm>
 #include <cmath>
 #include <limits>
 #include <mutex>
@@ -284,6 +285,11 @@ struct SensingScene::Embree {
   void sync(const std::vector<Object>& objects) {
     using dart::dynamics::MeshShape;
     auto mesh_of = [](const Object& o) { return static_cast<const MeshShape*>(o.frame->getShape().get()); };
+    if (std::none_of(objects.begin(), objects.end(), [](const Object& o) { return o.kind == Kind::mesh; })) {
+      release_top();  // no meshes (the tasks' scenes of primitives): nothing for Embree to do each frame
+      meshes.clear();
+      return;
+    }
     bool rebuild = top == nullptr;
     std::size_t wanted = 0;
     for (std::uint32_t i = 0; i < objects.size(); ++i) {
