@@ -10,6 +10,7 @@
 // OMP_NUM_THREADS says otherwise (real time is reported: with threads, CPU time sums them).
 #include <benchmark/benchmark.h>
 
+#include "agent_batches.hpp"
 #include "cpu_info.hpp"  // the CPU model and ISA extensions in the run's context
 #include "pprl/rl/envs/pendulum.hpp"
 #include "pprl/rl/sac.hpp"
@@ -17,40 +18,9 @@
 using namespace pprl;
 using namespace pprl::rl;
 using namespace pprl::encoder;
+using namespace pprl::bench;
 
 namespace {
-
-template <class SacT>
-typename SacT::Batch state_batch(Eigen::Index B, std::uint64_t seed) {
-  Rng rng(seed);
-  typename SacT::Batch b;
-  for (auto* ob : {&b.obs, &b.next_obs}) {
-    ob->states.resize(B, SacT::state_dim);
-    for (Eigen::Index i = 0; i < ob->states.size(); ++i) ob->states.data()[i] = static_cast<float>(rng.normal());
-    ob->batch = B;
-  }
-  b.actions.resize(B, SacT::A);
-  for (Eigen::Index i = 0; i < b.actions.size(); ++i) b.actions.data()[i] = static_cast<float>(rng.uniform(-1, 1));
-  b.rewards = nn::Mat<float>::Random(B, 1);
-  b.terminated = b.truncated = nn::Mat<float>::Zero(B, 1);
-  return b;
-}
-
-template <class SacT>
-typename SacT::Batch cloud_batch(Eigen::Index B, std::uint64_t seed) {
-  auto b = state_batch<SacT>(B, seed);
-  Rng rng(seed + 1);
-  std::vector<float> v(800 * 6);
-  for (auto* ob : {&b.obs, &b.next_obs})
-    for (Eigen::Index c = 0; c < B; ++c) {
-      for (int i = 0; i < 800; ++i) {
-        for (int k = 0; k < 3; ++k) v[static_cast<std::size_t>(i * 6 + k)] = static_cast<float>(rng.uniform(-1, 1));
-        for (int k = 3; k < 6; ++k) v[static_cast<std::size_t>(i * 6 + k)] = static_cast<float>(rng.uniform());
-      }
-      ob->clouds.push_back({v.data(), 800});
-    }
-  return b;
-}
 
 template <class SacT>
 void run_updates(benchmark::State& state, SacT& sac, const typename SacT::Batch& batch) {
@@ -79,14 +49,6 @@ void BM_SacUpdate_State_RlTools(benchmark::State& state) {
   run_updates(state, sac, state_batch<RlToolsSac>(100, 2));
 }
 BENCHMARK(BM_SacUpdate_State_RlTools)->Unit(benchmark::kMicrosecond);
-
-using PaperNet = PointPatchEncoder<FarthestPointSampler<Ratio<1, 16>, RandomStart>, KnnGrouper<32>, MiniPointNet<6, 384>,
-                                   Transformer<384, 3, 6, 3>, nn::SequencePooling<384>, 47, MaskedPadding>;
-using PaperAuxNet = aux::AuxPointPatchEncoder<
-    PointPatchEncoder<FarthestPointSampler<Ratio<1, 16>, RandomStart>, KnnGrouper<32>, MiniPointNet<6, 384>,
-                      Transformer<384, 3, 6, 3>, nn::SequencePooling<384>, 47, ReferencePadding<-1>>>;
-using PprlSac = Sac<CloudEncoder<PaperNet, 6>, 12>;
-using AuxSac = Sac<AuxCloudEncoder<PaperAuxNet, 6>, 12>;
 
 // range(0): batch; range(1): SacConfig::shards (1: the whole batch, each product cut among the threads)
 SacConfig with_shards(std::int64_t shards) {

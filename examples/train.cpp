@@ -7,8 +7,15 @@
 //   train [--task reach|push|open_drawer] [--encoder pprl|aux|pointnet] [--steps N] [--seed S] [--out DIR]
 //         [--resume] [--envs N] [--camera PIXELS] [--max-points N] [--frame world|base|camera] [--warmup N]
 //         [--eval-episodes N] [--eval-every N] [--checkpoint-every N] [--threads N] [--shards N] [--quiet]
+//         [--batch N]
 // Prints, at the end, where the time went (acting, environment, replay, updates, evaluation, checkpoints) and
 // writes it to OUT/timing.txt.
+//
+// Built with PPRL_WITH_MPI, `mpirun -np R train ...` (or srun) trains one agent over R ranks: every rank steps its
+// own environments (seeded by rank) into its own replay buffer and takes batch / R rows of each update's batch;
+// the steps, --batch and the evaluation are the whole job's. Rank 0 evaluates, logs, prints and writes the policy;
+// every rank writes its part of the checkpoint into OUT (training_state.rank<r>.safetensors beside rank 0's), and
+// --resume needs the same number of ranks. A rank that fails ends the job with a message naming it.
 #include <chrono>
 #include <cstdio>
 #include <cstdlib>
@@ -25,6 +32,10 @@
 #include "agents.hpp"
 #include "pictures.hpp"
 
+#if defined(PPRL_HAVE_MPI)
+#include "pprl/mpi/mpi.hpp"
+#endif
+
 using namespace pprl;
 using namespace pprl::rl;
 using namespace pprl::dart_env;
@@ -37,8 +48,12 @@ struct Args {
   std::uint64_t seed = 0;
   bool resume = false, quiet = false;
   int envs = 1, camera = 48, max_points = 0, eval_episodes = 20, threads = 0, shards = -1;
-  std::int64_t warmup = -1;
+  std::int64_t warmup = -1, batch = -1;
 };
+
+// The job's ranks (null without MPI or on one rank) and this process's rank.
+Collective* g_world = nullptr;
+bool leader() { return world_rank(g_world) == 0; }
 
 Args parse(int argc, char** argv) {
   Args a;
@@ -68,6 +83,8 @@ Args parse(int argc, char** argv) {
                  "parts each update's batch is cut into, one thread each (default: the agent's; 1: the whole batch "
                  "with each product cut among the threads; the numbers depend on it, not on --threads)")
       ->check(CLI::Range(1, 1 << 20));
+  app.add_option("--batch", a.batch, "rows of each update's batch, over every rank (default: the task's)")
+      ->check(CLI::Range(1, 1 << 24));
   std::string precision;
   app.add_option("--precision", precision, "matmul precision, fp32 or bf16")->check(CLI::IsMember({"fp32", "bf16"}));
   try {
@@ -95,7 +112,7 @@ void write_run_conf(const Args& a, const EnvOptions& o) {
 template <class Enc, class MakeEnc>
 int run(const Args& a, const EnvOptions& opt, MakeEnc&& make_encoder) {
   std::filesystem::create_directories(a.out);
-  write_run_conf(a, opt);
+  if (leader()) write_run_conf(a, opt);
   TrainerConfig tc = trainer_config(opt.task);
   tc.seed = a.seed;
   tc.eval_csv = a.out + "/eval.csv";
@@ -107,34 +124,43 @@ int run(const Args& a, const EnvOptions& opt, MakeEnc&& make_encoder) {
   if (a.steps >= 0) tc.total_steps = a.steps;
   if (a.eval_every >= 0) tc.eval_every = a.eval_every;
   if (a.warmup >= 0) tc.warmup_steps = a.warmup;
+  if (a.batch > 0) tc.batch_size = a.batch;
+  const int rank = world_rank(g_world), ranks = world_size(g_world);
+  tc.progress = tc.progress && leader();
   std::function<DartEnv()> make_env = [opt] { return DartEnv(opt); };
   std::vector<DartEnv> envs;
   for (int i = 0; i < a.envs; ++i) envs.push_back(make_env());
   VectorEnv<DartEnv> venv(std::move(envs));
   using Replay = ReplayBuffer<6, kStateDim, kJoints>;
-  Replay replay(200000, a.envs, std::size_t(3) << 30, a.seed + 7);
+  Replay replay(200000, a.envs, std::size_t(3) << 30, rank_seed(a.seed + 7, rank));
   Rng init(a.seed * 7919 + 1);
   SacConfig sc = sac_config(opt.task);
   if (a.shards > 0) sc.shards = a.shards;
   Agent<Enc> sac(sc, make_encoder(init, a.seed + 1), init, a.seed);
+  sac.set_collective(g_world);  // before the trainer: it seeds this rank's acting from it
   Trainer<Agent<Enc>, DartEnv, Replay> trainer(tc, sac, venv, replay, make_env);
   const auto state = std::filesystem::path(a.out) / "training_state.safetensors";
   if (a.resume) {
     require<IoError>(std::filesystem::exists(state), "--resume but ", state.string(), " does not exist");
     trainer.load_state(state);
-    std::printf("resumed from %s at %lld steps, %lld updates\n", state.c_str(),
-                static_cast<long long>(trainer.env_steps), static_cast<long long>(sac.updates));
+    if (leader())
+      std::printf("resumed from %s at %lld steps, %lld updates\n", state.c_str(),
+                  static_cast<long long>(trainer.env_steps), static_cast<long long>(sac.updates));
   }
-  std::printf("task %s, encoder %s, seed %llu: %lld steps, camera %dx%d, at most %d scene points, %d threads, %d "
-              "shards -> %s\n",
-              task_name(opt.task), a.encoder.c_str(), static_cast<unsigned long long>(a.seed),
-              static_cast<long long>(tc.total_steps), opt.camera_width, opt.camera_height, opt.max_points,
-              pprl::default_threads(), sc.shards, a.out.c_str());
-  std::fflush(stdout);
+  if (leader()) {
+    std::printf("task %s, encoder %s, seed %llu: %lld steps, camera %dx%d, at most %d scene points, %d threads, %d "
+                "shards, batch %lld, %d rank%s -> %s\n",
+                task_name(opt.task), a.encoder.c_str(), static_cast<unsigned long long>(a.seed),
+                static_cast<long long>(tc.total_steps), opt.camera_width, opt.camera_height, opt.max_points,
+                pprl::default_threads(), sc.shards, static_cast<long long>(tc.batch_size), ranks,
+                ranks > 1 ? "s" : "", a.out.c_str());
+    std::fflush(stdout);
+  }
   const auto t0 = std::chrono::steady_clock::now();
-  const std::int64_t steps0 = trainer.env_steps;
+  const std::int64_t steps0 = trainer.env_steps, updates0 = sac.updates;
   trainer.run();
   const double secs = std::chrono::duration<double>(std::chrono::steady_clock::now() - t0).count();
+  if (!leader()) return 0;
   const auto svg = std::filesystem::path(a.out) / "curve.svg";
   write_learning_curve(tc.eval_csv, svg,
                        std::string(task_name(opt.task)) + ", " + a.encoder + ", seed " + std::to_string(a.seed),
@@ -145,12 +171,25 @@ int run(const Args& a, const EnvOptions& opt, MakeEnc&& make_encoder) {
               static_cast<long long>(trainer.env_steps), static_cast<long long>(sac.updates), secs,
               static_cast<double>(trainer.env_steps - steps0) / secs, 100 * e.success.mean, 100 * e.success.low,
               100 * e.success.high, e.ret.mean, e.ret.low, e.ret.high, e.returns.size(), svg.c_str());
-  const std::string timing = trainer.timing().table();
+  std::string timing = trainer.timing().table();
+#if defined(PPRL_HAVE_MPI)
+  if (auto* w = dynamic_cast<mpi::World*>(g_world)) {
+    const auto& st = w->stats();
+    const double n = static_cast<double>(std::max<std::int64_t>(1, sac.updates - updates0));
+    char buf[256];
+    std::snprintf(buf, sizeof buf, "MPI: %d ranks, %.0f updates/s, %.3f MB all-reduced per update in %.1f calls, "
+                  "%.1f s in MPI_Allreduce (%.2f ms per update), %.1f s in MPI_Allgather\n",
+                  ranks, n / secs, static_cast<double>(st.bytes) / n / 1e6, static_cast<double>(st.allreduces) / n,
+                  st.allreduce_seconds, 1e3 * st.allreduce_seconds / n, st.gather_seconds);
+    timing += buf;
+  }
+#endif
+  (void)updates0;
   std::printf("where the time went:\n%s", timing.c_str());
   const auto timing_path = std::filesystem::path(a.out) / "timing.txt";
   std::ofstream tf(timing_path, std::ios::app);
   tf << "run to " << trainer.env_steps << " steps (" << steps0 << " at the start), " << pprl::default_threads()
-     << " threads, " << sac.config.shards << " shards:\n" << timing;
+     << " threads, " << sac.config.shards << " shards, " << ranks << " rank(s):\n" << timing;
   require<IoError>(tf.good(), "cannot write ", timing_path.string());
   return 0;
 }
@@ -158,6 +197,11 @@ int run(const Args& a, const EnvOptions& opt, MakeEnc&& make_encoder) {
 }  // namespace
 
 int main(int argc, char** argv) try {
+#if defined(PPRL_HAVE_MPI)
+  static mpi::Session session(argc, argv);
+  static mpi::World world;
+  if (world.size() > 1) g_world = &world;
+#endif
   const Args a = parse(argc, argv);
   EnvOptions opt;
   opt.task = parse_task(a.task);
@@ -167,6 +211,9 @@ int main(int argc, char** argv) try {
   opt.validate();
   return with_encoder(a.encoder, [&](auto type, auto make) { return run<typename decltype(type)::type>(a, opt, make); });
 } catch (const std::exception& e) {
+#if defined(PPRL_HAVE_MPI)
+  if (g_world) pprl::mpi::abort_job("train", e.what());  // the other ranks wait in a collective: end them all
+#endif
   std::fprintf(stderr, "train: %s\n", e.what());
   return 1;
 }

@@ -9,7 +9,7 @@ cd "$(dirname "$0")/.."
 jobs=${PPRL_JOBS:-2}
 
 echo "== Release build and tests"
-cmake -S . -B build/release -DCMAKE_BUILD_TYPE=Release -DPPRL_DART=ON -DPPRL_WITH_ONEDNN=ON
+cmake -S . -B build/release -DCMAKE_BUILD_TYPE=Release -DPPRL_DART=ON -DPPRL_WITH_ONEDNN=ON -DPPRL_WITH_MPI=ON
 cmake --build build/release -j"$jobs"
 ctest --test-dir build/release --output-on-failure -j"$jobs"
 

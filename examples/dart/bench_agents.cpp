@@ -12,40 +12,16 @@ inline int omp_get_max_threads() { return 1; }  // without OpenMP everything run
 inline void omp_set_num_threads(int) {}
 #endif
 
+#include "../../bench/agent_batches.hpp"
 #include "../../bench/cpu_info.hpp"
 #include "../../bench/gemm_mode.hpp"
 #include "agents.hpp"
 
 using namespace pprl;
 using namespace pprl::dart_env;
+using pprl::bench::task_like_batch;
 
 namespace {
-
-template <class SacT>
-typename SacT::Batch task_like_batch(Eigen::Index B, std::uint64_t seed) {
-  Rng rng(seed);
-  typename SacT::Batch b;
-  std::vector<float> v;
-  for (auto* ob : {&b.obs, &b.next_obs}) {
-    ob->states.resize(B, SacT::state_dim);
-    for (Eigen::Index i = 0; i < ob->states.size(); ++i) ob->states.data()[i] = static_cast<float>(rng.uniform(-1, 1));
-    ob->batch = B;
-    for (Eigen::Index c = 0; c < B; ++c) {
-      const int n = 104 + static_cast<int>(rng.below(41));
-      v.resize(static_cast<std::size_t>(n) * 6);
-      for (int i = 0; i < n; ++i) {
-        for (int k = 0; k < 3; ++k) v[static_cast<std::size_t>(i * 6 + k)] = static_cast<float>(rng.uniform(-1, 1));
-        for (int k = 3; k < 6; ++k) v[static_cast<std::size_t>(i * 6 + k)] = static_cast<float>(rng.uniform());
-      }
-      ob->clouds.push_back({v.data(), n});
-    }
-  }
-  b.actions.resize(B, SacT::A);
-  for (Eigen::Index i = 0; i < b.actions.size(); ++i) b.actions.data()[i] = static_cast<float>(rng.uniform(-1, 1));
-  b.rewards = nn::Mat<float>::Random(B, 1);
-  b.terminated = b.truncated = nn::Mat<float>::Zero(B, 1);
-  return b;
-}
 
 // range(0): threads; range(1): gemm mode (0 FP32, 1 bf16; bench/gemm_mode.hpp); range(2): SacConfig::shards
 template <class Enc>
