@@ -15,7 +15,10 @@ find_package(PNG REQUIRED)  # pictures.hpp writes PNG through libpng
 # (assimp, whose scenes meshes.cpp builds in memory, comes with the dart target.)
 find_package(embree 3 REQUIRED CONFIG)
 find_package(DART 6.12 REQUIRED COMPONENTS collision-bullet utils-urdf CONFIG)
-add_library(pprl_dart STATIC camera.cpp meshes.cpp robot.cpp tasks.cpp)
+# The tasks are plug-ins (task_api.hpp, docs/dart-tasks.md): every file under tasks/ is one, listed by name in
+# task_registry.cpp.
+file(GLOB PPRL_DART_TASK_SOURCES CONFIGURE_DEPENDS ${CMAKE_CURRENT_SOURCE_DIR}/tasks/*.cpp)
+add_library(pprl_dart STATIC camera.cpp meshes.cpp robot.cpp tasks.cpp task_registry.cpp ${PPRL_DART_TASK_SOURCES})
 target_include_directories(pprl_dart PUBLIC ${CMAKE_CURRENT_SOURCE_DIR})
 target_link_libraries(pprl_dart PUBLIC pprl::pprl PNG::PNG
                       PRIVATE dart dart-collision-bullet dart-utils-urdf embree pprl_dart_flags)

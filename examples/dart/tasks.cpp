@@ -1,15 +1,18 @@
+// The adapter: DartEnv over any registered task (task_api.hpp), and what every task shares: the arm, the floor,
+// the cameras, the observation pipeline, joint-velocity control, the episode's random stream, time limits, and
+// the building blocks of tasks' scenes and solvers. The tasks themselves live in tasks/*.cpp.
 #include "tasks.hpp"
 
 #include <algorithm>
 #include <cmath>
 
+#include <Eigen/Dense>
 #include <dart/collision/bullet/BulletCollisionDetector.hpp>
 #include <dart/constraint/ConstraintSolver.hpp>
 #include <dart/dynamics/BodyNode.hpp>
 #include <dart/dynamics/BoxShape.hpp>
 #include <dart/dynamics/CylinderShape.hpp>
 #include <dart/dynamics/FreeJoint.hpp>
-#include <dart/dynamics/PrismaticJoint.hpp>
 #include <dart/dynamics/RevoluteJoint.hpp>
 #include <dart/dynamics/ShapeNode.hpp>
 #include <dart/dynamics/Skeleton.hpp>
@@ -20,6 +23,7 @@
 #include "camera.hpp"
 #include "pprl/cloud/preprocess.hpp"
 #include "pprl/core/random.hpp"
+#include "task_api.hpp"
 
 namespace pprl::dart_env {
 
@@ -31,21 +35,62 @@ using dart::dynamics::SphereShape;
 using Eigen::Isometry3d;
 using Eigen::Vector3d;
 
+// ---- the registry's queries --------------------------------------------------------------------------------------
+
+const std::vector<TaskInfo>& task_infos() {
+  static const std::vector<TaskInfo> infos = [] {
+    std::vector<TaskInfo> v;
+    for (const auto& e : task_entries()) v.push_back(e.info);
+    return v;
+  }();
+  return infos;
+}
+
+namespace {
+const TaskEntry* find_entry(Task t) {
+  const auto i = static_cast<std::size_t>(static_cast<int>(t));
+  const auto& all = task_entries();
+  return static_cast<int>(t) >= 0 && i < all.size() ? &all[i] : nullptr;
+}
+const TaskEntry& entry_of(Task t) {
+  const TaskEntry* e = find_entry(t);
+  require(e != nullptr, "unknown task id ", static_cast<int>(t), " (", task_entries().size(), " tasks registered)");
+  return *e;
+}
+}  // namespace
+
+const TaskInfo& task_info(Task t) {
+  (void)entry_of(t);
+  return task_infos()[static_cast<std::size_t>(static_cast<int>(t))];
+}
+
+std::vector<std::string> task_names(bool with_aliases) {
+  std::vector<std::string> out;
+  for (const auto& info : task_infos()) {
+    out.push_back(info.name);
+    if (with_aliases) out.insert(out.end(), info.aliases.begin(), info.aliases.end());
+  }
+  return out;
+}
+
 Task parse_task(std::string_view name) {
-  if (name == "reach") return Task::reach;
-  if (name == "push") return Task::push;
-  if (name == "open_drawer" || name == "drawer") return Task::open_drawer;
-  throw InvalidArgument(detail::cat("unknown task '", name, "' (known: reach, push, open_drawer)"));
+  const auto& all = task_infos();
+  for (std::size_t i = 0; i < all.size(); ++i) {
+    if (all[i].name == name) return static_cast<Task>(static_cast<int>(i));
+    for (const auto& a : all[i].aliases)
+      if (a == name) return static_cast<Task>(static_cast<int>(i));
+  }
+  std::string known;
+  for (const auto& info : all) known += (known.empty() ? "" : ", ") + info.name;
+  throw InvalidArgument(detail::cat("unknown task '", name, "' (known: ", known, ")"));
 }
 
 const char* task_name(Task t) {
-  switch (t) {
-    case Task::reach: return "reach";
-    case Task::push: return "push";
-    case Task::open_drawer: return "open_drawer";
-  }
-  return "?";
+  const TaskEntry* e = find_entry(t);
+  return e ? task_infos()[static_cast<std::size_t>(static_cast<int>(t))].name.c_str() : "?";
 }
+
+TaskSpec task_spec(Task t) { return task_info(t).spec; }
 
 Geometry parse_geometry(std::string_view name) {
   if (name == "train") return Geometry::train;
@@ -69,16 +114,8 @@ const char* frame_name(Frame f) {
   return "?";
 }
 
-TaskSpec task_spec(Task t) {
-  switch (t) {
-    case Task::reach: return {50, 0.95, 0.03};
-    case Task::push: return {100, 0.97, 0.05};
-    case Task::open_drawer: return {100, 0.97, 0.5};
-  }
-  return {50, 0.95, 0.0};
-}
-
 void EnvOptions::validate() const {
+  require(find_entry(task) != nullptr, "EnvOptions: unknown task id ", static_cast<int>(task));
   require(camera_width > 0 && camera_height > 0 && camera_width <= 1024 && camera_height <= 1024,
           "EnvOptions: camera resolution must be in 1..1024, got ", camera_width, " x ", camera_height);
   require(camera_jitter >= 0 && camera_jitter_angle >= 0, "EnvOptions: camera jitter must be >= 0");
@@ -92,15 +129,7 @@ void EnvOptions::validate() const {
   require(geometries >= 1, "EnvOptions: geometries must be >= 1, got ", geometries);
 }
 
-namespace {
-
-constexpr double kMaxSpeed = 1.5;    // rad/s at |action| = 1
-constexpr double kTipOffset = 0.08;  // fingertip centre in the hand's frame (z)
-constexpr double kTipRadius = 0.02;
-const Vector3d kNormCentre(0.35, 0.0, 0.25);
-constexpr double kReachLo[3] = {0.25, -0.25, 0.05}, kReachHi[3] = {0.5, 0.25, 0.4};  // reach's target region
-constexpr int kReachCells[3] = {4, 4, 3};
-constexpr double kNormScale = 0.5;
+// ---- building blocks -------------------------------------------------------------------------------------------
 
 Isometry3d translation(double x, double y, double z) {
   Isometry3d t = Isometry3d::Identity();
@@ -108,7 +137,6 @@ Isometry3d translation(double x, double y, double z) {
   return t;
 }
 
-// A shape with visual, collision and dynamics aspects at `where` in the body's frame.
 void add_shape(BodyNode* body, const dart::dynamics::ShapePtr& shape, const Isometry3d& where, const Vector3d& rgb) {
   auto* node = body->createShapeNodeWith<dart::dynamics::VisualAspect, dart::dynamics::CollisionAspect,
                                          dart::dynamics::DynamicsAspect>(shape);
@@ -124,80 +152,6 @@ void set_mass(BodyNode* body, double mass, const dart::dynamics::Shape& shape, c
   body->setInertia(inertia);
 }
 
-template <class J>
-std::pair<J*, BodyNode*> add_link(const SkeletonPtr& skel, BodyNode* parent, const std::string& name,
-                                  const Isometry3d& parent_to_joint, const Vector3d& axis) {
-  typename J::Properties p;
-  p.mName = name + "_joint";
-  p.mT_ParentBodyToJoint = parent_to_joint;
-  p.mAxis = axis;
-  return skel->createJointAndBodyNodePair<J>(parent, p, BodyNode::AspectProperties(name));
-}
-
-// The 4-joint arm: a fixed base, a turret about z, then shoulder, elbow and wrist pitch joints (about y), links
-// of boxes and cylinders, a spherical fingertip. Joint-velocity servos with torque limits.
-struct Arm {
-  SkeletonPtr skel;
-  BodyNode* turret = nullptr;
-  BodyNode* hand = nullptr;
-  std::array<double, kJoints> lo{-1.57, -0.5, -0.2, -2.0}, hi{1.57, 1.8, 2.6, 2.0};
-
-  Arm() {
-    skel = dart::dynamics::Skeleton::create("arm");
-    dart::dynamics::WeldJoint::Properties wp;
-    wp.mName = "base_joint";
-    wp.mT_ParentBodyToJoint = translation(0, 0, 0.002);
-    BodyNode* base = skel->createJointAndBodyNodePair<dart::dynamics::WeldJoint>(nullptr, wp,
-                                                                                BodyNode::AspectProperties("base"))
-                         .second;
-    auto base_shape = std::make_shared<CylinderShape>(0.06, 0.098);
-    add_shape(base, base_shape, translation(0, 0, 0.049), {0.25, 0.25, 0.3});
-    set_mass(base, 5.0, *base_shape, {0, 0, 0.049});
-
-    auto [j0, t] = add_link<dart::dynamics::RevoluteJoint>(skel, base, "turret", translation(0, 0, 0.098),
-                                                          Vector3d::UnitZ());
-    turret = t;
-    auto turret_shape = std::make_shared<CylinderShape>(0.05, 0.08);
-    add_shape(turret, turret_shape, translation(0, 0, 0.04), {0.9, 0.45, 0.1});
-    set_mass(turret, 1.0, *turret_shape, {0, 0, 0.04});
-
-    auto [j1, upper] = add_link<dart::dynamics::RevoluteJoint>(skel, turret, "upper_arm", translation(0, 0, 0.08),
-                                                              Vector3d::UnitY());
-    auto upper_shape = std::make_shared<BoxShape>(Vector3d(0.05, 0.05, 0.30));
-    add_shape(upper, upper_shape, translation(0, 0, 0.15), {0.9, 0.45, 0.1});
-    set_mass(upper, 1.0, *upper_shape, {0, 0, 0.15});
-
-    auto [j2, fore] = add_link<dart::dynamics::RevoluteJoint>(skel, upper, "forearm", translation(0, 0, 0.30),
-                                                             Vector3d::UnitY());
-    auto fore_shape = std::make_shared<BoxShape>(Vector3d(0.04, 0.04, 0.25));
-    add_shape(fore, fore_shape, translation(0, 0, 0.125), {0.2, 0.4, 0.85});
-    set_mass(fore, 0.6, *fore_shape, {0, 0, 0.125});
-
-    auto [j3, h] = add_link<dart::dynamics::RevoluteJoint>(skel, fore, "hand", translation(0, 0, 0.25),
-                                                          Vector3d::UnitY());
-    hand = h;
-    auto hand_shape = std::make_shared<BoxShape>(Vector3d(0.03, 0.03, 0.06));
-    add_shape(hand, hand_shape, translation(0, 0, 0.03), {0.2, 0.4, 0.85});
-    add_shape(hand, std::make_shared<SphereShape>(kTipRadius), translation(0, 0, kTipOffset), {0.95, 0.85, 0.1});
-    set_mass(hand, 0.3, *hand_shape, {0, 0, 0.05});
-
-    dart::dynamics::Joint* joints[kJoints] = {j0, j1, j2, j3};
-    for (int k = 0; k < kJoints; ++k) {
-      auto* j = joints[k];
-      // SERVO: the constraint solver tracks the commanded velocity within the torque limits, with contacts and
-      // joint limits in force (VELOCITY would be kinematic: it ignores both and drives links through the floor)
-      j->setActuatorType(dart::dynamics::Joint::SERVO);
-      j->setPositionLowerLimit(0, lo[static_cast<std::size_t>(k)]);
-      j->setPositionUpperLimit(0, hi[static_cast<std::size_t>(k)]);
-      j->setLimitEnforcement(true);
-      j->setForceLowerLimit(0, -60.0);
-      j->setForceUpperLimit(0, 60.0);
-    }
-  }
-  Vector3d tip() const { return hand->getWorldTransform() * Vector3d(0, 0, kTipOffset); }
-};
-
-// A box with visual and collision aspects welded to the world (floor, cabinet parts).
 SkeletonPtr static_box(const std::string& name, const Vector3d& size, const Vector3d& centre, const Vector3d& rgb) {
   auto skel = dart::dynamics::Skeleton::create(name);
   dart::dynamics::WeldJoint::Properties wp;
@@ -209,7 +163,23 @@ SkeletonPtr static_box(const std::string& name, const Vector3d& size, const Vect
   return skel;
 }
 
-// Evenly spread points: a Fibonacci sphere (radius r about c) or a sunflower disc (radius r at c, in z = c.z).
+BodyNode* add_free_box(dart::simulation::World& world, const std::string& name, const Vector3d& size, double mass,
+                       const Vector3d& rgb) {
+  auto skel = dart::dynamics::Skeleton::create(name);
+  BodyNode* b = skel->createJointAndBodyNodePair<dart::dynamics::FreeJoint>(nullptr).second;
+  auto shape = std::make_shared<BoxShape>(size);
+  add_shape(b, shape, Isometry3d::Identity(), rgb);
+  set_mass(b, mass, *shape, Vector3d::Zero());
+  world.addSkeleton(skel);
+  return b;
+}
+
+void place_free_body(BodyNode* body, const Isometry3d& pose) {
+  auto* joint = static_cast<dart::dynamics::FreeJoint*>(body->getParentJoint());
+  joint->setTransform(pose);
+  joint->setVelocities(Eigen::Vector6d::Zero());
+}
+
 void sphere_points(std::vector<Vector3d>& out, const Vector3d& c, double r, int n) {
   const double golden = M_PI * (3.0 - std::sqrt(5.0));
   for (int i = 0; i < n; ++i) {
@@ -217,6 +187,7 @@ void sphere_points(std::vector<Vector3d>& out, const Vector3d& c, double r, int 
     out.push_back(c + r * Vector3d(rho * std::cos(phi), rho * std::sin(phi), z));
   }
 }
+
 void disc_points(std::vector<Vector3d>& out, const Vector3d& c, double r, int n) {
   const double golden = M_PI * (3.0 - std::sqrt(5.0));
   for (int i = 0; i < n; ++i) {
@@ -225,58 +196,124 @@ void disc_points(std::vector<Vector3d>& out, const Vector3d& c, double r, int n)
   }
 }
 
-// The parameters of one procedurally generated object, drawn from its id.
-struct PushGeometry {
-  Vector3d size;
-  double mass;
-  Vector3d rgb;
-  explicit PushGeometry(std::uint64_t id) {
-    Rng g(0x9E3779B97F4A7C15ull ^ (id * 0xD1B54A32D192ED03ull + 1));
-    size = {g.uniform(0.04, 0.08), g.uniform(0.04, 0.08), g.uniform(0.04, 0.07)};
-    mass = g.uniform(0.2, 1.0);
-    rgb = {g.uniform(0.75, 0.95), g.uniform(0.1, 0.25), g.uniform(0.1, 0.25)};
-  }
-};
+// ---- the arm -----------------------------------------------------------------------------------------------------
 
-struct CabinetGeometry {
-  double front_x, centre_y, width, drawer_height, drawer_z, travel, handle_length, handle_gap, handle_thickness,
-      handle_dz;
-  bool round_handle;
-  Vector3d wood, front, metal;
-  explicit CabinetGeometry(std::uint64_t id) {
-    Rng g(0xC2B2AE3D27D4EB4Full ^ (id * 0x9E3779B97F4A7C15ull + 7));
-    front_x = g.uniform(0.42, 0.52);
-    centre_y = g.uniform(-0.1, 0.1);
-    width = g.uniform(0.30, 0.45);
-    drawer_height = g.uniform(0.10, 0.16);
-    drawer_z = g.uniform(0.14, 0.30);
-    travel = g.uniform(0.18, 0.24);
-    handle_length = g.uniform(0.08, 0.16);
-    handle_gap = g.uniform(0.045, 0.06);
-    handle_thickness = g.uniform(0.012, 0.02);
-    handle_dz = g.uniform(-0.25, 0.25) * drawer_height;
-    round_handle = g.uniform() < 0.5;
-    const double w = g.uniform(-0.08, 0.08);
-    wood = {0.55 + w, 0.35 + w, 0.2 + w};
-    front = {0.8 + w, 0.6 + w, 0.4 + w};
-    metal = {0.15, 0.15, 0.2};
-  }
-};
-
+namespace {
+template <class J>
+std::pair<J*, BodyNode*> add_link(const SkeletonPtr& skel, BodyNode* parent, const std::string& name,
+                                  const Isometry3d& parent_to_joint, const Vector3d& axis) {
+  typename J::Properties p;
+  p.mName = name + "_joint";
+  p.mT_ParentBodyToJoint = parent_to_joint;
+  p.mAxis = axis;
+  return skel->createJointAndBodyNodePair<J>(parent, p, BodyNode::AspectProperties(name));
+}
 }  // namespace
 
-std::array<int, 3> reach_target_cell(const std::array<double, 3>& p) {
-  std::array<int, 3> c{};
-  for (int a = 0; a < 3; ++a) {
-    if (!(p[a] >= kReachLo[a] && p[a] <= kReachHi[a])) return {-1, -1, -1};
-    c[a] = std::min(kReachCells[a] - 1,
-                    static_cast<int>((p[a] - kReachLo[a]) / (kReachHi[a] - kReachLo[a]) * kReachCells[a]));
+Arm::Arm() {
+  skel = dart::dynamics::Skeleton::create("arm");
+  dart::dynamics::WeldJoint::Properties wp;
+  wp.mName = "base_joint";
+  wp.mT_ParentBodyToJoint = translation(0, 0, 0.002);
+  BodyNode* base =
+      skel->createJointAndBodyNodePair<dart::dynamics::WeldJoint>(nullptr, wp, BodyNode::AspectProperties("base"))
+          .second;
+  auto base_shape = std::make_shared<CylinderShape>(0.06, 0.098);
+  add_shape(base, base_shape, translation(0, 0, 0.049), {0.25, 0.25, 0.3});
+  set_mass(base, 5.0, *base_shape, {0, 0, 0.049});
+
+  auto [j0, t] = add_link<dart::dynamics::RevoluteJoint>(skel, base, "turret", translation(0, 0, 0.098),
+                                                        Vector3d::UnitZ());
+  turret = t;
+  auto turret_shape = std::make_shared<CylinderShape>(0.05, 0.08);
+  add_shape(turret, turret_shape, translation(0, 0, 0.04), {0.9, 0.45, 0.1});
+  set_mass(turret, 1.0, *turret_shape, {0, 0, 0.04});
+
+  auto [j1, upper] = add_link<dart::dynamics::RevoluteJoint>(skel, turret, "upper_arm", translation(0, 0, 0.08),
+                                                            Vector3d::UnitY());
+  auto upper_shape = std::make_shared<BoxShape>(Vector3d(0.05, 0.05, 0.30));
+  add_shape(upper, upper_shape, translation(0, 0, 0.15), {0.9, 0.45, 0.1});
+  set_mass(upper, 1.0, *upper_shape, {0, 0, 0.15});
+
+  auto [j2, fore] = add_link<dart::dynamics::RevoluteJoint>(skel, upper, "forearm", translation(0, 0, 0.30),
+                                                           Vector3d::UnitY());
+  auto fore_shape = std::make_shared<BoxShape>(Vector3d(0.04, 0.04, 0.25));
+  add_shape(fore, fore_shape, translation(0, 0, 0.125), {0.2, 0.4, 0.85});
+  set_mass(fore, 0.6, *fore_shape, {0, 0, 0.125});
+
+  auto [j3, h] = add_link<dart::dynamics::RevoluteJoint>(skel, fore, "hand", translation(0, 0, 0.25),
+                                                        Vector3d::UnitY());
+  hand = h;
+  auto hand_shape = std::make_shared<BoxShape>(Vector3d(0.03, 0.03, 0.06));
+  add_shape(hand, hand_shape, translation(0, 0, 0.03), {0.2, 0.4, 0.85});
+  add_shape(hand, std::make_shared<SphereShape>(kTipRadius), translation(0, 0, kTipOffset), {0.95, 0.85, 0.1});
+  set_mass(hand, 0.3, *hand_shape, {0, 0, 0.05});
+
+  dart::dynamics::Joint* joints[kJoints] = {j0, j1, j2, j3};
+  for (int k = 0; k < kJoints; ++k) {
+    auto* j = joints[k];
+    // SERVO: the constraint solver tracks the commanded velocity within the torque limits, with contacts and
+    // joint limits in force (VELOCITY would be kinematic: it ignores both and drives links through the floor)
+    j->setActuatorType(dart::dynamics::Joint::SERVO);
+    j->setPositionLowerLimit(0, lo[static_cast<std::size_t>(k)]);
+    j->setPositionUpperLimit(0, hi[static_cast<std::size_t>(k)]);
+    j->setLimitEnforcement(true);
+    j->setForceLowerLimit(0, -60.0);
+    j->setForceUpperLimit(0, 60.0);
   }
-  return c;
 }
+
+Vector3d Arm::tip() const { return hand->getWorldTransform() * Vector3d(0, 0, kTipOffset); }
+
+Eigen::Matrix<double, 3, kJoints> Arm::tip_jacobian() const {
+  return skel->getLinearJacobian(hand, Vector3d(0, 0, kTipOffset));
+}
+
+double Arm::hand_pitch() const {
+  const Eigen::VectorXd q = skel->getPositions();
+  return q[1] + q[2] + q[3];
+}
+
+// ---- the solvers' inverse kinematics -----------------------------------------------------------------------------
+
+Action tip_action(const Stage& stage, const TipGoal& g) {
+  const double dt = stage.options.control_dt;
+  Vector3d v = g.gain * (g.goal - stage.arm.tip()) / dt;
+  if (v.norm() > g.max_speed) v *= g.max_speed / v.norm();
+  const Eigen::Matrix<double, 3, kJoints> jp = stage.arm.tip_jacobian();
+  Eigen::Matrix<double, kJoints, 1> dq;
+  constexpr double damping = 0.02;  // m: the damped least squares' lambda
+  if (g.pitch) {
+    Eigen::Matrix<double, 4, kJoints> a;
+    a.topRows<3>() = jp;
+    a.row(3) << 0, g.pitch_weight, g.pitch_weight, g.pitch_weight;
+    Eigen::Vector4d b;
+    b.head<3>() = v;
+    b[3] = g.pitch_weight * g.gain * (*g.pitch - stage.arm.hand_pitch()) / dt;
+    const Eigen::Matrix4d aat = a * a.transpose() + damping * damping * Eigen::Matrix4d::Identity();
+    dq = a.transpose() * aat.ldlt().solve(b);
+  } else {
+    const Eigen::Matrix3d aat = jp * jp.transpose() + damping * damping * Eigen::Matrix3d::Identity();
+    dq = jp.transpose() * aat.ldlt().solve(v);
+  }
+  const double biggest = dq.cwiseAbs().maxCoeff();
+  if (biggest > kMaxSpeed) dq *= kMaxSpeed / biggest;
+  Action out{};
+  for (int k = 0; k < kJoints; ++k)
+    out[static_cast<std::size_t>(k)] = static_cast<float>(std::clamp(dq[k] / kMaxSpeed, -1.0, 1.0));
+  return out;
+}
+
+// ---- the environment ---------------------------------------------------------------------------------------------
+
+namespace {
+const Vector3d kNormCentre(0.35, 0.0, 0.25);
+constexpr double kNormScale = 0.5;
+}  // namespace
 
 struct DartEnv::Impl {
   EnvOptions opt;
+  std::unique_ptr<AnyTask> task;
   TaskSpec spec;
   int time_limit = 0;
   dart::simulation::WorldPtr world;
@@ -285,22 +322,36 @@ struct DartEnv::Impl {
   std::vector<RayCastCamera> cameras;
   Rng rng{0};
   int steps = 0;
-  // task state
-  Vector3d target = Vector3d::Zero();  // reach: the target; push: the goal
-  BodyNode* box = nullptr;
-  dart::dynamics::PrismaticJoint* drawer = nullptr;
-  BodyNode* drawer_body = nullptr;
-  Vector3d grip_local = Vector3d::Zero();  // open_drawer: the point behind the handle bar, drawer frame
-  double travel = 1.0;
+  Variation variation{Geometry::train, 0, 0};
+  Vector3d stray_target = Vector3d::Zero();  // target()/set_target() of a task without a target
   std::vector<float> raw;
   std::vector<Vector3d> target_pts;
 
-  explicit Impl(EnvOptions o) : opt(o), spec(task_spec(o.task)) {
+  std::string task_label;
+
+  explicit Impl(EnvOptions o) : opt(o) {
     opt.validate();
+    init(entry_of(opt.task).make());
+  }
+  Impl(EnvOptions o, std::unique_ptr<AnyTask> t) : opt(o) {
+    require(t != nullptr, "DartEnv: no task");
+    opt.task = Task::reach;  // not used: validate() checks the rest
+    opt.validate();
+    init(std::move(t));
+  }
+  void init(std::unique_ptr<AnyTask> t) {
+    task = std::move(t);
+    const TaskInfo info = task->info();
+    task_label = info.name;
+    spec = info.spec;
+    require(spec.time_limit > 0, "DartEnv: the task ", task_label, " has no time limit");
     time_limit = opt.time_limit > 0 ? opt.time_limit : spec.time_limit;
   }
 
-  void build(std::uint64_t geometry_id) {
+  Stage stage() { return Stage{opt, *world, arm}; }
+  Stage stage() const { return Stage{opt, *world, const_cast<Arm&>(arm)}; }
+
+  void build() {
     scene.clear();  // before the shapes it refers to go away with the old world
     cameras.clear();
     world = dart::simulation::World::create("pprl");
@@ -310,77 +361,24 @@ struct DartEnv::Impl {
     arm = Arm();
     world->addSkeleton(arm.skel);
     world->addSkeleton(static_box("floor", {2.0, 2.0, 0.02}, {0.3, 0.0, -0.01}, {0.6, 0.6, 0.6}));
-    box = nullptr;
-    drawer = nullptr;
-    if (opt.task == Task::push) {
-      const PushGeometry g(geometry_id);
-      auto skel = dart::dynamics::Skeleton::create("box");
-      BodyNode* b = skel->createJointAndBodyNodePair<dart::dynamics::FreeJoint>(nullptr).second;
-      auto shape = std::make_shared<BoxShape>(g.size);
-      add_shape(b, shape, Isometry3d::Identity(), g.rgb);
-      set_mass(b, g.mass, *shape, Vector3d::Zero());
-      box = b;
-      world->addSkeleton(skel);
-    } else if (opt.task == Task::open_drawer) {
-      const CabinetGeometry g(geometry_id);
-      travel = g.travel;
-      const double depth = 0.32, top = g.drawer_z + 0.5 * g.drawer_height + 0.05;
-      auto skel = dart::dynamics::Skeleton::create("cabinet");
-      dart::dynamics::WeldJoint::Properties wp;
-      wp.mName = "cabinet_joint";
-      wp.mT_ParentBodyToJoint = translation(g.front_x + 0.5 * depth, g.centre_y, 0.002 + 0.5 * top);
-      BodyNode* carcass = skel->createJointAndBodyNodePair<dart::dynamics::WeldJoint>(
-                                   nullptr, wp, BodyNode::AspectProperties("carcass")).second;
-      add_shape(carcass, std::make_shared<BoxShape>(Vector3d(depth, g.width, top)), Isometry3d::Identity(), g.wood);
-      // the drawer slides out along -x; its frame sits at the middle of its front panel when closed
-      dart::dynamics::PrismaticJoint::Properties pp;
-      pp.mName = "drawer_joint";
-      pp.mAxis = -Vector3d::UnitX();
-      pp.mT_ParentBodyToJoint = translation(-0.5 * depth - 0.01, 0.0, g.drawer_z + 0.002 - (0.002 + 0.5 * top));
-      auto [pj, body] = skel->createJointAndBodyNodePair<dart::dynamics::PrismaticJoint>(
-          carcass, pp, BodyNode::AspectProperties("drawer"));
-      drawer = pj;
-      drawer_body = body;
-      const double dd = depth - 0.04;
-      auto drawer_shape = std::make_shared<BoxShape>(Vector3d(dd, g.width - 0.04, g.drawer_height));
-      add_shape(body, drawer_shape, translation(0.5 * dd, 0, 0), g.front);
-      set_mass(body, 1.5, *drawer_shape, Vector3d(0.5 * dd, 0, 0));
-      // the handle: a bar (box or cylinder along y) held off the front by two posts
-      const double bar_x = -(g.handle_gap + 0.5 * g.handle_thickness);
-      if (g.round_handle) {
-        Isometry3d along_y = translation(bar_x, 0, g.handle_dz);
-        along_y.linear() = Eigen::AngleAxisd(M_PI / 2, Vector3d::UnitX()).toRotationMatrix();
-        add_shape(body, std::make_shared<CylinderShape>(0.5 * g.handle_thickness, g.handle_length), along_y, g.metal);
-      } else {
-        add_shape(body, std::make_shared<BoxShape>(Vector3d(g.handle_thickness, g.handle_length, g.handle_thickness)),
-                  translation(bar_x, 0, g.handle_dz), g.metal);
-      }
-      for (double side : {-1.0, 1.0})
-        add_shape(body, std::make_shared<BoxShape>(Vector3d(g.handle_gap, 0.012, 0.012)),
-                  translation(-0.5 * g.handle_gap, side * (0.5 * g.handle_length - 0.006), g.handle_dz), g.metal);
-      grip_local = Vector3d(-0.5 * g.handle_gap, 0, g.handle_dz);
-      pj->setPositionLowerLimit(0, 0.0);
-      pj->setPositionUpperLimit(0, g.travel);
-      pj->setLimitEnforcement(true);
-      pj->setDampingCoefficient(0, 2.0);
-      world->addSkeleton(skel);
-    }
+    Stage s = stage();
+    task->build(s, variation);
     for (std::size_t i = 0; i < world->getNumSkeletons(); ++i) scene.add(world->getSkeleton(i));
-    // cameras: one fixed in the world in front of the arm, and for open_drawer one on the turret
     Intrinsics k;
     k.width = opt.camera_width;
     k.height = opt.camera_height;
-    k.fov_y = 55.0 * M_PI / 180.0;
     k.max_depth = 2.5;
-    if (opt.task == Task::open_drawer)  // from the side, so that the drawer's front and handle are in view
-      cameras.emplace_back(k, look_at({0.15, 0.95, 0.8}, {0.4, 0.0, 0.15}));
-    else
-      cameras.emplace_back(k, look_at({1.15, 0.45, 0.85}, {0.3, 0.0, 0.15}));
-    if (opt.task == Task::open_drawer) {
-      Intrinsics km = k;
-      km.fov_y = 70.0 * M_PI / 180.0;
-      cameras.emplace_back(km, look_at({-0.12, 0.0, 0.62}, {0.5, 0.0, 0.1}), arm.turret);
+    for (const auto& c : task->cameras()) {
+      k.fov_y = c.fov_y_deg * M_PI / 180.0;
+      const BodyNode* mount = nullptr;
+      if (!c.mount.empty()) {
+        mount = arm.skel->getBodyNode(c.mount);
+        require(mount != nullptr, "DartEnv: the task ", task_label, " mounts a camera on '", c.mount,
+                "', which is not a body of the arm");
+      }
+      cameras.emplace_back(k, look_at(c.eye, c.at), mount);
     }
+    require(!cameras.empty(), "DartEnv: the task ", task_label, " places no camera");
   }
 
   void jitter_cameras() {
@@ -391,35 +389,9 @@ struct DartEnv::Impl {
     }
   }
 
-  Vector3d grip_point() const { return drawer_body->getWorldTransform() * grip_local; }
-  double opening() const { return drawer->getPosition(0) / travel; }
-
-  double progress() const {
-    switch (opt.task) {
-      case Task::reach: return (arm.tip() - target).norm();
-      case Task::push: {
-        const Vector3d b = box->getWorldTransform().translation();
-        return std::hypot(b.x() - target.x(), b.y() - target.y());
-      }
-      case Task::open_drawer: return opening();
-    }
-    return 0.0;
-  }
-  bool success() const {
-    return opt.task == Task::open_drawer ? progress() >= spec.success_threshold : progress() <= spec.success_threshold;
-  }
-  double reward() const {
-    const Vector3d tip = arm.tip();
-    switch (opt.task) {
-      case Task::reach: return -(tip - target).norm() / 0.1;
-      case Task::push: {
-        const Vector3d b = box->getWorldTransform().translation();
-        return -0.5 * (tip - b).norm() / 0.1 - progress() / 0.1;
-      }
-      case Task::open_drawer: return -0.5 * (tip - grip_point()).norm() / 0.1 - 5.0 * (1.0 - std::min(1.0, opening()));
-    }
-    return 0.0;
-  }
+  double progress() const { return task->progress(stage()); }
+  bool success() const { return task->success(stage()); }
+  double reward() const { return task->reward(stage()); }
 
   Obs observe() {
     scene.sync();
@@ -430,10 +402,7 @@ struct DartEnv::Impl {
     if (opt.voxel > 0 && cloud.size() > 0) cloud = voxel_downsample(cloud, opt.voxel);
     if (cloud.size() > opt.max_points) cloud = random_subsample(cloud, opt.max_points, rng);
     target_pts.clear();
-    if (opt.target_points > 0) {
-      if (opt.task == Task::reach) sphere_points(target_pts, target, 0.015, opt.target_points);
-      if (opt.task == Task::push) disc_points(target_pts, {target.x(), target.y(), 0.005}, 0.05, opt.target_points);
-    }
+    if (opt.target_points > 0) task->target_points(stage(), target_pts, opt.target_points);
     for (const auto& p : target_pts) {
       const float q[6] = {static_cast<float>(p.x()), static_cast<float>(p.y()), static_cast<float>(p.z()), 0.1f, 1.0f,
                           0.1f};
@@ -466,39 +435,19 @@ struct DartEnv::Impl {
   }
 
   Obs reset(std::uint64_t seed) {
+    // the episode's draws, in this order: the variation, the arm's start, the task's own, the cameras' jitter,
+    // then the observations' subsampling
     rng.reseed(seed);
     const std::uint64_t pick = rng.below(static_cast<std::uint64_t>(opt.geometries));
-    const std::uint64_t id = opt.geometry == Geometry::train ? pick : 1000003 + pick;
-    build(id);
+    variation = Variation{opt.geometry, pick, task->variation(opt.geometry, pick)};
+    build();
     steps = 0;
     Eigen::VectorXd q(kJoints);
     q << rng.uniform(-0.3, 0.3), rng.uniform(0.1, 0.5), rng.uniform(1.0, 1.5), rng.uniform(0.4, 0.9);
     arm.skel->setPositions(q);
     arm.skel->setVelocities(Eigen::VectorXd::Zero(kJoints));
-    if (opt.task == Task::reach) {
-      // one of the 24 cells of this geometry set's colour, then a point uniformly in it
-      const auto pick_cell = static_cast<int>(rng.below(24));
-      const int want = opt.geometry == Geometry::train ? 0 : 1;
-      int n = 0, ci = 0, cj = 0, ck = 0;
-      for (int i = 0; i < kReachCells[0]; ++i)
-        for (int j = 0; j < kReachCells[1]; ++j)
-          for (int k = 0; k < kReachCells[2]; ++k)
-            if ((i + j + k) % 2 == want && n++ == pick_cell) ci = i, cj = j, ck = k;
-      const int cell[3] = {ci, cj, ck};
-      for (int a = 0; a < 3; ++a)
-        target[a] = kReachLo[a] + (cell[a] + rng.uniform()) * (kReachHi[a] - kReachLo[a]) / kReachCells[a];
-    } else if (opt.task == Task::push) {
-      const PushGeometry g(id);
-      const Vector3d start(rng.uniform(0.3, 0.42), rng.uniform(-0.12, 0.12), 0.5 * g.size.z() + 0.001);
-      auto* joint = static_cast<dart::dynamics::FreeJoint*>(box->getParentJoint());
-      Isometry3d pose = Isometry3d::Identity();
-      pose.linear() = Eigen::AngleAxisd(rng.uniform(-0.5, 0.5), Vector3d::UnitZ()).toRotationMatrix();
-      pose.translation() = start;
-      joint->setTransform(pose);
-      const double angle = rng.uniform(-M_PI, M_PI), dist = rng.uniform(0.1, 0.18);
-      target = {std::clamp(start.x() + dist * std::cos(angle), 0.25, 0.55),
-                std::clamp(start.y() + dist * std::sin(angle), -0.25, 0.25), 0.0};
-    }
+    Stage s = stage();
+    task->reset(s, variation, rng);
     jitter_cameras();
     return observe();
   }
@@ -531,9 +480,13 @@ struct DartEnv::Impl {
     r.truncated = !r.terminated && steps >= time_limit;
     return r;
   }
+
+  const char* name() const { return task_label.c_str(); }
 };
 
 DartEnv::DartEnv(EnvOptions options) : impl_(std::make_unique<Impl>(options)) {}
+DartEnv::DartEnv(EnvOptions options, std::unique_ptr<AnyTask> task)
+    : impl_(std::make_unique<Impl>(options, std::move(task))) {}
 DartEnv::DartEnv(DartEnv&&) noexcept = default;
 DartEnv& DartEnv::operator=(DartEnv&&) noexcept = default;
 DartEnv::~DartEnv() = default;
@@ -544,6 +497,10 @@ const std::vector<float>& DartEnv::raw_points() const { return impl_->raw; }
 double DartEnv::progress() const { return impl_->progress(); }
 bool DartEnv::success() const { return impl_->success(); }
 double DartEnv::reward() const { return impl_->reward(); }
+std::array<float, kJoints> DartEnv::scripted_action() {
+  require(impl_->world != nullptr, "DartEnv::scripted_action: reset the environment first");
+  return impl_->task->solve(impl_->stage());
+}
 
 namespace {
 DartEnv::Vec3 to_array(const Vector3d& v) { return {v.x(), v.y(), v.z()}; }
@@ -554,8 +511,11 @@ Vector3d to_vector(const DartEnv::Vec3& v) {
 }  // namespace
 
 DartEnv::Vec3 DartEnv::fingertip() const { return to_array(impl_->arm.tip()); }
-DartEnv::Vec3 DartEnv::target() const { return to_array(impl_->target); }
-void DartEnv::set_target(const Vec3& p) { impl_->target = to_vector(p); }
+DartEnv::Vec3 DartEnv::target() const { return to_array(impl_->task->target().value_or(impl_->stray_target)); }
+void DartEnv::set_target(const Vec3& p) {
+  const Vector3d v = to_vector(p);
+  if (!impl_->task->set_target(v)) impl_->stray_target = v;
+}
 std::array<double, kJoints> DartEnv::joint_positions() const {
   const Eigen::VectorXd q = impl_->arm.skel->getPositions();
   std::array<double, kJoints> out{};
@@ -572,31 +532,33 @@ void DartEnv::set_joint_positions(const std::array<double, kJoints>& q) {
   impl_->arm.skel->setVelocities(Eigen::VectorXd::Zero(kJoints));
 }
 DartEnv::Vec3 DartEnv::box_position() const {
-  require(impl_->box, "DartEnv::box_position: the task ", task_name(impl_->opt.task), " has no box");
-  return to_array(impl_->box->getWorldTransform().translation());
+  BodyNode* box = impl_->world ? impl_->task->box() : nullptr;
+  require(box, "DartEnv::box_position: the task ", impl_->name(), " has no box");
+  return to_array(box->getWorldTransform().translation());
 }
 void DartEnv::set_box_position(const Vec3& p) {
-  require(impl_->box, "DartEnv::set_box_position: the task ", task_name(impl_->opt.task), " has no box");
-  auto* joint = static_cast<dart::dynamics::FreeJoint*>(impl_->box->getParentJoint());
-  Isometry3d pose = impl_->box->getWorldTransform();
+  BodyNode* box = impl_->world ? impl_->task->box() : nullptr;
+  require(box, "DartEnv::set_box_position: the task ", impl_->name(), " has no box");
+  Isometry3d pose = box->getWorldTransform();
   pose.translation() = to_vector(p);
-  joint->setTransform(pose);
-  joint->setVelocities(Eigen::Vector6d::Zero());
+  place_free_body(box, pose);
 }
 void DartEnv::set_drawer_opening(double fraction) {
-  require(impl_->drawer, "DartEnv::set_drawer_opening: the task ", task_name(impl_->opt.task), " has no drawer");
+  auto* drawer = impl_->world ? impl_->task->drawer() : nullptr;
+  require(drawer, "DartEnv::set_drawer_opening: the task ", impl_->name(), " has no drawer");
   require(fraction >= 0.0 && fraction <= 1.0, "DartEnv::set_drawer_opening: the fraction must be in [0, 1], got ",
           fraction);
-  impl_->drawer->setPosition(0, fraction * impl_->travel);
-  impl_->drawer->setVelocity(0, 0.0);
+  drawer->setPosition(0, fraction * impl_->task->drawer_travel());
+  drawer->setVelocity(0, 0.0);
 }
 double DartEnv::drawer_travel() const {
-  require(impl_->drawer, "DartEnv::drawer_travel: the task ", task_name(impl_->opt.task), " has no drawer");
-  return impl_->travel;
+  require(impl_->world && impl_->task->drawer(), "DartEnv::drawer_travel: the task ", impl_->name(), " has no drawer");
+  return impl_->task->drawer_travel();
 }
 DartEnv::Vec3 DartEnv::handle_point() const {
-  require(impl_->drawer, "DartEnv::handle_point: the task ", task_name(impl_->opt.task), " has no drawer");
-  return to_array(impl_->grip_point());
+  const auto h = impl_->world ? impl_->task->handle_point() : std::nullopt;
+  require(h.has_value(), "DartEnv::handle_point: the task ", impl_->name(), " has no drawer");
+  return to_array(*h);
 }
 int DartEnv::steps() const { return impl_->steps; }
 

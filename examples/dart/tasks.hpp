@@ -1,17 +1,20 @@
 #pragma once
 // Manipulation tasks in DART seen as point clouds: a pprl Environment over a DART world with a 4-joint arm
-// under joint-velocity control, virtual depth cameras (ray cast with Bullet, per-episode jitter), and the
-// paper's post-processing (crop, voxel grid, subsample to a maximum, static normalisation, target points
-// appended with their own colour). This header does not include DART (the implementation lives in
-// tasks.cpp), so programs that only train agents compile quickly.
+// under joint-velocity control, virtual depth cameras (ray cast, per-episode jitter), and the paper's
+// post-processing (crop, voxel grid, subsample to a maximum, static normalisation, target points appended with
+// their own colour). This header does not include DART (the adapter lives in tasks.cpp, the tasks in tasks/*.cpp),
+// so programs that only train agents compile quickly.
 //
-// Tasks (see the README for their observation, action, reward, success, time limit and discount):
+// Tasks are plug-ins (task_api.hpp, docs/dart-tasks.md): a type satisfying the DartTask concept in a file of its
+// own, registered by name in task_registry.cpp. The registered tasks (see the README for their observation,
+// action, reward, success, time limit and discount):
 //   reach        move the fingertip to a target shown only by the appended target points; success within 3 cm;
 //                the target region is a checkerboard of cells: training episodes draw targets from one colour,
-//                held-out episodes from the other (target regions never trained on)
-//   push         push a box (size and mass vary per episode) into a goal region on the floor
+//                held-out episodes from the other (target regions never trained on)       (tasks/reach.cpp)
+//   push         push a box (size and mass vary per episode) into a goal region on the floor (tasks/push.cpp)
 //   open_drawer  pull a drawer of a procedurally generated cabinet open by half its travel; a camera rides on
-//                the arm's turret
+//                the arm's turret                                                          (tasks/open_drawer.cpp)
+// Each has a scripted solver (DartEnv::scripted_action) that reads the simulator's true state.
 #include <array>
 #include <cstdint>
 #include <memory>
@@ -32,9 +35,13 @@ class SimulationError : public std::runtime_error, public Error {
   const char* what() const noexcept override { return std::runtime_error::what(); }
 };
 
-enum class Task { reach, push, open_drawer };
-/// "reach", "push", "open_drawer" (also "drawer"); throws InvalidArgument naming the known tasks.
+/// A registered task, by its id: the registry's order (task_registry.cpp). The first three have names here; a
+/// task registered after them has the next id (static_cast<Task>(3), ...; parse_task finds it by name).
+enum class Task : int { reach, push, open_drawer };
+/// A registered task's name or alias ("reach", "push", "open_drawer" or "drawer", ...); throws InvalidArgument
+/// naming the known tasks.
 Task parse_task(std::string_view name);
+/// The task's registered name; "?" for an id that is not registered.
 const char* task_name(Task t);
 
 /// Which procedurally generated variations episodes draw: the training set, or instances never trained on (push:
@@ -81,14 +88,37 @@ struct TaskSpec {
   double discount;
   double success_threshold;  ///< reach: m; push: m; open_drawer: fraction of the drawer's travel
 };
+/// Throws InvalidArgument for an id that is not registered.
 TaskSpec task_spec(Task t);
+
+/// What the registry knows of a task: its name and aliases (for parse_task and the programs' --task), its
+/// constants, the scene points an agent keeps by default, and a line of description.
+struct TaskInfo {
+  std::string name;
+  std::vector<std::string> aliases;
+  TaskSpec spec{50, 0.95, 0.0};
+  int max_points = 128;
+  std::string summary;
+};
+/// The registered tasks in the order of their ids.
+const std::vector<TaskInfo>& task_infos();
+/// Throws InvalidArgument for an id that is not registered.
+const TaskInfo& task_info(Task t);
+/// The registered names (with aliases: also every alias), e.g. for a command line's choices.
+std::vector<std::string> task_names(bool with_aliases = false);
+
+class AnyTask;  // task_api.hpp
 
 class DartEnv {
  public:
   using Obs = rl::Observation<6, kStateDim>;
   static constexpr int action_dim = kJoints;
 
+  /// The registered task options.task.
   explicit DartEnv(EnvOptions options = {});
+  /// A task that is not (yet) in the registry, e.g. one being written or a test's (TaskModel<T>, task_api.hpp);
+  /// options.task is not used.
+  DartEnv(EnvOptions options, std::unique_ptr<AnyTask> task);
   DartEnv(DartEnv&&) noexcept;
   DartEnv& operator=(DartEnv&&) noexcept;
   ~DartEnv();
@@ -126,6 +156,11 @@ class DartEnv {
   /// open_drawer, the drawer's opening as a fraction of its travel.
   double progress() const;
   int steps() const;
+  /// The task's scripted solver: the action for the current state, computed from the simulator's true state
+  /// (inverse kinematics through the arm's Jacobian and a hand-written sequence of phases); the upper baseline
+  /// beside the random policy. It keeps its phase across the steps of an episode (reset() starts it afresh), so
+  /// call it once per step.
+  std::array<float, kJoints> scripted_action();
 
  private:
   struct Impl;

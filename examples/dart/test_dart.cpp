@@ -2,6 +2,7 @@
 #define DOCTEST_CONFIG_IMPLEMENT_WITH_MAIN
 #include <doctest/doctest.h>
 
+#include <algorithm>
 #include <cmath>
 
 #include <assimp/scene.h>
@@ -28,11 +29,13 @@ inline void omp_set_num_threads(int) {}
 #include <unistd.h>
 
 #include "camera.hpp"
+#include "example_task.hpp"
 #include "meshes.hpp"
 #include "pictures.hpp"
 #include "pprl/core/random.hpp"
 #include "pprl/rl/evaluation.hpp"
 #include "robot.hpp"
+#include "task_api.hpp"
 #include "tasks.hpp"
 
 using namespace pprl::dart_env;
@@ -909,4 +912,167 @@ TEST_CASE("camera: a URDF robot (Barrett WAM) loads with its root fixed, and the
   const std::string broken_name = broken.filename().string();
   CHECK_THROWS_WITH_AS(load_urdf(broken), doctest::Contains(broken_name.c_str()), pprl::IoError);
   std::filesystem::remove(broken);
+}
+
+// ---- the task plug-ins: the registry, and each task's scripted solver ----------------------------------------------
+
+TEST_CASE("tasks: the registry names the tasks, in the Task enum's order, with their constants") {
+  const auto& infos = task_infos();
+  REQUIRE(infos.size() >= 3);
+  CHECK(infos[0].name == "reach");
+  CHECK(infos[1].name == "push");
+  CHECK(infos[2].name == "open_drawer");
+  CHECK(parse_task("reach") == Task::reach);
+  CHECK(parse_task("push") == Task::push);
+  CHECK(parse_task("open_drawer") == Task::open_drawer);
+  CHECK(parse_task("drawer") == Task::open_drawer);
+  for (std::size_t i = 0; i < infos.size(); ++i) {
+    const auto t = static_cast<Task>(static_cast<int>(i));
+    CHECK(parse_task(infos[i].name) == t);
+    CHECK(std::string(task_name(t)) == infos[i].name);
+    CHECK(task_info(t).spec.time_limit > 0);
+  }
+  // the constants the tasks had before they were plug-ins
+  CHECK(task_spec(Task::reach).time_limit == 50);
+  CHECK(task_spec(Task::reach).discount == 0.95);
+  CHECK(task_spec(Task::reach).success_threshold == 0.03);
+  CHECK(task_spec(Task::push).time_limit == 100);
+  CHECK(task_spec(Task::push).discount == 0.97);
+  CHECK(task_spec(Task::push).success_threshold == 0.05);
+  CHECK(task_spec(Task::open_drawer).time_limit == 100);
+  CHECK(task_spec(Task::open_drawer).discount == 0.97);
+  CHECK(task_spec(Task::open_drawer).success_threshold == 0.5);
+  CHECK(task_info(Task::open_drawer).max_points == 192);
+  CHECK(task_info(Task::reach).max_points == 128);
+  const auto names = task_names(true);
+  CHECK(std::count(names.begin(), names.end(), "drawer") == 1);
+  CHECK(std::string(task_name(static_cast<Task>(1000))) == "?");
+  CHECK_THROWS_AS(task_spec(static_cast<Task>(1000)), pprl::InvalidArgument);
+  EnvOptions o;
+  o.task = static_cast<Task>(1000);
+  CHECK_THROWS_AS(o.validate(), pprl::InvalidArgument);
+  CHECK_THROWS_WITH_AS(parse_task("fly"), doctest::Contains("known: reach, push, open_drawer"), pprl::InvalidArgument);
+}
+
+namespace {
+
+struct SolverRun {
+  int episodes = 0, successes = 0, steps = 0;
+};
+
+// The scripted solver on held-out episodes (seeds first, first + 1, ...), its actions passed through `change`;
+// every success is checked against the true state by the task's own definition.
+template <class Change>
+SolverRun run_solver(EnvOptions o, int episodes, std::uint64_t first, Change&& change) {
+  o.geometry = Geometry::held_out;
+  o.camera_width = o.camera_height = 16;
+  DartEnv env(o);
+  SolverRun run;
+  for (int e = 0; e < episodes; ++e) {
+    env.reset(first + static_cast<std::uint64_t>(e));
+    bool succeeded = false;
+    for (;;) {
+      auto a = env.scripted_action();
+      for (float x : a) REQUIRE((std::isfinite(x) && x >= -1.0f && x <= 1.0f));
+      change(a);
+      const auto r = env.step(a);
+      if (r.success) {
+        succeeded = true;
+        // the success is the task's, end to end
+        switch (o.task) {
+          case Task::reach: CHECK(dist(env.fingertip(), env.target()) <= 0.03); break;
+          case Task::push: {
+            const auto b = env.box_position(), g = env.target();
+            CHECK(std::hypot(b[0] - g[0], b[1] - g[1]) <= 0.05);
+            break;
+          }
+          case Task::open_drawer: CHECK(env.progress() >= 0.5); break;
+          default: break;
+        }
+        CHECK(r.terminated);
+      }
+      if (r.terminated || r.truncated) break;
+    }
+    run.steps += env.steps();
+    CHECK(env.steps() <= task_spec(o.task).time_limit);
+    ++run.episodes;
+    run.successes += succeeded ? 1 : 0;
+  }
+  return run;
+}
+
+void solver_case(Task t) {
+  EnvOptions o;
+  o.task = t;
+  o.max_points = task_info(t).max_points;
+  const int n = 50;
+  const auto run = run_solver(o, n, 7000000, [](auto&) {});
+  MESSAGE(std::string(task_name(t)) << ": the scripted solver succeeded in " << run.successes << " of " << run.episodes
+                       << " held-out episodes (" << run.steps << " steps)");
+  CHECK(run.successes >= (9 * n + 9) / 10);  // >= 90 %
+  // the same solver with its actions negated, or held at zero, fails: the test can fail
+  const auto negated = run_solver(o, 6, 7000000, [](auto& a) {
+    for (auto& x : a) x = -x;
+  });
+  const auto zero = run_solver(o, 3, 7000000, [](auto& a) { a.fill(0.0f); });
+  MESSAGE(std::string(task_name(t)) << ": negated " << negated.successes << " of " << negated.episodes << ", zero "
+                       << zero.successes << " of " << zero.episodes);
+  CHECK(negated.successes <= 1);
+  CHECK(zero.successes == 0);
+}
+
+}  // namespace
+
+TEST_CASE("solver: reach, the scripted solver succeeds in >= 90 % of held-out episodes") { solver_case(Task::reach); }
+TEST_CASE("solver: push, the scripted solver succeeds in >= 90 % of held-out episodes") { solver_case(Task::push); }
+TEST_CASE("solver: open_drawer, the scripted solver succeeds in >= 90 % of held-out episodes") {
+  solver_case(Task::open_drawer);
+}
+
+TEST_CASE("solver: the solver's actions go through step() like an agent's, and reset restarts its phase") {
+  EnvOptions o = small(Task::push);
+  DartEnv a(o), b(o);
+  a.reset(31);
+  b.reset(31);
+  for (int i = 0; i < 30; ++i) {
+    const auto act = a.scripted_action();
+    const auto ra = a.step(act), rb = b.step(act);  // b never asks its solver: the same episode
+    CHECK(ra.observation.cloud.values() == rb.observation.cloud.values());
+    CHECK(ra.reward == rb.reward);
+  }
+  // a fresh episode in a used environment: the same actions as in a new one
+  DartEnv c(o);
+  a.reset(32);
+  c.reset(32);
+  for (int i = 0; i < 5; ++i) {
+    const auto x = a.scripted_action(), y = c.scripted_action();
+    CHECK(x == y);
+    a.step(x);
+    c.step(y);
+  }
+  DartEnv fresh(o);
+  CHECK_THROWS_AS(fresh.scripted_action(), pprl::InvalidArgument);  // before the first reset
+}
+
+TEST_CASE("tasks: a task type of one's own runs through DartEnv (the example of docs/dart-tasks.md)") {
+  EnvOptions o;
+  o.camera_width = o.camera_height = 32;
+  o.geometry = Geometry::held_out;
+  DartEnv env(o, std::make_unique<TaskModel<TouchPostTask>>());
+  int successes = 0;
+  for (std::uint64_t e = 0; e < 10; ++e) {
+    const auto obs = env.reset(100 + e);
+    CHECK(obs.cloud.size() > 8);
+    for (;;) {
+      const auto r = env.step(env.scripted_action());
+      if (r.success) ++successes;
+      if (r.terminated || r.truncated) break;
+    }
+    CHECK(env.steps() <= 40);  // its own time limit
+  }
+  CHECK(successes >= 9);
+  CHECK_THROWS_WITH_AS(env.box_position(), doctest::Contains("touch_post has no box"), pprl::InvalidArgument);
+  // the same task and seed: the same episode
+  DartEnv a(o, std::make_unique<TaskModel<TouchPostTask>>()), b(o, std::make_unique<TaskModel<TouchPostTask>>());
+  CHECK(a.reset(5).cloud.values() == b.reset(5).cloud.values());
 }
