@@ -1,6 +1,7 @@
 // Evaluates policies on a DART task's training or held-out geometries: trained agents (the policy.safetensors
 // that train writes, one run directory each) or the baselines that need no training (--policy random: actions
-// uniform in [-1, 1]; --policy zero: every joint held still).
+// uniform in [-1, 1]; --policy zero: every joint held still; --policy scripted: the task's scripted solver, which
+// reads the simulator's true state, DartEnv::scripted_action: the upper baseline).
 //
 // Each run is evaluated on its own episodes: they are seeded from the run's seed (its run.conf; for a baseline,
 // --seed S gives runs S, S + 1, ...) through rl::evaluation_seed, apart from every training episode and from the
@@ -11,7 +12,7 @@
 // --csv FILE also writes one row per run.
 //
 //   evaluate [--geometry train|held_out] [--episodes N] [--stochastic] [--csv FILE] RUN_DIR...
-//   evaluate --policy random|zero --task reach|push|open_drawer [--runs N] [--seed S] [--geometry ...]
+//   evaluate --policy random|zero|scripted --task reach|push|open_drawer|... [--runs N] [--seed S] [--geometry ...]
 //            [--episodes N] [--camera PIXELS] [--max-points N] [--frame world|base|camera] [--csv FILE]
 #include <cstdio>
 #include <fstream>
@@ -65,6 +66,35 @@ struct RunResult {
   EvalResult result;
 };
 
+// The scripted solver on `episodes` episodes seeded base, base + 1, ... (as evaluate() seeds them), each in an
+// environment of its own, spread over the threads; the same statistics as evaluate().
+EvalResult evaluate_scripted(const EnvOptions& opt, int episodes, std::uint64_t base) {
+  std::vector<double> ret(static_cast<std::size_t>(episodes), 0.0);
+  std::vector<char> success(static_cast<std::size_t>(episodes), 0);
+  parallel_for(static_cast<std::int64_t>(episodes), 0, [&](std::int64_t e) {
+    const auto i = static_cast<std::size_t>(e);
+    DartEnv env(opt);
+    env.reset(base + static_cast<std::uint64_t>(e));
+    for (;;) {
+      const auto a = env.scripted_action();
+      const auto r = env.step(a);
+      ret[i] += r.reward;
+      if (r.success) success[i] = 1;
+      if (r.terminated || r.truncated) break;
+    }
+  });
+  EvalResult out;
+  out.returns = ret;
+  std::int64_t succeeded = 0;
+  for (auto s : success) {
+    out.successes.push_back(s ? 1.0 : 0.0);
+    succeeded += s ? 1 : 0;
+  }
+  out.ret = bootstrap_mean(out.returns);
+  out.success = wilson_interval(succeeded, episodes);
+  return out;
+}
+
 }  // namespace
 
 int main(int argc, char** argv) try {
@@ -77,14 +107,15 @@ int main(int argc, char** argv) try {
   CLI::App app{"Evaluates trained agents (run folders of train) or the random / zero-action baselines on a DART "
                "task.", "evaluate"};
   app.add_option("runs", dirs, "run folders of train (with --policy trained)");
-  app.add_option("--policy", policy, "trained, random or zero")->check(CLI::IsMember({"trained", "random", "zero"}));
+  app.add_option("--policy", policy, "trained, random, zero or scripted (the task's solver, from the true state)")
+      ->check(CLI::IsMember({"trained", "random", "zero", "scripted"}));
   app.add_option("--geometry", geometry_name, "train or held_out")
       ->check(CLI::IsMember({"train", "held_out", "held-out", "heldout"}));
   app.add_option("--episodes", episodes, "episodes per run")->check(CLI::Range(1, 1000000000));
   app.add_flag("--stochastic", stochastic, "sampled actions instead of tanh(mean)");
   app.add_option("--csv", csv, "also write one row per run to this file");
-  app.add_option("--task", task_arg, "the task of a baseline: reach, push or open_drawer")
-      ->check(CLI::IsMember({"reach", "push", "open_drawer", "drawer"}));
+  app.add_option("--task", task_arg, "the task of a baseline: a registered task (reach, push, open_drawer, ...)")
+      ->check(CLI::IsMember(task_names(true)));
   app.add_option("--runs", baseline_runs, "baseline runs")->check(CLI::Range(1, 1000000000));
   app.add_option("--seed", first_seed, "the first baseline run's seed (the others follow)");
   app.add_option("--camera", camera, "a baseline's camera resolution")->check(CLI::Range(1, 1024));
@@ -99,8 +130,8 @@ int main(int argc, char** argv) try {
   }
   geometry = parse_geometry(geometry_name);
   require(episodes > 0, "--episodes must be positive, got ", episodes);
-  require(policy == "trained" || policy == "random" || policy == "zero", "--policy: '", policy,
-          "' is not one of trained, random, zero");
+  require(policy == "trained" || policy == "random" || policy == "zero" || policy == "scripted", "--policy: '",
+          policy, "' is not one of trained, random, zero, scripted");
   const bool baseline = policy != "trained";
   // the evaluation stream: held-out and training geometries draw different episodes (the Trainer's own
   // evaluations during training are stream 0)
@@ -126,16 +157,18 @@ int main(int argc, char** argv) try {
       const std::uint64_t base = evaluation_seed(run_seed, stream);
       Rng actions_rng(evaluation_seed(run_seed, 7) ^ 0xAC7);
       std::function<DartEnv()> make_env = [opt] { return DartEnv(opt); };
-      auto res = evaluate<DartEnv>(make_env, episodes, base, [&](const auto&, nn::Out<float> a) {
-        for (Eigen::Index i = 0; i < a.rows(); ++i)
-          for (Eigen::Index j = 0; j < a.cols(); ++j)
-            a(i, j) = policy == "random" ? static_cast<float>(actions_rng.uniform(-1.0, 1.0)) : 0.0f;
-      });
+      auto res = policy == "scripted"
+                     ? evaluate_scripted(opt, episodes, base)
+                     : evaluate<DartEnv>(make_env, episodes, base, [&](const auto&, nn::Out<float> a) {
+                         for (Eigen::Index i = 0; i < a.rows(); ++i)
+                           for (Eigen::Index j = 0; j < a.cols(); ++j)
+                             a(i, j) = policy == "random" ? static_cast<float>(actions_rng.uniform(-1.0, 1.0)) : 0.0f;
+                       });
       for (int e = 0; e < episodes; ++e) starts.insert(base + static_cast<std::uint64_t>(e));
       results.push_back({policy + " seed " + std::to_string(run_seed), policy, run_seed, std::move(res)});
     }
   } else {
-    require(!dirs.empty(), "give at least one run directory (or --policy random|zero --task T)");
+    require(!dirs.empty(), "give at least one run directory (or --policy random|zero|scripted --task T)");
     for (const auto& dir : dirs) {
       const auto conf = read_conf(dir);
       if (task.empty()) task = conf.at("task");

@@ -1,9 +1,10 @@
 // Writes what an agent sees: the observation cloud of a DART task (after cropping, the voxel grid, subsampling,
 // normalisation and the target points) and the cameras' raw points (world frame), each as a PLY file and as a
-// PNG picture, after a given number of random steps.
+// PNG picture, after a given number of random steps (or, with --scripted, of the task's scripted solver).
 //
-//   look [--task reach|push|open_drawer] [--seed S] [--steps N] [--camera PIXELS] [--geometry train|held_out]
-//        [--frame world|base|camera] [--out PREFIX]     writes PREFIX_obs.ply, PREFIX_obs.png, PREFIX_raw.ply, PREFIX_raw.png
+//   look [--task reach|push|open_drawer|...] [--seed S] [--steps N] [--scripted] [--camera PIXELS]
+//        [--geometry train|held_out] [--frame world|base|camera] [--out PREFIX]
+//   writes PREFIX_obs.ply, PREFIX_obs.png, PREFIX_raw.ply, PREFIX_raw.png
 #include <cstdio>
 #include <string>
 
@@ -20,14 +21,15 @@ int main(int argc, char** argv) try {
   EnvOptions opt;
   std::uint64_t seed = 0;
   int steps = 0, camera = 48;
+  bool scripted = false;
   std::string out = "look";
   std::string task = "reach", geometry = "train", frame = "base";
   CLI::App app{"Writes what an agent sees in a DART task: the observation cloud and the cameras' raw points, as PLY "
                "and PNG.", "look"};
-  app.add_option("--task", task, "reach, push or open_drawer")
-      ->check(CLI::IsMember({"reach", "push", "open_drawer", "drawer"}));
+  app.add_option("--task", task, "a registered task: reach, push, open_drawer, ...")->check(CLI::IsMember(task_names(true)));
   app.add_option("--seed", seed, "the episode's seed");
   app.add_option("--steps", steps, "random steps before the picture")->check(CLI::Range(0, 1000000000));
+  app.add_flag("--scripted", scripted, "the steps are the task's scripted solver's, not random");
   app.add_option("--camera", camera, "camera resolution (pixels per side)")->check(CLI::Range(1, 1024));
   app.add_option("--geometry", geometry, "train or held_out")
       ->check(CLI::IsMember({"train", "held_out", "held-out", "heldout"}));
@@ -48,6 +50,7 @@ int main(int argc, char** argv) try {
   for (int s = 0; s < steps; ++s) {
     std::array<float, kJoints> a{};
     for (auto& x : a) x = static_cast<float>(rng.uniform(-1, 1));
+    if (scripted) a = env.scripted_action();
     auto r = env.step(a);
     obs = std::move(r.observation);
     if (r.terminated || r.truncated) break;
@@ -57,9 +60,10 @@ int main(int argc, char** argv) try {
   write_png(out + "_obs.png", 320, 320, render_cloud(obs.cloud.data(), static_cast<std::size_t>(obs.cloud.size()), 320));
   write_ply(out + "_raw.ply", raw.data(), raw.size() / 6);
   write_png(out + "_raw.png", 320, 320, render_cloud(raw.data(), raw.size() / 6, 320));
-  std::printf("%s, seed %llu, after %d steps: %zu camera points -> %lld observed points; state:", task_name(opt.task),
-              static_cast<unsigned long long>(seed), env.steps(), raw.size() / 6,
-              static_cast<long long>(obs.cloud.size()));
+  std::printf("%s, seed %llu, after %d %s steps: %zu camera points -> %lld observed points (progress %.3f%s); state:",
+              task_name(opt.task), static_cast<unsigned long long>(seed), env.steps(), scripted ? "scripted" : "random",
+              raw.size() / 6,
+              static_cast<long long>(obs.cloud.size()), env.progress(), env.success() ? ", success" : "");
   for (float s : obs.state) std::printf(" %.3f", s);
   std::printf("\nwrote %s_obs.ply, %s_obs.png, %s_raw.ply, %s_raw.png\n", out.c_str(), out.c_str(), out.c_str(),
               out.c_str());
