@@ -13,7 +13,8 @@
 //
 // Built with PPRL_WITH_MPI, `mpirun -np R train ...` (or srun) trains one agent over R ranks: every rank steps its
 // own environments (seeded by rank) into its own replay buffer and takes batch / R rows of each update's batch;
-// the steps, --batch and the evaluation are the whole job's. Rank 0 evaluates, logs, prints and writes the policy;
+// the steps, --batch and the evaluation are the whole job's (each rank runs its part of the evaluation episodes).
+// Rank 0 logs, prints and writes the policy;
 // every rank writes its part of the checkpoint into OUT (training_state.rank<r>.safetensors beside rank 0's), and
 // --resume needs the same number of ranks. A rank that fails ends the job with a message naming it.
 #include <chrono>

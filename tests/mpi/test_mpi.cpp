@@ -261,7 +261,7 @@ struct Run {
     tc.warmup_steps = 40;
     tc.batch_size = 12;  // 6 per rank on 2 ranks, 4 on 3
     tc.updates_per_step = 0.25;
-    tc.eval_episodes = 2;
+    tc.eval_episodes = 5;  // over 2 or 3 ranks: parts of 2-3 episodes, and of 1-2
     tc.eval_every = 0;
     tc.log_every = 40;  // the replicas are compared at every log step
     tc.progress = false;
@@ -307,6 +307,21 @@ TEST_CASE("mpi: the Trainer over ranks resumes bit-identically from its per-rank
   CHECK(second.sac.updates == whole.sac.updates);
   CHECK(replica_hash(second.sac) == replica_hash(whole.sac));
   CHECK(tensors_of(second.sac) == tensors_of(whole.sac));
+  // the final evaluation: every rank ran its part, every rank holds the whole result
+  REQUIRE(whole.trainer->last_eval.has_value());
+  const auto& ev = *whole.trainer->last_eval;
+  CHECK(ev.returns.size() == 5);
+  for (double ret : ev.returns) CHECK(ret < 0.0);  // every episode ran (a pendulum's return is negative)
+  std::vector<std::uint64_t> evals(static_cast<std::size_t>(R));
+  std::uint64_t eh = 0;
+  for (double ret : ev.returns) {
+    std::uint64_t b = 0;
+    std::memcpy(&b, &ret, sizeof ret);
+    eh = eh * 1000003u ^ b;
+  }
+  world().allgather(eh, evals);
+  for (int k = 1; k < R; ++k) CHECK(evals[static_cast<std::size_t>(k)] == evals[0]);
+  CHECK(second.trainer->last_eval->returns == ev.returns);  // and the resumed run evaluates the same
   // the ranks ran different episodes: their environments are elsewhere
   std::vector<std::uint64_t> states(static_cast<std::size_t>(R));
   const float theta = whole.envs.current()[0].observation.state[0];

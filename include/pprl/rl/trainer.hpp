@@ -10,7 +10,8 @@
 // runs this loop on its own environments (seeded rank_seed(seed, rank)) and its own replay buffer, in step: the
 // step counts are the whole group's (each loop step adds envs x ranks steps), each update takes the rank's share
 // (batch_size / ranks rows) of the global batch, and the agent's replicas stay identical (checked every log_every
-// steps). Rank 0 evaluates, logs, shows progress and writes the policy; checkpoints hold the agent once (rank 0's
+// steps). Every rank runs its part of each evaluation's episodes (the results are summed into one, the same on
+// every rank); rank 0 logs, shows progress and writes the policy; checkpoints hold the agent once (rank 0's
 // file) and every rank's replay buffer, environments and generators (a file per rank), and resume bit-identically
 // at the same number of ranks.
 #include <unistd.h>
@@ -181,7 +182,7 @@ class Trainer {
         log_losses();
         if (world_) check_replicas(agent, *world_, pprl::detail::cat("at step ", env_steps));
       }
-      if (leader() && config.eval_every > 0 && crossed(before, config.eval_every)) {
+      if (config.eval_every > 0 && crossed(before, config.eval_every)) {
         lap(t0, scratch_time_);
         run_evaluation();
         lap(t0, timing_.evaluation);
@@ -194,7 +195,7 @@ class Trainer {
       show_progress(false);
     }
     auto t0 = Clock::now();
-    if (leader() && (!last_eval || last_eval_step_ != env_steps)) run_evaluation();
+    if (!last_eval || last_eval_step_ != env_steps) run_evaluation();
     lap(t0, timing_.evaluation);
     if (!config.checkpoint_dir.empty()) save_checkpoint();
     lap(t0, timing_.checkpoints);
@@ -207,17 +208,39 @@ class Trainer {
   /// Where this process's training time went so far (every run() call; not saved in checkpoints).
   const TimeBreakdown& timing() const { return timing_; }
 
-  /// Evaluates the current policy (eval_episodes episodes) and logs the result.
+  /// Evaluates the current policy (eval_episodes episodes) and logs the result. Over ranks every rank calls it
+  /// together and runs its part of the episodes; the result is the whole evaluation's, on every rank.
   EvalResult run_evaluation() {
     // evaluation must not perturb training: the agent's generators (the encoder's FPS starts are drawn in eval
     // mode too) are restored afterwards, so a run with more or fewer evaluations trains identically
     std::vector<std::array<std::uint64_t, 6>> saved;
     agent.for_each_rng([&](const std::string&, Rng& r) { saved.push_back(r.state()); });
     const std::uint64_t eval_seed = config.eval_seed != 0 ? config.eval_seed : evaluation_seed(config.seed, 0);
-    Rng noise(eval_seed ^ 0x5EED);
     const ActMode mode = config.eval_deterministic ? ActMode::deterministic : ActMode::stochastic;
-    auto res = evaluate<Env>(make_eval_env, config.eval_episodes, eval_seed,
-                             [&](const auto& obs, nn::Out<float> a) { agent.act(obs, a, mode, noise); });
+    // over ranks, every rank runs its part of the episodes (consecutive ones, with noise of its own), and the
+    // returns and successes of all are summed into one result, the same on every rank
+    const int E = config.eval_episodes;
+    const int first = static_cast<int>(static_cast<std::int64_t>(E) * rank_ / ranks_);
+    const int count = static_cast<int>(static_cast<std::int64_t>(E) * (rank_ + 1) / ranks_) - first;
+    Rng noise(rank_seed(eval_seed ^ 0x5EED, rank_));
+    EvalResult res;
+    if (count > 0)
+      res = evaluate<Env>(make_eval_env, count, eval_seed + static_cast<std::uint64_t>(first),
+                          [&](const auto& obs, nn::Out<float> a) { agent.act(obs, a, mode, noise); });
+    if (world_) {
+      std::vector<double> all(2 * static_cast<std::size_t>(E), 0.0);  // returns, then successes
+      for (int i = 0; i < count; ++i) {
+        all[static_cast<std::size_t>(first + i)] = res.returns[static_cast<std::size_t>(i)];
+        all[static_cast<std::size_t>(E + first + i)] = res.successes[static_cast<std::size_t>(i)];
+      }
+      world_->allreduce_sum(all);
+      res.returns.assign(all.begin(), all.begin() + E);
+      res.successes.assign(all.begin() + E, all.end());
+      std::int64_t succeeded = 0;
+      for (double v : res.successes) succeeded += v > 0.5 ? 1 : 0;
+      res.ret = bootstrap_mean(res.returns);
+      res.success = wilson_interval(succeeded, E);
+    }
     std::size_t k = 0;
     agent.for_each_rng([&](const std::string&, Rng& r) { r.set_state(saved[k++]); });
     last_eval = res;
@@ -228,7 +251,7 @@ class Trainer {
                  << res.success.low << ',' << res.success.high << '\n';
       eval_file_.flush();
     }
-    if (config.progress) {
+    if (config.progress && leader()) {
       if (tty_) std::printf("\r\x1b[K");
       std::printf("eval @ %lld steps: return %.1f [%.1f, %.1f] success %.2f (%zu episodes)\n",
                   static_cast<long long>(env_steps), res.ret.mean, res.ret.low, res.ret.high, res.success.mean,
