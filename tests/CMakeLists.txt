@@ -37,13 +37,16 @@ if(PPRL_WITH_MPI)
   target_compile_options(test_mpi PRIVATE -Werror)
   # Open MPI's mpiexec: --oversubscribe runs more ranks than cores, --allow-run-as-root lets CI (root) run it
   set(PPRL_MPIEXEC_FLAGS "--oversubscribe;--allow-run-as-root" CACHE STRING "mpiexec flags of the MPI tests")
+  # containers: no cross-memory attach (ptrace is often not allowed) and a small /dev/shm; Open MPI's shared-memory
+  # transport then copies through its buffers, kept in /tmp
+  set(_pprl_mpi_env "OMP_NUM_THREADS=1;OMPI_MCA_btl_vader_single_copy_mechanism=none;OMPI_MCA_btl_vader_backing_directory=/tmp")
   foreach(np IN ITEMS 2 3)
     add_test(NAME test_mpi_np${np}
              COMMAND ${MPIEXEC_EXECUTABLE} ${PPRL_MPIEXEC_FLAGS} ${MPIEXEC_NUMPROC_FLAG} ${np} $<TARGET_FILE:test_mpi>)
-    set_tests_properties(test_mpi_np${np} PROPERTIES ENVIRONMENT "OMP_NUM_THREADS=1" TIMEOUT 900 PROCESSORS ${np})
+    set_tests_properties(test_mpi_np${np} PROPERTIES ENVIRONMENT "${_pprl_mpi_env}" TIMEOUT 900 PROCESSORS ${np})
   endforeach()
   add_test(NAME test_mpi_kill_rank
            COMMAND bash ${CMAKE_CURRENT_SOURCE_DIR}/mpi/kill_rank.sh ${MPIEXEC_EXECUTABLE} "${PPRL_MPIEXEC_FLAGS}"
                    $<TARGET_FILE:test_mpi>)
-  set_tests_properties(test_mpi_kill_rank PROPERTIES ENVIRONMENT "OMP_NUM_THREADS=1" TIMEOUT 600 PROCESSORS 2)
+  set_tests_properties(test_mpi_kill_rank PROPERTIES ENVIRONMENT "${_pprl_mpi_env}" TIMEOUT 600 PROCESSORS 2)
 endif()
