@@ -7,7 +7,7 @@
 //   train [--task reach|push|open_drawer] [--encoder pprl|aux|pointnet] [--steps N] [--seed S] [--out DIR]
 //         [--resume] [--envs N] [--camera PIXELS] [--max-points N] [--frame world|base|camera] [--warmup N]
 //         [--eval-episodes N] [--eval-every N] [--checkpoint-every N] [--threads N] [--shards N] [--quiet]
-//         [--batch N]
+//         [--batch N] [--overlap]
 // Prints, at the end, where the time went (acting, environment, replay, updates, evaluation, checkpoints) and
 // writes it to OUT/timing.txt.
 //
@@ -47,7 +47,7 @@ struct Args {
   std::string task = "reach", encoder = "pprl", frame = "base", out;
   std::int64_t steps = -1, eval_every = -1, checkpoint_every = 10000;
   std::uint64_t seed = 0;
-  bool resume = false, quiet = false;
+  bool resume = false, quiet = false, overlap = false;
   int envs = 1, camera = 48, max_points = 0, eval_episodes = 20, threads = 0, shards = -1;
   std::int64_t warmup = -1, batch = -1;
 };
@@ -84,6 +84,8 @@ Args parse(int argc, char** argv) {
                  "parts each update's batch is cut into, one thread each (default: the agent's; 1: the whole batch "
                  "with each product cut among the threads; the numbers depend on it, not on --threads)")
       ->check(CLI::Range(1, 1 << 20));
+  app.add_flag("--overlap", a.overlap,
+               "act and step the environments on a thread of their own beside the updates (TrainerConfig::overlap_acting)");
   app.add_option("--batch", a.batch, "rows of each update's batch, over every rank (default: the task's)")
       ->check(CLI::Range(1, 1 << 24));
   std::string precision;
@@ -126,6 +128,7 @@ int run(const Args& a, const EnvOptions& opt, MakeEnc&& make_encoder) {
   if (a.eval_every >= 0) tc.eval_every = a.eval_every;
   if (a.warmup >= 0) tc.warmup_steps = a.warmup;
   if (a.batch > 0) tc.batch_size = a.batch;
+  tc.overlap_acting = a.overlap;
   const int rank = world_rank(g_world), ranks = world_size(g_world);
   tc.progress = tc.progress && leader();
   std::function<DartEnv()> make_env = [opt] { return DartEnv(opt); };

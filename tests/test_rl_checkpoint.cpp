@@ -140,6 +140,45 @@ TEST_CASE("checkpoint: bit-identical resume with PPRL+Aux (FPS starts, dropout, 
   fs::remove(path);
 }
 
+TEST_CASE("overlap_acting: acting beside the learner makes the same updates, reproducibly, and resumes bit-identically") {
+  const auto dir = temp_path("overlap");
+  auto overlap = [&](auto& run, bool checkpoints) {
+    run.trainer.config.overlap_acting = true;
+    if (checkpoints) {
+      run.trainer.config.checkpoint_dir = dir.string();
+      run.trainer.config.checkpoint_every = 60;  // AuxRun: 160 steps of 2 environments
+    }
+  };
+  AuxRun sync(160);
+  sync.trainer.run();
+  AuxRun a(160), b(160);
+  overlap(a, true);
+  overlap(b, true);
+  a.trainer.run();
+  b.trainer.run();
+  CHECK(a.sac.updates == sync.sac.updates);  // the same updates, each on a replay one step behind
+  CHECK(a.sac.updates > 10);
+  CHECK(flatten(a.sac) == flatten(b.sac));   // reproducible
+  CHECK(flatten(a.sac) != flatten(sync.sac));  // and another run than the synchronous one
+  CHECK(a.trainer.timing().overlapped);
+  CHECK(a.trainer.timing().environment > 0.0);
+  CHECK(a.trainer.timing().table().find("waiting") != std::string::npos);
+  // resumed from the checkpoint at step 60 (the run to 60 ends with the same checkpoint)
+  {
+    AuxRun first(60);
+    overlap(first, true);
+    first.trainer.run();
+  }
+  AuxRun second(160);
+  overlap(second, true);
+  second.trainer.load_state(dir / "training_state.safetensors");
+  CHECK(second.trainer.env_steps == 60);
+  second.trainer.run();
+  CHECK(second.sac.updates == a.sac.updates);
+  CHECK(flatten(second.sac) == flatten(a.sac));
+  fs::remove_all(dir);
+}
+
 TEST_CASE("checkpoint: a checkpoint of another configuration or a truncated file is refused, nothing changes") {
   const auto path = temp_path("other.safetensors");
   StateRun a(300);

@@ -41,6 +41,16 @@ inline int default_threads() {
 #endif
 }
 
+/// Sets the calling thread's default_threads() (OpenMP's per-thread setting; nothing without OpenMP): a thread of
+/// one's own (Trainer's actor) keeps its parallel_for calls to the threads it may use.
+inline void set_default_threads(int n) {
+#if defined(PPRL_HAVE_OPENMP) && defined(_OPENMP)
+  if (n > 0) omp_set_num_threads(n);
+#else
+  (void)n;
+#endif
+}
+
 /// The number of threads parallel_for(n, num_threads, f) runs on: 1 when it runs serially on the calling thread
 /// (n <= 1, one thread, inside a parallel region already, or no OpenMP), else the team size. thread_index() is
 /// below it inside f.

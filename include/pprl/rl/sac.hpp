@@ -149,7 +149,7 @@ class Sac {
       require(shardable, "Sac: this encoder cannot train over ", world->size(), " ranks: its normalisation needs the "
               "whole batch between layers");
     world_ = world_size(world) > 1 ? world : nullptr;
-    encoder.set_batch_sync(world_);
+    if constexpr (requires { encoder.set_batch_sync(world_); }) encoder.set_batch_sync(world_);
   }
   /// The collective of set_collective (null: this process alone).
   Collective* collective() const { return world_; }

@@ -19,14 +19,17 @@
 #include <algorithm>
 #include <array>
 #include <chrono>
+#include <exception>
 #include <cstdio>
 #include <deque>
 #include <filesystem>
 #include <fstream>
 #include <functional>
+#include <memory>
 #include <optional>
 #include <span>
 #include <string>
+#include <thread>
 #include <type_traits>
 #include <vector>
 
@@ -61,6 +64,16 @@ struct TrainerConfig {
   std::int64_t checkpoint_every = 0;   ///< environment steps between checkpoints (0: only at the end)
   bool checkpoint_replay = true;       ///< include the replay buffer (needed for an exact resume)
   bool progress = true;                ///< print progress (a one-line display on a terminal)
+  /// Acting beside the learner: each loop step's actions and environment steps run on a thread of their own
+  /// (with a copy of the policy, refreshed from the agent every actor_refresh_every updates, and
+  /// actor_threads threads for the policy and the environments) while the learner does the updates that the
+  /// steps before owe, on the transitions up to the step before. The same updates as the synchronous loop, on a
+  /// replay one step behind and a policy up to one refresh behind: another run than the synchronous one, but as
+  /// reproducible, and resumable bit-identically (a checkpoint first does the updates owed and refreshes the
+  /// copy). false (the default): the synchronous loop.
+  bool overlap_acting = false;
+  std::int64_t actor_refresh_every = 1;
+  int actor_threads = 1;
   std::uint64_t seed = 0;              ///< environment episodes are seeded from it; acting noise too
 
   void validate() const {
@@ -69,15 +82,23 @@ struct TrainerConfig {
     require(updates_per_step >= 0.0, "TrainerConfig: updates_per_step must be >= 0");
     require(eval_episodes > 0, "TrainerConfig: eval_episodes must be positive");
     require(log_every > 0, "TrainerConfig: log_every must be positive");
+    require(actor_refresh_every > 0 && actor_threads > 0, "TrainerConfig: actor_refresh_every and actor_threads must "
+            "be positive");
   }
 };
 
 /// Where the wall-clock time of a training run went (seconds, this process's run() calls): the policy choosing
 /// actions, the environments' steps (physics and sensing), the replay buffer (storing and sampling), the SAC
 /// updates, the evaluations, the checkpoints, and the rest (logs, progress, the loop itself).
+/// With TrainerConfig::overlap_acting, acting and environment are the actor thread's (beside the updates, not part
+/// of the sum), and waiting is the learner's time waiting for the actor's step.
 struct TimeBreakdown {
   double acting = 0, environment = 0, replay = 0, updates = 0, evaluation = 0, checkpoints = 0, total = 0;
-  double other() const { return total - acting - environment - replay - updates - evaluation - checkpoints; }
+  double waiting = 0;
+  bool overlapped = false;
+  double other() const {
+    return total - (overlapped ? waiting : acting + environment) - replay - updates - evaluation - checkpoints;
+  }
   /// One line per part with its share of the total, as `train` prints it and writes to timing.txt.
   std::string table() const {
     std::string out;
@@ -86,14 +107,16 @@ struct TimeBreakdown {
       std::snprintf(buf, sizeof buf, "%-12s %9.1f s  %5.1f %%\n", name, t, total > 0 ? 100.0 * t / total : 0.0);
       out += buf;
     };
-    row("acting", acting);
-    row("environment", environment);
+    row(overlapped ? "acting*" : "acting", acting);
+    row(overlapped ? "environment*" : "environment", environment);
+    if (overlapped) row("waiting", waiting);
     row("replay", replay);
     row("updates", updates);
     row("evaluation", evaluation);
     row("checkpoints", checkpoints);
     row("other", other());
     row("total", total);
+    if (overlapped) out += "* on the actor thread, beside the updates\n";
     return out;
   }
 };
@@ -101,6 +124,8 @@ struct TimeBreakdown {
 /// Trains a Sac agent on a VectorEnv of Env, storing transitions in a ReplayT.
 template <class SacT, Environment Env, class ReplayT>
 class Trainer {
+  using Clock = std::chrono::steady_clock;
+
  public:
   using Obs = typename Env::Obs;
   static_assert(SacT::A == Env::action_dim, "Trainer: the agent's action dimension differs from the environment's");
@@ -126,6 +151,14 @@ class Trainer {
             ranks_, " ranks (each takes the same share of the global batch)");
   }
 
+  /// With overlap_acting: does the updates owed and refreshes the acting copy, so that the state is the whole
+  /// run's (save_state calls it; a resumed run starts from a fresh copy of the agent, as this one goes on).
+  void settle() {
+    auto t0 = Clock::now();
+    pay_updates(config.batch_size / ranks_, t0);
+    refresh_acting();
+  }
+
   /// Whether this process is the one that evaluates, logs and writes the policy (rank 0; always without ranks).
   bool leader() const { return rank_ == 0; }
 
@@ -149,6 +182,27 @@ class Trainer {
     const auto N = static_cast<std::int64_t>(envs.size());
     const std::int64_t share = config.batch_size / ranks_;  // this rank's rows of each update's batch
     nn::Mat<float> actions(N, SacT::A);
+    timing_.overlapped = config.overlap_acting;
+    if (config.overlap_acting) {
+      loop_overlapped(actions, share);
+    } else {
+      loop(actions, share);
+    }
+    auto t0 = Clock::now();
+    if (!last_eval || last_eval_step_ != env_steps) run_evaluation();
+    lap(t0, timing_.evaluation);
+    if (!config.checkpoint_dir.empty()) save_checkpoint();
+    lap(t0, timing_.checkpoints);
+    timing_.total += elapsed();
+    show_progress(true);
+    if (tty_) std::printf("\n");
+    std::fflush(stdout);
+  }
+
+ private:
+  // the synchronous loop: act, step, store, then the updates this step owes
+  void loop(nn::Mat<float>& actions, std::int64_t share) {
+    const auto N = static_cast<std::int64_t>(envs.size());
     while (env_steps < config.total_steps) {
       auto t0 = Clock::now();
       obs_.assign(current_observations());
@@ -178,33 +232,127 @@ class Trainer {
           debt_ -= 1.0;
         }
       }
-      if (crossed(before, config.log_every)) {
-        log_losses();
-        if (world_) check_replicas(agent, *world_, pprl::detail::cat("at step ", env_steps));
-      }
-      if (config.eval_every > 0 && crossed(before, config.eval_every)) {
-        lap(t0, scratch_time_);
-        run_evaluation();
-        lap(t0, timing_.evaluation);
-      }
-      if (!config.checkpoint_dir.empty() && config.checkpoint_every > 0 && crossed(before, config.checkpoint_every)) {
-        lap(t0, scratch_time_);
-        save_checkpoint();
-        lap(t0, timing_.checkpoints);
-      }
-      show_progress(false);
+      after_step(before, t0);
     }
-    auto t0 = Clock::now();
-    if (!last_eval || last_eval_step_ != env_steps) run_evaluation();
-    lap(t0, timing_.evaluation);
-    if (!config.checkpoint_dir.empty()) save_checkpoint();
-    lap(t0, timing_.checkpoints);
-    timing_.total += elapsed();
-    show_progress(true);
-    if (tty_) std::printf("\n");
-    std::fflush(stdout);
   }
 
+  // what follows a step in either loop: logs, the replicas' check, evaluations, checkpoints, progress
+  void after_step(std::int64_t before, Clock::time_point& t0) {
+    if (crossed(before, config.log_every)) {
+      log_losses();
+      if (world_) check_replicas(agent, *world_, pprl::detail::cat("at step ", env_steps));
+    }
+    if (config.eval_every > 0 && crossed(before, config.eval_every)) {
+      lap(t0, scratch_time_);
+      run_evaluation();
+      lap(t0, timing_.evaluation);
+    }
+    if (!config.checkpoint_dir.empty() && config.checkpoint_every > 0 && crossed(before, config.checkpoint_every)) {
+      lap(t0, scratch_time_);
+      save_checkpoint();
+      lap(t0, timing_.checkpoints);
+    }
+    show_progress(false);
+  }
+
+  // the updates owed (debt_ >= 1), on the calling thread
+  void pay_updates(std::int64_t share, Clock::time_point& t0) {
+    while (debt_ >= 1.0) {
+      replay.sample(share, batch_);
+      lap(t0, timing_.replay);
+      accumulate(agent.update(batch_));
+      lap(t0, timing_.updates);
+      debt_ -= 1.0;
+    }
+  }
+
+  // the acting copy of the policy takes the agent's parameters, buffers and encoder generators
+  void refresh_acting() {
+    if (!acting_) {
+      typename SacT::Encoder enc;  // (an agent with PPRL+Aux cannot be copied whole: its caches cannot)
+      enc = agent.encoder;
+      Rng init(0);
+      acting_ = std::make_unique<SacT>(agent.config, std::move(enc), init, 0);
+      acting_->actor = agent.actor;
+      acting_pairs_.clear();
+      acting_buffers_.clear();
+      acting_rngs_.clear();
+      std::vector<nn::Param<typename SacT::T>*> a, b;
+      agent.for_each_policy_param([&](const std::string&, auto& p) { a.push_back(&p); });
+      acting_->for_each_policy_param([&](const std::string&, auto& p) { b.push_back(&p); });
+      for (std::size_t i = 0; i < a.size(); ++i) acting_pairs_.emplace_back(a[i], b[i]);
+      std::vector<nn::Buffer<typename SacT::T>*> c, d;
+      agent.for_each_policy_buffer([&](const std::string&, auto& p) { c.push_back(&p); });
+      acting_->for_each_policy_buffer([&](const std::string&, auto& p) { d.push_back(&p); });
+      for (std::size_t i = 0; i < c.size(); ++i) acting_buffers_.emplace_back(c[i], d[i]);
+      std::vector<Rng*> e, f;
+      agent.encoder.for_each_rng([&](const std::string&, Rng& r) { e.push_back(&r); });
+      acting_->encoder.for_each_rng([&](const std::string&, Rng& r) { f.push_back(&r); });
+      for (std::size_t i = 0; i < e.size(); ++i) acting_rngs_.emplace_back(e[i], f[i]);
+    } else {
+      for (auto [from, to] : acting_pairs_) to->value = from->value;
+      for (auto [from, to] : acting_buffers_) to->value = from->value;
+      for (auto [from, to] : acting_rngs_) *to = *from;
+    }
+    refreshed_at_ = agent.updates;
+  }
+
+  // acting beside the learner (TrainerConfig::overlap_acting)
+  void loop_overlapped(nn::Mat<float>& actions, std::int64_t share) {
+    const auto N = static_cast<std::int64_t>(envs.size());
+    if (!acting_ || resumed_since_refresh_) refresh_acting();
+    resumed_since_refresh_ = false;
+    while (env_steps < config.total_steps) {
+      auto t0 = Clock::now();
+      obs_.assign(current_observations());
+      const bool warm = env_steps < config.warmup_steps;
+      const std::vector<StepResult<Obs>>* results = nullptr;
+      std::exception_ptr failed;
+      double acting = 0, environment = 0;
+      std::thread actor([&] {
+        try {
+          set_default_threads(config.actor_threads);
+          auto a0 = Clock::now();
+          if (warm)
+            acting_->act(obs_, actions, config.warmup_mode, act_rng_, config.warmup_std);
+          else
+            acting_->act(obs_, actions, ActMode::stochastic, act_rng_);
+          lap(a0, acting);
+          results = &envs.step(actions);
+          lap(a0, environment);
+        } catch (...) {
+          failed = std::current_exception();
+        }
+      });
+      try {
+        pay_updates(share, t0);  // what the steps before owe, on the transitions up to the step before
+      } catch (...) {
+        actor.join();
+        throw;
+      }
+      actor.join();
+      lap(t0, timing_.waiting);
+      timing_.acting += acting;
+      timing_.environment += environment;
+      if (failed) std::rethrow_exception(failed);
+      replay.add(actions, *results, [&](int e) -> const Obs& { return envs.final_observation(static_cast<std::size_t>(e)); });
+      lap(t0, timing_.replay);
+      const std::int64_t before = env_steps;
+      env_steps += N * ranks_;
+      for (const auto& ep : envs.episodes()) {
+        recent_.push_back(ep);
+        if (recent_.size() > 20) recent_.pop_front();
+        ++episodes_;
+      }
+      if (env_steps > config.warmup_steps) debt_ += config.updates_per_step * static_cast<double>(N * ranks_);
+      if (agent.updates - refreshed_at_ >= config.actor_refresh_every) refresh_acting();
+      after_step(before, t0);
+    }
+    auto t0 = Clock::now();
+    pay_updates(share, t0);  // the last step's
+  }
+
+ public:
   /// Where this process's training time went so far (every run() call; not saved in checkpoints).
   const TimeBreakdown& timing() const { return timing_; }
 
@@ -264,6 +412,7 @@ class Trainer {
   /// Writes training_state.safetensors and policy.safetensors into checkpoint_dir (each atomically); over ranks,
   /// also every other rank's training_state.rank<r>.safetensors, and the policy on rank 0 only.
   void save_checkpoint() {
+    if (config.overlap_acting) settle();
     std::filesystem::create_directories(config.checkpoint_dir);
     save_state(std::filesystem::path(config.checkpoint_dir) / "training_state.safetensors");
     if (leader()) save_policy(agent, std::filesystem::path(config.checkpoint_dir) / "policy.safetensors");
@@ -280,6 +429,7 @@ class Trainer {
   /// see rank_path; each rank writes a new file, and once every rank has written its own they all replace the old
   /// ones, so that a rank failing or dying while it writes leaves the last checkpoint as it was).
   void save_state(const std::filesystem::path& path) {
+    if (config.overlap_acting) settle();
     if (!world_) return write_state(path, true);
     const auto mine = rank_path(path, rank_);
     auto fresh = mine;
@@ -426,6 +576,7 @@ class Trainer {
       }
     }
     restore_agent(agent, agent_st, /*check_only=*/false);
+    resumed_since_refresh_ = true;
     env_steps = c[0];
     episodes_ = c[1];
     debt_ = debt;
@@ -438,7 +589,6 @@ class Trainer {
   }
 
  private:
-  using Clock = std::chrono::steady_clock;
 
   // Restores the environments' saved states with the given current observations; when an environment refuses its
   // state, the vector stays as it was (loaded on a copy, or put back from its own saved state).
@@ -561,6 +711,13 @@ class Trainer {
   }
 
   Collective* world_;  // the agent's ranks (null: this process alone)
+  // overlap_acting: the acting copy of the policy and its (agent's, copy's) pairs
+  std::unique_ptr<SacT> acting_;
+  std::vector<std::pair<nn::Param<typename SacT::T>*, nn::Param<typename SacT::T>*>> acting_pairs_;
+  std::vector<std::pair<nn::Buffer<typename SacT::T>*, nn::Buffer<typename SacT::T>*>> acting_buffers_;
+  std::vector<std::pair<Rng*, Rng*>> acting_rngs_;
+  std::int64_t refreshed_at_ = 0;
+  bool resumed_since_refresh_ = false;
   int ranks_ = 1, rank_ = 0;
   Rng act_rng_;
   ObsBatch<Obs::cloud_width, Obs::state_dim> obs_;
