@@ -37,23 +37,42 @@ inline constexpr double kTipRadius = 0.02;
 /// One action: a joint velocity per joint as a fraction of kMaxSpeed, in [-1, 1].
 using Action = std::array<float, kJoints>;
 
-/// The 4-joint arm every task shares: a fixed base, a turret about z, then shoulder, elbow and wrist pitch joints
-/// (about y; all zero points the arm straight up, positive pitch leans it towards +x), links of boxes and
-/// cylinders, a spherical fingertip. Joint-velocity servos with torque limits of 60 N m.
+/// The arm a task's episodes use: by default the 4-joint arm every task shares (Arm()): a fixed base, a turret
+/// about z, then shoulder, elbow and wrist pitch joints (about y; all zero points the arm straight up, positive
+/// pitch leans it towards +x), links of boxes and cylinders, a spherical fingertip, joint-velocity servos with
+/// torque limits of 60 N m. A task may bring another robot (T::make_arm(), e.g. wam_arm()): a skeleton of which
+/// kJoints degrees of freedom are driven by the actions (`dofs`; the others are held where `home` puts them), a
+/// fingertip on a body.
 struct Arm {
   dart::dynamics::SkeletonPtr skel;
-  dart::dynamics::BodyNode* turret = nullptr;
-  dart::dynamics::BodyNode* hand = nullptr;
-  std::array<double, kJoints> lo{-1.57, -0.5, -0.2, -2.0}, hi{1.57, 1.8, 2.6, 2.0};
+  dart::dynamics::BodyNode* turret = nullptr;  ///< the 4-joint arm's turret (nullptr on other robots)
+  dart::dynamics::BodyNode* hand = nullptr;    ///< the body carrying the fingertip
+  std::array<double, kJoints> lo{-1.57, -0.5, -0.2, -2.0}, hi{1.57, 1.8, 2.6, 2.0};  ///< the driven joints' limits
+  std::array<std::size_t, kJoints> dofs{0, 1, 2, 3};  ///< the driven degrees of freedom (skeleton indices)
+  /// The start pose: each driven joint uniform in [start_lo, start_hi] (drawn in order), the others at home.
+  std::array<double, kJoints> start_lo{-0.3, 0.1, 1.0, 0.4}, start_hi{0.3, 0.5, 1.5, 0.9};
+  Eigen::VectorXd home;                         ///< every degree of freedom's start (size: skel's DoFs)
+  Eigen::Vector3d tip_offset{0, 0, kTipOffset};  ///< the fingertip's centre in the hand's frame
+  bool visual_geometry = false;  ///< the cameras see the robot's visual shapes (a URDF's meshes), not its collision ones
 
-  Arm();  ///< builds the skeleton
+  Arm();  ///< builds the 4-joint arm
+  struct Empty {};
+  explicit Arm(Empty) {}  ///< nothing built (for other robots' builders)
   /// The fingertip's centre in the world frame.
   Eigen::Vector3d tip() const;
-  /// d tip / d q in the world frame (3 x kJoints).
+  /// d tip / d q of the driven joints, in the world frame (3 x kJoints).
   Eigen::Matrix<double, 3, kJoints> tip_jacobian() const;
-  /// The hand's pitch in its vertical plane, q1 + q2 + q3 (0: pointing up, pi: pointing down).
+  /// The 4-joint arm's hand pitch in its vertical plane, q1 + q2 + q3 (0: pointing up, pi: pointing down).
   double hand_pitch() const;
 };
+
+/// The 7-DoF Barrett WAM of DART's data (robot.hpp, find_wam; its URDF loaded once per process, then cloned), its
+/// base on the floor with the first joint's axis at x = y = 0 (the shoulder 0.346 m up). Driven: joints 1 (base
+/// yaw), 2 (shoulder), 4 (elbow) and 6 (wrist); 3, 5 and 7 held at 0. The fingertip is a point 0.06 m beyond the
+/// last link's frame. Velocity servos of 200 N m (the URDF's efforts, 0.17-1.8 N m, cannot hold the arm up), every
+/// joint's speed limit kMaxSpeed (the URDF's are 0.75-2.5 rad/s), so that an action means what it means on the
+/// 4-joint arm. The cameras see its visual meshes. Throws IoError when the WAM's files are not installed (Debian's dart-doc).
+Arm wam_arm();
 
 /// What a task builds into and reads from: the episode's options, its world and the arm (already in the world,
 /// with the floor: a 2 x 2 m slab whose top is z = 0).
@@ -111,9 +130,9 @@ concept DartTask = std::default_initializable<T> &&
     };
 
 /// A task behind a virtual interface (what the adapter holds). The optional parts of a task, found by
-/// TaskModel when the type has them: a target (target(), set_target(p): DartEnv::target / set_target), a box on a
-/// free joint (box(): DartEnv::box_position / set_box_position), a drawer (drawer(), drawer_travel(),
-/// handle_point(): DartEnv's drawer accessors).
+/// TaskModel when the type has them: a robot other than the 4-joint arm (static Arm make_arm()), a target
+/// (target(), set_target(p): DartEnv::target / set_target), a box on a free joint (box(): DartEnv::box_position
+/// / set_box_position), a drawer (drawer(), drawer_travel(), handle_point(): DartEnv's drawer accessors).
 class AnyTask {
  public:
   virtual ~AnyTask() = default;
@@ -127,6 +146,8 @@ class AnyTask {
   virtual double reward(const Stage& stage) const = 0;
   virtual void target_points(const Stage& stage, std::vector<Eigen::Vector3d>& out, int n) const = 0;
   virtual Action solve(const Stage& stage) = 0;
+  /// The robot of an episode (optional T::make_arm(); the 4-joint arm otherwise).
+  virtual Arm make_arm() const { return Arm(); }
   // optional parts (nullopt / nullptr / false when the task has none)
   virtual std::optional<Eigen::Vector3d> target() const { return std::nullopt; }
   virtual bool set_target(const Eigen::Vector3d&) { return false; }
@@ -151,6 +172,10 @@ class TaskModel final : public AnyTask {
     task_.target_points(stage, out, n);
   }
   Action solve(const Stage& stage) override { return task_.solve(stage); }
+  Arm make_arm() const override {
+    if constexpr (requires { { T::make_arm() } -> std::same_as<Arm>; }) return T::make_arm();
+    else return Arm();
+  }
   std::optional<Eigen::Vector3d> target() const override {
     if constexpr (requires { { task_.target() } -> std::convertible_to<Eigen::Vector3d>; }) return task_.target();
     else return std::nullopt;

@@ -8,7 +8,8 @@
 #define PPRL_DART_TASKS(X) \
   X(reach)                 \
   X(push)                  \
-  X(open_drawer)
+  X(open_drawer)           \
+  X(reach_wam)
 
 namespace pprl::dart_env {
 

@@ -5,6 +5,7 @@
 
 #include <algorithm>
 #include <cmath>
+#include <mutex>
 
 #include <Eigen/Dense>
 #include <dart/collision/bullet/BulletCollisionDetector.hpp>
@@ -23,6 +24,7 @@
 #include "camera.hpp"
 #include "pprl/cloud/preprocess.hpp"
 #include "pprl/core/random.hpp"
+#include "robot.hpp"
 #include "task_api.hpp"
 
 namespace pprl::dart_env {
@@ -211,6 +213,7 @@ std::pair<J*, BodyNode*> add_link(const SkeletonPtr& skel, BodyNode* parent, con
 }  // namespace
 
 Arm::Arm() {
+  home = Eigen::VectorXd::Zero(kJoints);
   skel = dart::dynamics::Skeleton::create("arm");
   dart::dynamics::WeldJoint::Properties wp;
   wp.mName = "base_joint";
@@ -263,10 +266,55 @@ Arm::Arm() {
   }
 }
 
-Vector3d Arm::tip() const { return hand->getWorldTransform() * Vector3d(0, 0, kTipOffset); }
+Vector3d Arm::tip() const { return hand->getWorldTransform() * tip_offset; }
 
 Eigen::Matrix<double, 3, kJoints> Arm::tip_jacobian() const {
-  return skel->getLinearJacobian(hand, Vector3d(0, 0, kTipOffset));
+  const dart::math::LinearJacobian full = skel->getLinearJacobian(hand, tip_offset);
+  Eigen::Matrix<double, 3, kJoints> j;
+  for (int k = 0; k < kJoints; ++k) j.col(k) = full.col(static_cast<Eigen::Index>(dofs[static_cast<std::size_t>(k)]));
+  return j;
+}
+
+Arm wam_arm() {
+  static std::mutex mutex;
+  static SkeletonPtr prototype;  // the URDF and its meshes, loaded once
+  Arm a{Arm::Empty{}};
+  {
+    std::lock_guard<std::mutex> lock(mutex);
+    if (!prototype) {
+      const auto wam = find_wam();
+      require<IoError>(wam.has_value(), "wam_arm: the Barrett WAM's URDF is not installed (Debian's dart-doc: "
+                                        "/usr/share/doc/dart/data/urdf/wam, or $PPRL_DART_DATA/urdf/wam)");
+      prototype = load_urdf(wam->urdf, wam->packages);
+    }
+    a.skel = prototype->cloneSkeleton();  // shares the mesh shapes
+  }
+  a.skel->getRootJoint()->setTransformFromParentBodyNode(translation(-0.22, -0.14, 0.0));  // joint 1 at x = y = 0
+  a.hand = a.skel->getBodyNode("/wam7");
+  require<IoError>(a.hand != nullptr && a.skel->getNumDofs() == 7, "wam_arm: the WAM's URDF has no /wam7 or not 7 DoFs");
+  a.dofs = {0, 1, 3, 5};  // joints 1, 2, 4, 6
+  for (std::size_t i = 0; i < a.skel->getNumJoints(); ++i) {
+    auto* j = a.skel->getJoint(i);
+    if (j->getNumDofs() != 1) continue;
+    j->setActuatorType(dart::dynamics::Joint::SERVO);
+    j->setLimitEnforcement(true);
+    j->setForceLowerLimit(0, -200.0);
+    j->setForceUpperLimit(0, 200.0);
+    // an action is a fraction of kMaxSpeed on every robot (the URDF caps joints 1 and 2 at 0.75 rad/s)
+    j->setVelocityLowerLimit(0, -kMaxSpeed);
+    j->setVelocityUpperLimit(0, kMaxSpeed);
+  }
+  for (int k = 0; k < kJoints; ++k) {
+    const auto* dof = a.skel->getDof(a.dofs[static_cast<std::size_t>(k)]);
+    a.lo[static_cast<std::size_t>(k)] = dof->getPositionLowerLimit();
+    a.hi[static_cast<std::size_t>(k)] = dof->getPositionUpperLimit();
+  }
+  a.start_lo = {-0.3, 0.3, 1.2, 0.2};
+  a.start_hi = {0.3, 0.7, 1.8, 0.8};
+  a.home = Eigen::VectorXd::Zero(7);
+  a.tip_offset = Vector3d(0, 0, 0.06);
+  a.visual_geometry = true;
+  return a;
 }
 
 double Arm::hand_pitch() const {
@@ -358,12 +406,16 @@ struct DartEnv::Impl {
     world->setGravity(Vector3d(0, 0, -9.81));
     world->setTimeStep(opt.physics_dt);
     world->getConstraintSolver()->setCollisionDetector(dart::collision::BulletCollisionDetector::create());
-    arm = Arm();
+    arm = task->make_arm();
     world->addSkeleton(arm.skel);
     world->addSkeleton(static_box("floor", {2.0, 2.0, 0.02}, {0.3, 0.0, -0.01}, {0.6, 0.6, 0.6}));
     Stage s = stage();
     task->build(s, variation);
-    for (std::size_t i = 0; i < world->getNumSkeletons(); ++i) scene.add(world->getSkeleton(i));
+    for (std::size_t i = 0; i < world->getNumSkeletons(); ++i) {
+      const auto& skel = world->getSkeleton(i);
+      scene.add(skel, skel == arm.skel && arm.visual_geometry ? SensingScene::Geometry::visual
+                                                              : SensingScene::Geometry::collision);
+    }
     Intrinsics k;
     k.width = opt.camera_width;
     k.height = opt.camera_height;
@@ -425,10 +477,11 @@ struct DartEnv::Impl {
     const Eigen::VectorXd q = arm.skel->getPositions(), dq = arm.skel->getVelocities();
     const Vector3d tip = arm.skel->getRootBodyNode()->getWorldTransform().inverse() * arm.tip();
     for (int k = 0; k < kJoints; ++k) {
-      require<SimulationError>(std::isfinite(q[k]) && std::isfinite(dq[k]), "DartEnv: joint ", k,
+      const auto d = static_cast<Eigen::Index>(arm.dofs[static_cast<std::size_t>(k)]);
+      require<SimulationError>(std::isfinite(q[d]) && std::isfinite(dq[d]), "DartEnv: joint ", k,
                               " of the arm is not finite (the simulation diverged)");
-      o.state[static_cast<std::size_t>(k)] = static_cast<float>(q[k] / M_PI);
-      o.state[static_cast<std::size_t>(kJoints + k)] = static_cast<float>(dq[k] / kMaxSpeed);
+      o.state[static_cast<std::size_t>(k)] = static_cast<float>(q[d] / M_PI);
+      o.state[static_cast<std::size_t>(kJoints + k)] = static_cast<float>(dq[d] / kMaxSpeed);
     }
     for (int c = 0; c < 3; ++c) o.state[static_cast<std::size_t>(2 * kJoints + c)] = static_cast<float>(tip[c]);
     return o;
@@ -442,10 +495,11 @@ struct DartEnv::Impl {
     variation = Variation{opt.geometry, pick, task->variation(opt.geometry, pick)};
     build();
     steps = 0;
-    Eigen::VectorXd q(kJoints);
-    q << rng.uniform(-0.3, 0.3), rng.uniform(0.1, 0.5), rng.uniform(1.0, 1.5), rng.uniform(0.4, 0.9);
+    Eigen::VectorXd q = arm.home;  // the driven joints drawn in order, the others at home
+    for (std::size_t k = 0; k < kJoints; ++k)
+      q[static_cast<Eigen::Index>(arm.dofs[k])] = rng.uniform(arm.start_lo[k], arm.start_hi[k]);
     arm.skel->setPositions(q);
-    arm.skel->setVelocities(Eigen::VectorXd::Zero(kJoints));
+    arm.skel->setVelocities(Eigen::VectorXd::Zero(q.size()));
     Stage s = stage();
     task->reset(s, variation, rng);
     jitter_cameras();
@@ -461,13 +515,17 @@ struct DartEnv::Impl {
       cmd[k] = std::clamp(static_cast<double>(action[static_cast<std::size_t>(k)]), -1.0, 1.0) * kMaxSpeed;
     }
     const int n = std::max(1, static_cast<int>(std::lround(opt.control_dt / opt.physics_dt)));
+    const auto dofs = static_cast<Eigen::Index>(arm.skel->getNumDofs());
     for (int i = 0; i < n; ++i) {
       const Eigen::VectorXd q = arm.skel->getPositions();
-      Eigen::VectorXd c = cmd;
-      for (int k = 0; k < kJoints; ++k)  // stop at the joint limits instead of pushing into them
-        if ((q[k] <= arm.lo[static_cast<std::size_t>(k)] && c[k] < 0) ||
-            (q[k] >= arm.hi[static_cast<std::size_t>(k)] && c[k] > 0))
-          c[k] = 0;
+      Eigen::VectorXd c = Eigen::VectorXd::Zero(dofs);  // the joints not driven: held still
+      for (int k = 0; k < kJoints; ++k) {  // stop at the joint limits instead of pushing into them
+        const auto d = static_cast<Eigen::Index>(arm.dofs[static_cast<std::size_t>(k)]);
+        c[d] = cmd[k];
+        if ((q[d] <= arm.lo[static_cast<std::size_t>(k)] && c[d] < 0) ||
+            (q[d] >= arm.hi[static_cast<std::size_t>(k)] && c[d] > 0))
+          c[d] = 0;
+      }
       arm.skel->setCommands(c);
       world->step(false);
     }
@@ -519,17 +577,17 @@ void DartEnv::set_target(const Vec3& p) {
 std::array<double, kJoints> DartEnv::joint_positions() const {
   const Eigen::VectorXd q = impl_->arm.skel->getPositions();
   std::array<double, kJoints> out{};
-  for (int k = 0; k < kJoints; ++k) out[static_cast<std::size_t>(k)] = q[k];
+  for (std::size_t k = 0; k < kJoints; ++k) out[k] = q[static_cast<Eigen::Index>(impl_->arm.dofs[k])];
   return out;
 }
 void DartEnv::set_joint_positions(const std::array<double, kJoints>& q) {
-  Eigen::VectorXd v(kJoints);
-  for (int k = 0; k < kJoints; ++k) {
-    require(std::isfinite(q[static_cast<std::size_t>(k)]), "DartEnv::set_joint_positions: joint ", k, " is not finite");
-    v[k] = q[static_cast<std::size_t>(k)];
+  Eigen::VectorXd v = impl_->arm.skel->getPositions();
+  for (std::size_t k = 0; k < kJoints; ++k) {
+    require(std::isfinite(q[k]), "DartEnv::set_joint_positions: joint ", k, " is not finite");
+    v[static_cast<Eigen::Index>(impl_->arm.dofs[k])] = q[k];
   }
   impl_->arm.skel->setPositions(v);
-  impl_->arm.skel->setVelocities(Eigen::VectorXd::Zero(kJoints));
+  impl_->arm.skel->setVelocities(Eigen::VectorXd::Zero(v.size()));
 }
 DartEnv::Vec3 DartEnv::box_position() const {
   BodyNode* box = impl_->world ? impl_->task->box() : nullptr;

@@ -14,6 +14,8 @@
 //   push         push a box (size and mass vary per episode) into a goal region on the floor (tasks/push.cpp)
 //   open_drawer  pull a drawer of a procedurally generated cabinet open by half its travel; a camera rides on
 //                the arm's turret                                                          (tasks/open_drawer.cpp)
+//   reach_wam    Reach on the 7-DoF Barrett WAM of DART's data, seen through its visual meshes; 4 of its joints
+//                take the actions (task_api.hpp wam_arm)                                    (tasks/reach_wam.cpp)
 // Each has a scripted solver (DartEnv::scripted_action) that reads the simulator's true state.
 #include <array>
 #include <cstdint>

@@ -987,7 +987,10 @@ SolverRun run_solver(EnvOptions o, int episodes, std::uint64_t first, Change&& c
             break;
           }
           case Task::open_drawer: CHECK(env.progress() >= 0.5); break;
-          default: break;
+          default:  // reach_wam
+            CHECK(std::string(task_name(o.task)) == "reach_wam");
+            CHECK(dist(env.fingertip(), env.target()) <= 0.03);
+            break;
         }
         CHECK(r.terminated);
       }
@@ -1075,4 +1078,44 @@ TEST_CASE("tasks: a task type of one's own runs through DartEnv (the example of 
   // the same task and seed: the same episode
   DartEnv a(o, std::make_unique<TaskModel<TouchPostTask>>()), b(o, std::make_unique<TaskModel<TouchPostTask>>());
   CHECK(a.reset(5).cloud.values() == b.reset(5).cloud.values());
+}
+
+TEST_CASE("solver: reach_wam, the scripted solver succeeds in >= 90 % of held-out episodes") {
+  REQUIRE_MESSAGE(find_wam().has_value(), "the WAM URDF of DART's data (Debian dart-doc) is not installed");
+  solver_case(parse_task("reach_wam"));
+}
+
+TEST_CASE("reach_wam: the WAM's joints 1, 2, 4 and 6 take the actions, and the camera sees its visual meshes") {
+  REQUIRE_MESSAGE(find_wam().has_value(), "the WAM URDF of DART's data (Debian dart-doc) is not installed");
+  CHECK(parse_task("wam") == parse_task("reach_wam"));
+  CHECK(static_cast<int>(parse_task("reach_wam")) >= 3);  // registered after the Task enum's three
+  EnvOptions o;
+  o.task = parse_task("reach_wam");
+  o.camera_width = o.camera_height = 32;
+  DartEnv env(o), twin(o);
+  const auto a = env.reset(4), b = twin.reset(4);
+  CHECK(a.cloud.values() == b.cloud.values());
+  // the raw points on the arm carry the URDF's material colour (its visual meshes; the collision hulls are grey)
+  int on_arm = 0;
+  const auto& raw = env.raw_points();
+  for (std::size_t i = 0; i + 5 < raw.size(); i += 6)
+    if ((Eigen::Vector3f(raw[i + 3], raw[i + 4], raw[i + 5]) - Eigen::Vector3f(0.792157f, 0.819608f, 0.933333f))
+            .norm() < 1e-5f)
+      ++on_arm;
+  MESSAGE(on_arm << " of " << raw.size() / 6 << " camera points on the WAM");
+  CHECK(on_arm > 50);
+  // one step of 0.1 s at full speed on each driven joint in turn moves that joint by 0.15 rad and no other
+  for (int k = 0; k < kJoints; ++k) {
+    CAPTURE(k);
+    env.reset(4);
+    const auto q0 = env.joint_positions();
+    std::array<float, kJoints> act{};
+    act[static_cast<std::size_t>(k)] = 1.0f;
+    const auto r = env.step(act);
+    const auto q1 = env.joint_positions();
+    for (int j = 0; j < kJoints; ++j)
+      CHECK(q1[static_cast<std::size_t>(j)] - q0[static_cast<std::size_t>(j)] ==
+            doctest::Approx(j == k ? 0.15 : 0.0).epsilon(0.02).scale(1.0));
+    CHECK(r.observation.state[static_cast<std::size_t>(k)] == doctest::Approx(q1[static_cast<std::size_t>(k)] / M_PI));
+  }
 }
