@@ -286,6 +286,15 @@ Arm wam_arm() {
       require<IoError>(wam.has_value(), "wam_arm: the Barrett WAM's URDF is not installed (Debian's dart-doc: "
                                         "/usr/share/doc/dart/data/urdf/wam, or $PPRL_DART_DATA/urdf/wam)");
       prototype = load_urdf(wam->urdf, wam->packages);
+      // the clones share the mesh shapes, whose bounding box and volume DART computes lazily (mutable caches):
+      // compute them here, once, so that environments on several threads only read them
+      for (std::size_t i = 0; i < prototype->getNumBodyNodes(); ++i) {
+        BodyNode* body = prototype->getBodyNode(i);
+        for (std::size_t j = 0; j < body->getNumShapeNodes(); ++j) {
+          (void)body->getShapeNode(j)->getShape()->getBoundingBox();
+          (void)body->getShapeNode(j)->getShape()->getVolume();
+        }
+      }
     }
     a.skel = prototype->cloneSkeleton();  // shares the mesh shapes
   }
