@@ -4,7 +4,7 @@
 // learning-curve plot (curve.svg), and a final evaluation: success rate and mean return with 95 % bootstrap
 // confidence intervals over deterministic episodes.
 //
-//   train [--task reach|push|open_drawer] [--encoder pprl|aux|pointnet] [--steps N] [--seed S] [--out DIR]
+//   train [--task reach|push|open_drawer|reach_wam|...] [--encoder pprl|aux|pointnet] [--steps N] [--seed S] [--out DIR]
 //         [--resume] [--envs N] [--camera PIXELS] [--max-points N] [--frame world|base|camera] [--warmup N]
 //         [--eval-episodes N] [--eval-every N] [--checkpoint-every N] [--threads N] [--shards N] [--quiet]
 //         [--batch N] [--overlap]
@@ -59,8 +59,8 @@ bool leader() { return world_rank(g_world) == 0; }
 Args parse(int argc, char** argv) {
   Args a;
   CLI::App app{"Trains SAC with a point-cloud encoder on a DART task (examples/dart).", "train"};
-  app.add_option("--task", a.task, "reach, push or open_drawer")
-      ->check(CLI::IsMember({"reach", "push", "open_drawer", "drawer"}));
+  app.add_option("--task", a.task, "a registered task: reach, push, open_drawer, reach_wam, ...")
+      ->check(CLI::IsMember(task_names(true)));
   app.add_option("--encoder", a.encoder, "pprl, aux (PPRL+Aux) or pointnet")
       ->check(CLI::IsMember({"pprl", "aux", "pointnet"}));
   app.add_option("--steps", a.steps, "environment steps (default: the task's budget)")->check(CLI::Range(0, 1000000000));

@@ -45,7 +45,7 @@ decltype(auto) with_encoder(const std::string& name, F&& f) {
 }
 
 /// Scene points kept per observation: 128, or 192 for open_drawer (its thin handle must survive subsampling).
-inline int default_max_points(Task t) { return t == Task::open_drawer ? 192 : 128; }
+inline int default_max_points(Task t) { return task_info(t).max_points; }
 
 /// SAC settings for the tasks: learning rates 1e-3 (actor, critics, alpha), tau 0.005, the task's discount,
 /// alpha from 1 toward -|A|, and each update's batch in 8 shards (whole clouds per thread; the same numbers on
