@@ -3,7 +3,8 @@
 // uniform in [-1, 1]; --policy zero: every joint held still; --policy scripted: the task's scripted solver, which
 // reads the simulator's true state, DartEnv::scripted_action: the upper baseline).
 //
-// Each run is evaluated on its own episodes: they are seeded from the run's seed (its run.conf; for a baseline,
+// Each run is evaluated on its own episodes: they are seeded from the run's seed (the run.* metadata of its
+// policy.safetensors; for a baseline,
 // --seed S gives runs S, S + 1, ...) through rl::evaluation_seed, apart from every training episode and from the
 // other runs', and apart between the two geometry sets. Per run it prints the success rate with its 95 % Wilson
 // interval over the run's episodes and the mean return with a 95 % percentile-bootstrap interval; across runs,
@@ -32,18 +33,31 @@ using namespace pprl::dart_env;
 
 namespace {
 
+// The run's settings: the run.* metadata that train writes into policy.safetensors (older runs: run.conf's
+// key=value lines); "source" names where they came from.
 std::map<std::string, std::string> read_conf(const std::filesystem::path& dir) {
-  const auto path = dir / "run.conf";
-  std::ifstream f(path);
-  require<IoError>(f.good(), "cannot read ", path.string(), " (is ", dir.string(), " a run of train?)");
   std::map<std::string, std::string> kv;
-  std::string line;
-  while (std::getline(f, line)) {
-    const auto eq = line.find('=');
-    if (eq != std::string::npos) kv[line.substr(0, eq)] = line.substr(eq + 1);
+  const auto policy = dir / "policy.safetensors";
+  if (std::filesystem::exists(policy)) {
+    const auto st = io::SafeTensors::load(policy);
+    for (const auto& [k, v] : st.metadata())
+      if (k.rfind("run.", 0) == 0) kv[k.substr(4)] = v;
+    if (!kv.empty()) kv["source"] = policy.string() + " (metadata)";
+  }
+  if (kv.empty()) {
+    const auto path = dir / "run.conf";
+    std::ifstream f(path);
+    require<IoError>(f.good(), "cannot read the run's settings: ", policy.string(), " has no run.* metadata and ",
+                     path.string(), " cannot be read (is ", dir.string(), " a run of train?)");
+    std::string line;
+    while (std::getline(f, line)) {
+      const auto eq = line.find('=');
+      if (eq != std::string::npos) kv[line.substr(0, eq)] = line.substr(eq + 1);
+    }
+    kv["source"] = path.string();
   }
   for (const char* key : {"task", "encoder", "camera", "max_points", "seed"})
-    require<IoError>(kv.count(key), path.string(), " has no '", key, "'");
+    require<IoError>(kv.count(key), kv.at("source"), " has no '", key, "'");
   return kv;
 }
 
@@ -173,7 +187,7 @@ int main(int argc, char** argv) try {
       const auto conf = read_conf(dir);
       if (task.empty()) task = conf.at("task");
       require(conf.at("task") == task, dir.string(), " is a run of ", conf.at("task"), ", not ", task);
-      const std::uint64_t run_seed = seed_value((dir / "run.conf").string() + " seed", conf.at("seed"));
+      const std::uint64_t run_seed = seed_value(conf.at("source") + " seed", conf.at("seed"));
       EnvOptions opt;
       opt.task = parse_task(conf.at("task"));
       opt.geometry = geometry;

@@ -22,6 +22,7 @@
 #include <cstdlib>
 #include <filesystem>
 #include <fstream>
+#include <map>
 #include <string>
 
 #if defined(_OPENMP)
@@ -103,19 +104,16 @@ Args parse(int argc, char** argv) {
   return a;
 }
 
-// What evaluate needs to rebuild the agent and the environment: key=value lines.
-void write_run_conf(const Args& a, const EnvOptions& o) {
-  const auto path = std::filesystem::path(a.out) / "run.conf";
-  std::ofstream f(path);
-  require<IoError>(f.good(), "cannot write ", path.string());
-  f << "task=" << task_name(o.task) << "\nencoder=" << a.encoder << "\ncamera=" << o.camera_width
-    << "\nmax_points=" << o.max_points << "\nframe=" << frame_name(o.frame) << "\nseed=" << a.seed << "\n";
+// What evaluate needs to rebuild the agent and the environment, in the policy file's metadata (run.*).
+std::map<std::string, std::string> run_settings(const Args& a, const EnvOptions& o) {
+  return {{"run.task", task_name(o.task)},           {"run.encoder", a.encoder},
+          {"run.camera", std::to_string(o.camera_width)}, {"run.max_points", std::to_string(o.max_points)},
+          {"run.frame", frame_name(o.frame)},        {"run.seed", std::to_string(a.seed)}};
 }
 
 template <class Enc, class MakeEnc>
 int run(const Args& a, const EnvOptions& opt, MakeEnc&& make_encoder) {
   std::filesystem::create_directories(a.out);
-  if (leader()) write_run_conf(a, opt);
   TrainerConfig tc = trainer_config(opt.task);
   tc.seed = a.seed;
   tc.eval_csv = a.out + "/eval.csv";
@@ -129,6 +127,7 @@ int run(const Args& a, const EnvOptions& opt, MakeEnc&& make_encoder) {
   if (a.warmup >= 0) tc.warmup_steps = a.warmup;
   if (a.batch > 0) tc.batch_size = a.batch;
   tc.overlap_acting = a.overlap;
+  tc.policy_metadata = run_settings(a, opt);
   const int rank = world_rank(g_world), ranks = world_size(g_world);
   tc.progress = tc.progress && leader();
   std::function<DartEnv()> make_env = [opt] { return DartEnv(opt); };

@@ -122,9 +122,10 @@ inline void check_vector_env_state(std::span<const double> s, std::size_t n, con
 }
 }  // namespace detail
 
-/// Saves the inference policy (encoder + actor) of an agent.
+/// Saves the inference policy (encoder + actor) of an agent, with `extra` metadata beside pprl's own (a program's
+/// settings of the run, for example, so that the file says how to rebuild what it was trained for).
 template <class SacT>
-void save_policy(SacT& sac, const std::filesystem::path& path) {
+void save_policy(SacT& sac, const std::filesystem::path& path, const std::map<std::string, std::string>& extra = {}) {
   TensorArchive ar;
   auto add = [&](const std::string& name, auto& t) {
     using T = typename std::decay_t<decltype(t.value)>::Scalar;
@@ -132,10 +133,12 @@ void save_policy(SacT& sac, const std::filesystem::path& path) {
   };
   sac.for_each_policy_param(add);
   sac.for_each_policy_buffer(add);
-  ar.save(path, {{"format", "pt"},
-                 {"pprl", "policy"},
-                 {"action_dim", std::to_string(SacT::A)},
-                 {"embedding_width", std::to_string(SacT::E)}});
+  std::map<std::string, std::string> meta = extra;
+  meta["format"] = "pt";
+  meta["pprl"] = "policy";
+  meta["action_dim"] = std::to_string(SacT::A);
+  meta["embedding_width"] = std::to_string(SacT::E);
+  ar.save(path, meta);
 }
 
 /// The deployable policy: encoder and actor, acting deterministically (tanh of the mean) or by sampling.

@@ -25,6 +25,7 @@
 #include <filesystem>
 #include <fstream>
 #include <functional>
+#include <map>
 #include <memory>
 #include <optional>
 #include <span>
@@ -72,6 +73,8 @@ struct TrainerConfig {
   /// reproducible, and resumable bit-identically (a checkpoint first does the updates owed and refreshes the
   /// copy). false (the default): the synchronous loop.
   bool overlap_acting = false;
+  /// Written into the policy file's metadata at each checkpoint (a program's settings of the run).
+  std::map<std::string, std::string> policy_metadata;
   std::int64_t actor_refresh_every = 1;
   int actor_threads = 1;
   std::uint64_t seed = 0;              ///< environment episodes are seeded from it; acting noise too
@@ -415,7 +418,8 @@ class Trainer {
     if (config.overlap_acting) settle();
     std::filesystem::create_directories(config.checkpoint_dir);
     save_state(std::filesystem::path(config.checkpoint_dir) / "training_state.safetensors");
-    if (leader()) save_policy(agent, std::filesystem::path(config.checkpoint_dir) / "policy.safetensors");
+    if (leader())
+      save_policy(agent, std::filesystem::path(config.checkpoint_dir) / "policy.safetensors", config.policy_metadata);
   }
 
   /// The file of rank r's training state beside rank 0's `path` (rank 0: path itself; rank r: the same name with
