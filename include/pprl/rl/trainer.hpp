@@ -205,7 +205,6 @@ class Trainer {
  private:
   // the synchronous loop: act, step, store, then the updates this step owes
   void loop(nn::Mat<float>& actions, std::int64_t share) {
-    const auto N = static_cast<std::int64_t>(envs.size());
     while (env_steps < config.total_steps) {
       auto t0 = Clock::now();
       obs_.assign(current_observations());
@@ -216,27 +215,27 @@ class Trainer {
       lap(t0, timing_.acting);
       const auto& results = envs.step(actions);
       lap(t0, timing_.environment);
-      replay.add(actions, results, [&](int e) -> const Obs& { return envs.final_observation(static_cast<std::size_t>(e)); });
-      lap(t0, timing_.replay);
-      const std::int64_t before = env_steps;
-      env_steps += N * ranks_;
-      for (const auto& ep : envs.episodes()) {
-        recent_.push_back(ep);
-        if (recent_.size() > 20) recent_.pop_front();
-        ++episodes_;
-      }
-      if (env_steps > config.warmup_steps) {
-        debt_ += config.updates_per_step * static_cast<double>(N * ranks_);
-        while (debt_ >= 1.0) {
-          replay.sample(share, batch_);
-          lap(t0, timing_.replay);
-          accumulate(agent.update(batch_));
-          lap(t0, timing_.updates);
-          debt_ -= 1.0;
-        }
-      }
+      const std::int64_t before = store_step(actions, results, t0);
+      pay_updates(share, t0);
       after_step(before, t0);
     }
+  }
+
+  // a step's transitions into the replay, the step and episode counts, and the updates it owes (debt_); returns
+  // the step count before it
+  std::int64_t store_step(const nn::Mat<float>& actions, const std::vector<StepResult<Obs>>& results,
+                          Clock::time_point& t0) {
+    replay.add(actions, results, [&](int e) -> const Obs& { return envs.final_observation(static_cast<std::size_t>(e)); });
+    lap(t0, timing_.replay);
+    const std::int64_t before = env_steps, steps = static_cast<std::int64_t>(envs.size()) * ranks_;
+    env_steps += steps;
+    for (const auto& ep : envs.episodes()) {
+      recent_.push_back(ep);
+      if (recent_.size() > 20) recent_.pop_front();
+      ++episodes_;
+    }
+    if (env_steps > config.warmup_steps) debt_ += config.updates_per_step * static_cast<double>(steps);
+    return before;
   }
 
   // what follows a step in either loop: logs, the replicas' check, evaluations, checkpoints, progress
@@ -302,7 +301,6 @@ class Trainer {
 
   // acting beside the learner (TrainerConfig::overlap_acting)
   void loop_overlapped(nn::Mat<float>& actions, std::int64_t share) {
-    const auto N = static_cast<std::int64_t>(envs.size());
     if (!acting_ || resumed_since_refresh_) refresh_acting();
     resumed_since_refresh_ = false;
     while (env_steps < config.total_steps) {
@@ -338,16 +336,7 @@ class Trainer {
       timing_.acting += acting;
       timing_.environment += environment;
       if (failed) std::rethrow_exception(failed);
-      replay.add(actions, *results, [&](int e) -> const Obs& { return envs.final_observation(static_cast<std::size_t>(e)); });
-      lap(t0, timing_.replay);
-      const std::int64_t before = env_steps;
-      env_steps += N * ranks_;
-      for (const auto& ep : envs.episodes()) {
-        recent_.push_back(ep);
-        if (recent_.size() > 20) recent_.pop_front();
-        ++episodes_;
-      }
-      if (env_steps > config.warmup_steps) debt_ += config.updates_per_step * static_cast<double>(N * ranks_);
+      const std::int64_t before = store_step(actions, *results, t0);
       if (agent.updates - refreshed_at_ >= config.actor_refresh_every) refresh_acting();
       after_step(before, t0);
     }
