@@ -15,7 +15,9 @@
 // allocations on the OpenMP workers are counted, not only the main thread's.
 //
 // Under AddressSanitizer (scripts/test.sh builds the tests with -fsanitize=address,undefined) the sanitizer owns
-// malloc and operator new: nothing is replaced there and the counting checks are skipped (the passes still run).
+// malloc and operator new: nothing is replaced there and the counting checks are skipped. The passes still run,
+// once each (reps), for the sanitizer to see them, and without the spinning load, which only serves the counts
+// (it took 330 of the sanitizer stage's 400 s from the tests beside it).
 #include <doctest/doctest.h>
 
 #include <atomic>
@@ -90,9 +92,20 @@ long allocations_in(F&& f) {
 /// Keeps every core busy while it lives: one spinning thread per hardware thread, so that the OpenMP workers
 /// are descheduled at arbitrary points and the work items of a dynamic schedule land on threads in ever other
 /// orders (what a loaded machine does). The threads are started and joined outside the counted windows.
+/// How many times a pass repeats: n where the allocations are counted, once under AddressSanitizer.
+constexpr int reps(int n) {
+#if defined(PPRL_TEST_ASAN)
+  (void)n;
+  return 1;
+#else
+  return n;
+#endif
+}
+
 class BusyCores {
  public:
   BusyCores() {
+#if !defined(PPRL_TEST_ASAN)  // nothing is counted there: no load needed
     const unsigned n = std::max(2u, std::thread::hardware_concurrency());
     for (unsigned i = 0; i < n; ++i)
       threads_.emplace_back([this] {
@@ -100,6 +113,7 @@ class BusyCores {
         while (!stop_.load(std::memory_order_relaxed)) x = x * 6364136223846793005ull + 1;
         sink_.fetch_add(x, std::memory_order_relaxed);
       });
+#endif
   }
   BusyCores(const BusyCores&) = delete;
   BusyCores& operator=(const BusyCores&) = delete;
@@ -256,9 +270,9 @@ void check_encoder_steady_state(PaperEncoder& enc, const char* team) {
   // acting: one cloud of 800 points (50 patches), eval mode, no cache
   const auto one = test::make_uniform_batch<6>({800}, 3);
   nn::Mat<float> state1 = nn::Mat<float>::Constant(1, 47, 0.25f), out1(1, 768);
-  for (int i = 0; i < 3; ++i) enc.forward(one.view(), state1, out1, nn::Mode::eval);
+  for (int i = 0; i < reps(3); ++i) enc.forward(one.view(), state1, out1, nn::Mode::eval);
   const long acting = allocations_in([&] {
-    for (int i = 0; i < 5; ++i) enc.forward(one.view(), state1, out1, nn::Mode::eval);
+    for (int i = 0; i < reps(5); ++i) enc.forward(one.view(), state1, out1, nn::Mode::eval);
   });
   check_zero(acting, "batch-1 eval forward");
   CHECK(out1.allFinite());
@@ -274,9 +288,9 @@ void check_encoder_steady_state(PaperEncoder& enc, const char* team) {
     enc.forward(batch.view(), state8, out8, nn::Mode::train, &cache);
     enc.backward(dout, cache);
   };
-  for (int i = 0; i < 2; ++i) step(a);
+  for (int i = 0; i < reps(2); ++i) step(a);
   const long learning = allocations_in([&] {
-    for (int i = 0; i < 2; ++i) step(a);
+    for (int i = 0; i < reps(2); ++i) step(a);
     step(b);
     step(a);
   });
@@ -308,7 +322,7 @@ TEST_CASE("a frozen encoder (packed weights) acts without allocating after its f
   nn::Mat<float> state = nn::Mat<float>::Constant(1, 47, 0.25f), out(1, 768);
   for (int i = 0; i < 2; ++i) frozen.forward(one.view(), state, out, nn::Mode::eval);  // the first packs
   check_zero(allocations_in([&] {
-               for (int i = 0; i < 5; ++i) frozen.forward(one.view(), state, out, nn::Mode::eval);
+               for (int i = 0; i < reps(5); ++i) frozen.forward(one.view(), state, out, nn::Mode::eval);
              }),
              "frozen batch-1 eval forward");
   CHECK(out.allFinite());
@@ -338,7 +352,7 @@ TEST_CASE("a PPRL+Aux training step allocates nothing after the first, on a busy
     step(a);
     step(b);
     // repeated: under load, each round deals the Chamfer groups and the attention heads to the threads anew
-    for (int round = 0; round < 4; ++round) {
+    for (int round = 0; round < reps(4); ++round) {
       CAPTURE(round);
       const long n = allocations_in([&] {
         step(a);
@@ -407,7 +421,7 @@ TEST_CASE("the encoder's sharded passes (SacConfig::shards) allocate nothing aft
     INFO("OpenMP team: ", team);
     pass(a);
     pass(b);
-    for (int round = 0; round < 3; ++round) {
+    for (int round = 0; round < reps(3); ++round) {
       CAPTURE(round);
       const long n = allocations_in([&] {
         pass(a);
