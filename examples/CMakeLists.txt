@@ -21,14 +21,3 @@ if(NOT PPRL_DART STREQUAL "OFF")
     message(STATUS "pprl: DART 6.12 not found, the DART examples are not built (scripts/setup.sh --with-dart)")
   endif()
 endif()
-
-# train over MPI ranks (mpirun -np R train ...) when PPRL_WITH_MPI is on
-if(TARGET train AND TARGET pprl::mpi)
-  target_link_libraries(train PRIVATE pprl::mpi)
-endif()
-# SAC updates over MPI ranks (mpirun -np R bench_mpi ...): the DART agents' types, no DART
-if(TARGET pprl::mpi AND TARGET pprl_dart AND PPRL_BUILD_BENCHMARKS)
-  find_package(benchmark REQUIRED)
-  add_executable(bench_mpi bench_mpi.cpp)
-  target_link_libraries(bench_mpi PRIVATE pprl_dart pprl::mpi benchmark::benchmark pprl_build_flags)
-endif()

@@ -24,10 +24,15 @@ target_link_libraries(pprl_dart PUBLIC pprl::pprl PNG::PNG
                       PRIVATE dart dart-collision-bullet dart-utils-urdf embree pprl_dart_flags)
 target_compile_features(pprl_dart PUBLIC cxx_std_20)
 
+# The programs: train, evaluate, look (they include no DART header: native flags).
 foreach(prog train evaluate look)
-  add_executable(${prog} ../${prog}.cpp)
+  add_executable(${prog} ${prog}.cpp)
   target_link_libraries(${prog} PRIVATE pprl_dart pprl_build_flags)
 endforeach()
+# train over MPI ranks (mpirun -np R train ...) when PPRL_WITH_MPI is on
+if(TARGET pprl::mpi)
+  target_link_libraries(train PRIVATE pprl::mpi)
+endif()
 
 if(PPRL_BUILD_TESTS)
   find_package(doctest REQUIRED)
@@ -45,4 +50,11 @@ if(PPRL_BUILD_BENCHMARKS)
   # the agents' update alone (includes no DART header: native flags)
   add_executable(bench_agents bench_agents.cpp)
   target_link_libraries(bench_agents PRIVATE pprl_dart benchmark::benchmark pprl_build_flags)
+  # SAC updates over MPI ranks (mpirun -np R bench_mpi ...): the DART agents' types, no DART. Built where it
+  # always was, build/<dir>/examples/bench_mpi (scripts/bench_mpi.sh).
+  if(TARGET pprl::mpi)
+    add_executable(bench_mpi bench_mpi.cpp)
+    target_link_libraries(bench_mpi PRIVATE pprl_dart pprl::mpi benchmark::benchmark pprl_build_flags)
+    set_target_properties(bench_mpi PROPERTIES RUNTIME_OUTPUT_DIRECTORY ${CMAKE_CURRENT_BINARY_DIR}/..)
+  endif()
 endif()

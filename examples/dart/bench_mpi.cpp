@@ -18,8 +18,8 @@
 
 #include <CLI/CLI.hpp>
 
-#include "../bench/agent_batches.hpp"
-#include "../bench/cpu_info.hpp"
+#include "../../bench/agent_batches.hpp"
+#include "../../bench/cpu_info.hpp"
 #include "agents.hpp"
 #include "pprl/mpi/mpi.hpp"
 
