@@ -2,6 +2,7 @@
 
 #include <algorithm>
 #include <atomic>
+#include <limits>
 #include <numeric>
 #include <set>
 #include <stdexcept>
@@ -55,6 +56,33 @@ TEST_CASE("Rng shuffle is a permutation") {
   CHECK(!std::is_sorted(v.begin(), v.end()));
   std::sort(v.begin(), v.end());
   for (int i = 0; i < 100; ++i) CHECK(v[i] == i);
+}
+
+TEST_CASE("Rng::State: a saved state continues the stream, through its packed numbers too; bad states are refused") {
+  pprl::Rng a(5);
+  (void)a.normal();  // a cached normal draw is part of the state
+  const pprl::Rng::State st = a.state();
+  CHECK(st.has_spare);
+  pprl::Rng b(99), c(98);
+  b.set_state(st);
+  c.set_state(pprl::Rng::State::unpack(st.pack()));
+  CHECK(c.state() == st);
+  for (int i = 0; i < 5; ++i) {
+    const double x = a.normal();
+    CHECK(b.normal() == x);
+    CHECK(c.normal() == x);
+  }
+  auto packed = st.pack();
+  packed[5] = 2;  // the flag
+  CHECK_THROWS_WITH_AS(b.set_state(pprl::Rng::State::unpack(packed)), doctest::Contains("flag"), pprl::InvalidArgument);
+  pprl::Rng::State zero = st;
+  zero.words = {0, 0, 0, 0};
+  CHECK_FALSE(zero.valid());
+  CHECK_THROWS_WITH_AS(b.set_state(zero), doctest::Contains("all zero"), pprl::InvalidArgument);
+  pprl::Rng::State nan = st;
+  nan.spare = std::numeric_limits<double>::quiet_NaN();
+  CHECK_THROWS_WITH_AS(b.set_state(nan), doctest::Contains("not finite"), pprl::InvalidArgument);
+  CHECK(b.state() == c.state());  // refused states change nothing
 }
 
 TEST_CASE("require throws the named type with the streamed message") {

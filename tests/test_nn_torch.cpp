@@ -303,6 +303,22 @@ TEST_CASE("Adam matches torch.optim.Adam for three steps, with and without weigh
   }
 }
 
+TEST_CASE("Sgd matches torch.optim.SGD with momentum and weight decay for three steps") {
+  const auto st = fixture("sgd_momentum");
+  OneParam m;
+  m.p = Param<float>::vector(10);
+  m.p.value = row_tensor(st, "param");
+  Sgd<float> sgd(std::stod(st.metadata().at("lr")), std::stod(st.metadata().at("momentum")),
+                 std::stod(st.metadata().at("weight_decay")));
+  for (int s = 1; s <= 3; ++s) {
+    m.p.grad = row_tensor(st, "grad_step" + std::to_string(s));
+    sgd.step(m);
+    PPRL_CHECK_CLOSE(m.p.value, row_tensor(st, "param_step" + std::to_string(s)), 1e-6);
+  }
+  CHECK(sgd.steps() == 3);
+  PPRL_CHECK_CLOSE(sgd.slot(0)[0], row_tensor(st, "momentum_buffer_step3"), tol);
+}
+
 struct ThreeParams {
   Param<float> a = Param<float>::vector(5), b = Param<float>::matrix(3, 4), c = Param<float>::vector(7);
   template <class F>

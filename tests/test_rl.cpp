@@ -5,6 +5,8 @@
 // parameters and BatchNorm buffers, the policy file, bootstrap intervals, and that a short run learns.
 #include <doctest/doctest.h>
 
+#include <filesystem>
+#include <fstream>
 #include <limits>
 #include <set>
 #include "temp_path.hpp"
@@ -80,14 +82,9 @@ struct MeanCloudEncoder {
 // TD target held fixed as under torch.no_grad.
 template <class S, class BatchT, class Module>
 void check_critic_gradient(S& sac, const BatchT& b, Module& module) {
-  Mat<double> y(b.size(), 1);
-  sac.td_target(b, y);
-  sac.critic_forward(b);
-  sac.critic_backward(b, y);
-  auto critic_loss = [&]() {
-    sac.critic_forward(b);
-    return sac.critic_loss(y);
-  };
+  const Mat<double> y = sac.td_target(b);
+  sac.critic_gradients(b, y);
+  auto critic_loss = [&]() { return sac.critic_loss(b, y); };
   module.for_each_param([&](const std::string& name, auto& p) {
     INFO(name);
     const Mat<double> g = p.grad;
@@ -238,8 +235,7 @@ TEST_CASE("SAC: the TD target on a hand-made batch") {
   Mat<double> emb_next = b.next_obs.states.cast<double>(), params(3, 4), a_next(3, 2), lp_next(3, 1);
   sac.actor.forward(emb_next, params, nn::Mode::train);
   TanhGaussian<2, double>::sample(params, copy, a_next, lp_next);
-  Mat<double> y(3, 1);
-  sac.td_target(b, y);
+  const Mat<double> y = sac.td_target(b);
   CHECK(y(0, 0) == doctest::Approx(1.0 + 0.9 * (3.0 - 0.5 * lp_next(0, 0))));
   CHECK(y(1, 0) == doctest::Approx(-2.0));  // terminal: the reward alone
   CHECK(y(2, 0) == doctest::Approx(0.5 + 0.9 * (3.0 - 0.5 * lp_next(2, 0))));
@@ -251,20 +247,19 @@ TEST_CASE("SAC: critic and actor gradients by finite differences; the actor step
   Rng data(7);
   const auto b = state_batch(data, 5);
   check_critic_gradient(sac, b, sac.q1);
-  Mat<double> y(5, 1);
-  sac.td_target(b, y);
-  sac.critic_forward(b);
-  sac.critic_backward(b, y);  // the critics' gradients of this target, which the actor's backward must keep
+  const Mat<double> y = sac.td_target(b);
+  // the critics' gradients of this target, which the actor's backward must keep
+  const auto pass = sac.critic_gradients(b, y);
+  CHECK(pass.loss == doctest::Approx(sac.critic_loss(b, y)).epsilon(1e-12));
   // the actor loss in the actor's parameters, the noise replayed from a copy of the generator
-  const Mat<double> emb = sac.embedding();
+  const Mat<double> emb = pass.embedding;
   const Rng start = sac.rng;
   const auto q_before = snapshot(sac.q1);
   sac.actor_loss(emb, true);
   // the critics' gradients are the critic step's, untouched by the actor's backward
   std::vector<Mat<double>> critic_grads;
   sac.q1.for_each_param([&](const std::string&, auto& p) { critic_grads.push_back(p.grad); });
-  sac.critic_forward(b);
-  sac.critic_backward(b, y);
+  sac.critic_gradients(b, y);
   std::size_t i = 0;
   sac.q1.for_each_param([&](const std::string&, auto& p) { CHECK((p.grad - critic_grads[i++]).norm() == 0.0); });
   sac.rng = start;
@@ -315,8 +310,7 @@ TEST_CASE("SAC: the encoder learns from the critic loss only, by finite differen
   b.truncated = Mat<float>::Zero(3, 1);
   check_critic_gradient(sac, b, sac.encoder);
   const auto enc_before = snapshot(sac.encoder);
-  sac.critic_forward(b);
-  sac.actor_step(sac.embedding());
+  sac.actor_step(sac.critic_gradients(b, sac.td_target(b)).embedding);
   CHECK(snapshot(sac.encoder) == enc_before);
 }
 
@@ -525,3 +519,85 @@ TEST_CASE("a damaged pendulum state is refused before anything changes") {
   cs[5] = std::numeric_limits<double>::infinity();  // the camera pose
   CHECK_THROWS_AS(c.load_state(cs), IoError);
 }
+
+namespace {
+// counts what the loop tells its observers
+template <class TrainerT>
+struct CountingObserver : TrainingObserver<TrainerT> {
+  int starts = 0, ends = 0;
+  std::int64_t updates = 0, steps = 0, last_step = -1;
+  std::vector<std::int64_t> evaluated;
+  void on_start(TrainerT&) override { ++starts; }
+  void on_update(TrainerT&, const UpdateInfo&) override { ++updates; }
+  void on_step(TrainerT& t, std::int64_t before) override {
+    CHECK(t.env_steps > before);
+    ++steps;
+    last_step = t.env_steps;
+  }
+  void on_evaluation(TrainerT& t, const EvalResult& r) override {
+    CHECK(r.returns.size() == 2);
+    evaluated.push_back(t.env_steps);
+  }
+  void on_end(TrainerT&) override { ++ends; }
+};
+}  // namespace
+
+TEST_CASE("Trainer: an added observer sees every update, step and evaluation; the CSV files follow the columns' table") {
+  Rng init(2);
+  using S = Sac<StateEncoder<3>, 1, MlpHead<nn::ReLU, 16>, MlpHead<nn::ReLU, 16>>;
+  S sac(SacConfig{}, StateEncoder<3>{}, init, 1);
+  VectorEnv<Pendulum> venv(std::vector<Pendulum>(2));
+  ReplayBuffer<0, 3, 1> replay(1000, 2, 1 << 20, 3);
+  TrainerConfig tc;
+  tc.total_steps = 300;
+  tc.warmup_steps = 100;
+  tc.updates_per_step = 0.5;
+  tc.batch_size = 16;
+  tc.eval_every = 100;
+  tc.eval_episodes = 2;
+  tc.log_every = 50;
+  tc.progress = false;
+  const auto dir = test::unique_temp_path("observers");
+  std::filesystem::create_directories(dir);
+  tc.eval_csv = (dir / "eval.csv").string();
+  tc.loss_csv = (dir / "losses.csv").string();
+  using T = Trainer<S, Pendulum, ReplayBuffer<0, 3, 1>>;
+  T trainer(tc, sac, venv, replay, [] { return Pendulum(); });
+  CountingObserver<T> seen;
+  trainer.add_observer(seen);
+  trainer.run();
+  CHECK(seen.starts == 1);
+  CHECK(seen.ends == 1);
+  CHECK(seen.steps == 150);  // two environments: two steps per loop step
+  CHECK(seen.last_step == 300);
+  CHECK(seen.updates == sac.updates);
+  CHECK(sac.updates == 100);  // 0.5 per step after the 100 warm-up steps
+  CHECK(seen.evaluated == std::vector<std::int64_t>{100, 200, 300});  // none more at the end: 300 was evaluated
+  // the files: the table's header, a row per evaluation and per log_every steps, read back by column name
+  const auto ev = read_csv_columns<EvalRow>(dir / "eval.csv", {"env_steps", "episodes", "updates"});
+  CHECK(ev[0] == std::vector<double>{100, 200, 300});
+  CHECK(ev[1] == std::vector<double>{2, 2, 2});
+  CHECK(ev[2] == std::vector<double>{0, 50, 100});
+  const auto loss = read_csv_columns<LossRow>(dir / "losses.csv", {"env_steps", "critic_loss"});
+  CHECK(loss[0] == std::vector<double>{50, 100, 150, 200, 250, 300});
+  CHECK(loss[1][0] == 0.0);  // no update yet in the warm-up
+  CHECK(loss[1][5] > 0.0);
+  std::ifstream f(dir / "losses.csv");
+  std::string header;
+  std::getline(f, header);
+  CHECK(header + "\n" == csv_header<LossRow>());
+  CHECK(header.rfind("env_steps,updates,critic_loss,", 0) == 0);
+  // a reader asks only for what the table has, and a file of the other table is refused naming its header
+  CHECK_THROWS_WITH_AS(read_csv_columns<EvalRow>(dir / "eval.csv", {"no_such_column"}), doctest::Contains("no_such_column"),
+                       InvalidArgument);
+  CHECK_THROWS_WITH_AS(read_csv_columns<EvalRow>(dir / "losses.csv", {"env_steps"}), doctest::Contains("the header is"),
+                       IoError);
+  std::filesystem::remove_all(dir);
+}
+
+// what the loop needs of its parts, as concepts: the library's agents and modules model them, a type without a
+// part does not
+static_assert(TrainableAgent<DSac> && TrainableAgent<Sac<DPointNet, 2, DHead, DHead, nn::Sgd<float>>>);
+static_assert(nn::CachedModule<DHead::Net<double, 3, 2>> && nn::StochasticModule<DPointNet> && RlEncoder<DPointNet>);
+static_assert(nn::Optimizer<nn::Adam<double>> && !nn::Optimizer<int>);
+static_assert(!nn::Module<Rng> && !TrainableAgent<DHead::Net<double, 3, 2>>);

@@ -32,7 +32,8 @@ namespace fs = std::filesystem;
 
 fs::path temp_path(const std::string& name) { return test::unique_temp_path("ckpt_" + name); }
 
-// Every value of the agent's training state, flattened in visiting order (parameters, buffers, Adam moments).
+// Every value of the agent's training state, flattened in visiting order (parameters, buffers, the optimisers'
+// per-parameter state and steps).
 template <class S>
 std::vector<double> flatten(S& sac) {
   std::vector<double> out;
@@ -42,10 +43,9 @@ std::vector<double> flatten(S& sac) {
   sac.for_each_param(add);
   sac.for_each_buffer(add);
   sac.for_each_optimizer([&](const std::string&, auto& opt, auto&&) {
-    for (const auto& m : opt.first_moments())
-      for (Eigen::Index i = 0; i < m.size(); ++i) out.push_back(static_cast<double>(m.data()[i]));
-    for (const auto& m : opt.second_moments())
-      for (Eigen::Index i = 0; i < m.size(); ++i) out.push_back(static_cast<double>(m.data()[i]));
+    for (std::size_t k = 0; k < std::decay_t<decltype(opt)>::slot_names.size(); ++k)
+      for (const auto& m : opt.slot(k))
+        for (Eigen::Index i = 0; i < m.size(); ++i) out.push_back(static_cast<double>(m.data()[i]));
     out.push_back(static_cast<double>(opt.steps()));
   });
   return out;
@@ -54,13 +54,19 @@ std::vector<double> flatten(S& sac) {
 using StateSac = Sac<StateEncoder<3>, 1, MlpHead<nn::ReLU, 32, 32>, MlpHead<nn::ReLU, 32, 32>>;
 using StateReplay = ReplayBuffer<0, 3, 1>;
 
-struct StateRun {
+template <class S = StateSac>
+struct StateRunOf {
   Rng init{3};
-  StateSac sac{SacConfig{}, StateEncoder<3>{}, init, 5};
+  S sac{sac_config(), StateEncoder<3>{}, init, 5};
   VectorEnv<Pendulum> envs{std::vector<Pendulum>(2)};
   StateReplay replay{4000, 2, std::size_t(1) << 24, 9};
-  Trainer<StateSac, Pendulum, StateReplay> trainer;
-  explicit StateRun(std::int64_t steps) : trainer(config(steps), sac, envs, replay, [] { return Pendulum(); }) {}
+  Trainer<S, Pendulum, StateReplay> trainer;
+  explicit StateRunOf(std::int64_t steps) : trainer(config(steps), sac, envs, replay, [] { return Pendulum(); }) {}
+  static SacConfig sac_config() {
+    SacConfig c;
+    c.momentum = 0.9;  // nn::Sgd's (Adam has none)
+    return c;
+  }
   static TrainerConfig config(std::int64_t steps) {
     TrainerConfig tc;
     tc.total_steps = steps;
@@ -75,6 +81,7 @@ struct StateRun {
     return tc;
   }
 };
+using StateRun = StateRunOf<>;
 
 // PPRL+Aux on the point-cloud pendulum, tiny widths: random FPS starts, dropout 0.1, random masks.
 using TinyPatch = encoder::PointPatchEncoder<encoder::FarthestPointSampler<encoder::Ratio<1, 8>, encoder::RandomStart>,
@@ -120,6 +127,40 @@ TEST_CASE("checkpoint: N steps, save, load, M steps is bit-identical to N + M st
   StateRun fresh(0);
   CHECK(flatten(fresh.sac) != flatten(whole.sac));
   fs::remove(path);
+}
+
+TEST_CASE("the optimiser is Sac's template parameter: an agent with nn::Sgd (momentum) resumes bit-identically") {
+  using SgdSac = Sac<StateEncoder<3>, 1, MlpHead<nn::ReLU, 32, 32>, MlpHead<nn::ReLU, 32, 32>, nn::Sgd<float>>;
+  const auto path = temp_path("sgd.safetensors");
+  StateRunOf<SgdSac> whole(500);
+  whole.trainer.run();
+  {
+    StateRunOf<SgdSac> first(300);
+    first.trainer.run();
+    first.trainer.save_state(path);
+    const auto st = io::SafeTensors::load(path);
+    CHECK(st.contains("critic_opt.momentum_buffer.q1.lins.0.weight"));
+    CHECK_FALSE(st.contains("critic_opt.exp_avg.q1.lins.0.weight"));
+  }
+  StateRunOf<SgdSac> second(500);
+  second.trainer.load_state(path);
+  second.trainer.run();
+  CHECK(second.sac.updates == whole.sac.updates);
+  CHECK(flatten(second.sac) == flatten(whole.sac));
+  StateRunOf<SgdSac> fresh(0);
+  CHECK(flatten(fresh.sac) != flatten(whole.sac));
+  // an Adam agent's file is not an Sgd agent's: refused, nothing changes
+  const auto adam_path = temp_path("adam_for_sgd.safetensors");
+  {
+    StateRun adam(300);
+    adam.trainer.run();
+    adam.trainer.save_state(adam_path);
+  }
+  const auto before = flatten(second.sac);
+  CHECK_THROWS_WITH_AS(second.trainer.load_state(adam_path), doctest::Contains("momentum_buffer"), IoError);
+  CHECK(flatten(second.sac) == before);
+  fs::remove(path);
+  fs::remove(adam_path);
 }
 
 TEST_CASE("checkpoint: bit-identical resume with PPRL+Aux (FPS starts, dropout, masks, BatchNorm statistics)") {
@@ -239,7 +280,11 @@ TEST_CASE("checkpoint: a child killed in the middle of a save leaves the previou
     const auto st = io::SafeTensors::load(path);
     const auto steps = std::stoll(st.metadata().at("env_steps"));
     CHECK((steps == 0 || (steps >= 1000 && steps <= 1000 + attempt)));
-    CHECK(fs::file_size(path) == good_size);
+    // whole: the same tensors, and the data after the header as long as theirs (the header's length varies with
+    // the step count in the metadata and its padding)
+    CHECK(st.names() == good.names());
+    const auto diff = static_cast<long long>(fs::file_size(path)) - static_cast<long long>(good_size);
+    CHECK(std::llabs(diff) <= 16);
     if (steps == 0) ++interrupted;
     // temporary files of interrupted saves are left beside it, never in its place
   }
@@ -455,11 +500,11 @@ TEST_CASE("checkpoint: a damaged training state is refused naming the tensor, an
   // the trainer's counters
   refuse("a debt of several updates", "'trainer.debt'", [&](const fs::path& p) { poke<double>(p, "trainer.debt", 0, 3.0); });
   refuse("a non-finite debt", "'trainer.debt'", [&](const fs::path& p) { poke<double>(p, "trainer.debt", 0, nan); });
-  refuse("negative steps", "'trainer.counters' entry 0", [&](const fs::path& p) {
-    poke<std::int64_t>(p, "trainer.counters", 0, -1);
+  refuse("negative steps", "'trainer.env_steps'", [&](const fs::path& p) {
+    poke<std::int64_t>(p, "trainer.env_steps", 0, -1);
   });
-  refuse("a started flag of 7", "'trainer.counters' entry 2", [&](const fs::path& p) {
-    poke<std::int64_t>(p, "trainer.counters", 2, 7);
+  refuse("a started flag of 7", "'trainer.started'", [&](const fs::path& p) {
+    poke<std::int64_t>(p, "trainer.started", 0, 7);
   });
   // the agent
   refuse("a non-finite parameter", "'" + first_param + "'", [&](const fs::path& p) { poke<float>(p, first_param, 0, std::nanf("")); });

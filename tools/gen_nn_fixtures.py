@@ -430,6 +430,25 @@ def adam_wd():
 
 
 @case
+def sgd_momentum():
+    # torch.optim.SGD with momentum 0.9 and L2 weight decay 0.01 (no dampening, no Nesterov), 3 steps
+    lr, momentum, wd = 1e-2, 0.9, 0.01
+    p0 = torch.randn(10)
+    grads = [torch.randn(10) for _ in range(3)]
+    p = p0.clone().requires_grad_(True)
+    opt = torch.optim.SGD([p], lr=lr, momentum=momentum, weight_decay=wd, foreach=False)
+    t = {"param": p0}
+    for i, g in enumerate(grads, start=1):
+        t[f"grad_step{i}"] = g.clone()
+    for i, g in enumerate(grads, start=1):
+        p.grad = g.clone()
+        opt.step()
+        t[f"param_step{i}"] = p.detach().clone()
+    t["momentum_buffer_step3"] = opt.state[p]["momentum_buffer"].clone()
+    return t, {"lr": lr, "momentum": momentum, "weight_decay": wd, "steps": 3}
+
+
+@case
 def clip_grad():
     max_norm = 1.5
     shapes = {"g0": (5,), "g1": (3, 4), "g2": (7,)}
@@ -541,6 +560,14 @@ def cross_check(name, t):
             v = b2 * v + (1 - b2) * gr * gr
             mhat, vhat = m / (1 - b1 ** i), v / (1 - b2 ** i)
             p = p - lr * mhat / (np.sqrt(vhat) + eps)
+            dev = max(dev, np.abs(p - g(f"param_step{i}")).max())
+        return dev
+    elif name == "sgd_momentum":
+        p, buf, dev = g("param"), None, 0.0
+        for i in (1, 2, 3):
+            gr = g(f"grad_step{i}") + 0.01 * p
+            buf = gr if buf is None else 0.9 * buf + gr
+            p = p - 1e-2 * buf
             dev = max(dev, np.abs(p - g(f"param_step{i}")).max())
         return dev
     elif name == "clip_grad":

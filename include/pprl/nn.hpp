@@ -7,6 +7,7 @@
 #include "pprl/nn/linear.hpp"
 #include "pprl/nn/mlp.hpp"
 #include "pprl/nn/norm.hpp"
+#include "pprl/nn/module.hpp"
 #include "pprl/nn/optim.hpp"
 #include "pprl/nn/pooling.hpp"
 #include "pprl/nn/positional.hpp"

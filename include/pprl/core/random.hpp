@@ -85,23 +85,52 @@ class Rng {
   /// Normal draw with mean and standard deviation.
   double normal(double mean, double stddev) { return mean + stddev * normal(); }
 
-  /// The full generator state (four words, the cached normal draw and its flag as two more words), for
-  /// checkpoints: set_state(state()) continues the stream exactly.
-  std::array<std::uint64_t, 6> state() const {
-    return {s_[0], s_[1], s_[2], s_[3], std::bit_cast<std::uint64_t>(spare_), has_spare_ ? 1u : 0u};
+  /// The full generator state, for checkpoints: set_state(state()) continues the stream exactly. As numbers
+  /// (pack, unpack): the four words, the cached normal draw's bits and its flag, in that order.
+  struct State {
+    std::array<std::uint64_t, 4> words{};  ///< xoshiro256**'s state
+    double spare = 0.0;                    ///< the second value of the last Box-Muller pair
+    bool has_spare = false;                ///< whether the next normal() returns spare
+    static constexpr std::size_t packed_size = 6;
+    std::array<std::uint64_t, packed_size> pack() const {
+      return {words[0], words[1], words[2], words[3], std::bit_cast<std::uint64_t>(spare), has_spare ? 1u : 0u};
+    }
+    /// The state of six packed numbers; the flag is kept as it is (valid() says whether it is 0 or 1).
+    static State unpack(const std::array<std::uint64_t, packed_size>& v) {
+      State st;
+      for (std::size_t i = 0; i < 4; ++i) st.words[i] = v[i];
+      st.spare = std::bit_cast<double>(v[4]);
+      st.has_spare = v[5] != 0;
+      st.flag_ = v[5];
+      return st;
+    }
+    /// What makes a state one state() cannot give (nullptr: none): xoshiro's four words all zero (a fixed point
+    /// that draws only zeros), a flag other than 0 or 1 (from unpack), a cached normal draw that is not finite.
+    const char* invalid_because() const {
+      if ((words[0] | words[1] | words[2] | words[3]) == 0) return "its four words are all zero (it would draw only zeros)";
+      if (flag_ > 1) return "its cached-draw flag is neither 0 nor 1";
+      if (!std::isfinite(spare)) return "its cached normal draw is not finite";
+      return nullptr;
+    }
+    bool valid() const { return invalid_because() == nullptr; }
+    bool operator==(const State& o) const { return pack() == o.pack(); }
+
+   private:
+    std::uint64_t flag_ = 0;  // the packed flag as read
+  };
+  State state() const {
+    State st;
+    for (std::size_t i = 0; i < 4; ++i) st.words[i] = s_[i];
+    st.spare = spare_;
+    st.has_spare = has_spare_;
+    return st;
   }
-  /// Whether a state is one state() can give: xoshiro's four words not all zero (the all-zero state is a fixed
-  /// point that draws only zeros), the flag 0 or 1, the cached normal draw finite.
-  static bool valid_state(const std::array<std::uint64_t, 6>& st) {
-    return (st[0] | st[1] | st[2] | st[3]) != 0 && st[5] <= 1 && std::isfinite(std::bit_cast<double>(st[4]));
-  }
-  /// Restores a state (InvalidArgument if it is not valid_state()).
-  void set_state(const std::array<std::uint64_t, 6>& st) {
-    require(valid_state(st), "Rng::set_state: not a generator state (all-zero words, a flag other than 0 or 1, or "
-            "a non-finite cached draw)");
-    for (int i = 0; i < 4; ++i) s_[i] = st[static_cast<std::size_t>(i)];
-    spare_ = std::bit_cast<double>(st[4]);
-    has_spare_ = st[5] != 0;
+  /// Restores a state (InvalidArgument, saying why, if it is not one state() can give).
+  void set_state(const State& st) {
+    if (const char* why = st.invalid_because()) throw InvalidArgument(detail::cat("Rng::set_state: not a generator state: ", why));
+    for (std::size_t i = 0; i < 4; ++i) s_[i] = st.words[i];
+    spare_ = st.spare;
+    has_spare_ = st.has_spare;
   }
 
   /// Fisher-Yates shuffle of [first, last).

@@ -2,13 +2,24 @@
 // Training utilities over a module's named parameters (anything with for_each_param): Adam with PyTorch's
 // semantics, gradient-norm clipping, zeroing, Polyak averaging and parameter counting. One visitor serves the
 // optimiser, the checkpoint code and the tests.
+#include <array>
 #include <cmath>
+#include <concepts>
+#include <cstdint>
 #include <string>
+#include <string_view>
 #include <vector>
 
+#include "pprl/nn/module.hpp"
 #include "pprl/nn/tensor.hpp"
 
 namespace pprl::nn {
+
+/// The hyperparameters an optimiser is built from (each takes those it has: Adam the betas and eps, Sgd the
+/// momentum; both the learning rate and the weight decay).
+struct OptimizerSettings {
+  double lr = 1e-3, beta1 = 0.9, beta2 = 0.999, eps = 1e-8, momentum = 0.0, weight_decay = 0.0;
+};
 
 /// Sets every gradient of the module to zero.
 template <class Module>
@@ -73,6 +84,8 @@ class Adam {
   Adam() = default;
   explicit Adam(double learning_rate, double b1 = 0.9, double b2 = 0.999, double epsilon = 1e-8, double wd = 0.0)
       : lr(learning_rate), beta1(b1), beta2(b2), eps(epsilon), weight_decay(wd) {}
+  explicit Adam(const OptimizerSettings& s) : Adam(s.lr, s.beta1, s.beta2, s.eps, s.weight_decay) {}
+  using Scalar = T;
 
   /// One update of every parameter of the modules from their accumulated gradients.
   template <class... Modules>
@@ -118,9 +131,90 @@ class Adam {
   std::vector<Mat<T>>& second_moments() { return v_; }
   void set_steps(std::int64_t t) { t_ = t; }
 
+  /// The state kept per parameter, as the checkpoints save it: slot k's values for every parameter in visiting
+  /// order (empty before the first step), under the names PyTorch's Adam gives them; the second moments are
+  /// never negative.
+  static constexpr std::array<std::string_view, 2> slot_names{"exp_avg", "exp_avg_sq"};
+  static constexpr bool slot_non_negative(std::size_t k) { return k == 1; }
+  std::vector<Mat<T>>& slot(std::size_t k) { return k == 0 ? m_ : v_; }
+
  private:
   std::int64_t t_ = 0;
   std::vector<Mat<T>> m_, v_;
 };
+
+/// Stochastic gradient descent with momentum (torch.optim.SGD without dampening or Nesterov): the momentum
+/// buffer starts as the first gradient, then buf = momentum buf + g; p -= lr buf (momentum 0: p -= lr g).
+/// Optional L2 weight decay added to the gradient.
+template <class T = float>
+class Sgd {
+ public:
+  using Scalar = T;
+  double lr = 1e-3, momentum = 0.0, weight_decay = 0.0;
+
+  Sgd() = default;
+  explicit Sgd(double learning_rate, double mom = 0.0, double wd = 0.0)
+      : lr(learning_rate), momentum(mom), weight_decay(wd) {}
+  explicit Sgd(const OptimizerSettings& s) : Sgd(s.lr, s.momentum, s.weight_decay) {}
+
+  template <class... Modules>
+  void step(Modules&... modules) {
+    std::size_t i = 0;
+    const bool first = t_ == 0;
+    ++t_;
+    auto update = [&](const std::string& name, Param<T>& p) {
+      Mat<T> g = p.grad;
+      if (weight_decay != 0.0) g += static_cast<T>(weight_decay) * p.value;
+      if (momentum != 0.0) {
+        if (i == buf_.size()) buf_.push_back(Mat<T>::Zero(p.value.rows(), p.value.cols()));
+        Mat<T>& b = buf_[i];
+        if (b.rows() != p.value.rows() || b.cols() != p.value.cols())
+          throw ShapeError(pprl::detail::cat("Sgd: parameter '", name, "' changed shape between steps"));
+        if (first)
+          b = g;
+        else
+          b = static_cast<T>(momentum) * b + g;
+        g = b;
+      }
+      ++i;
+      p.value -= static_cast<T>(lr) * g;
+    };
+    (modules.for_each_param(update), ...);
+  }
+  std::int64_t steps() const { return t_; }
+  void set_steps(std::int64_t t) { t_ = t; }
+  static constexpr std::array<std::string_view, 1> slot_names{"momentum_buffer"};
+  static constexpr bool slot_non_negative(std::size_t) { return false; }
+  std::vector<Mat<T>>& slot(std::size_t) { return buf_; }
+
+ private:
+  std::int64_t t_ = 0;
+  std::vector<Mat<T>> buf_;
+};
+
+namespace detail {
+template <class T>
+struct OneParam {  // the smallest module, for the concept below
+  template <class F>
+  void for_each_param(F&&, const std::string& = "");
+  template <class F>
+  void for_each_buffer(F&&, const std::string& = "");
+};
+}  // namespace detail
+
+/// What Sac and the checkpoints need of an optimiser: built from OptimizerSettings, a step over any modules'
+/// accumulated gradients, a step count, and its per-parameter state as named slots (slot k: one matrix per
+/// parameter in visiting order, empty before the first step) that a checkpoint saves and restores.
+template <class O>
+concept Optimizer = std::constructible_from<O, const OptimizerSettings&> && std::copyable<O> &&
+    requires(O& o, const O& co, detail::OneParam<typename O::Scalar>& m, std::size_t k) {
+      o.step(m);
+      { co.steps() } -> std::convertible_to<std::int64_t>;
+      o.set_steps(std::int64_t{});
+      { O::slot_names.size() } -> std::convertible_to<std::size_t>;
+      { O::slot_non_negative(k) } -> std::convertible_to<bool>;
+      { o.slot(k) } -> std::same_as<std::vector<Mat<typename O::Scalar>>&>;
+    };
+static_assert(Optimizer<Adam<float>> && Optimizer<Sgd<double>>);
 
 }  // namespace pprl::nn

@@ -40,7 +40,7 @@ class TensorArchive {
   }
   void add_rng(const std::string& name, const Rng& rng) {
     std::vector<std::int64_t> v;
-    for (auto w : rng.state()) v.push_back(static_cast<std::int64_t>(w));
+    for (auto w : rng.state().pack()) v.push_back(static_cast<std::int64_t>(w));
     add_copy(name, std::move(v));
   }
   /// Writes the file atomically.
@@ -81,20 +81,22 @@ inline std::int64_t read_count(const io::SafeTensors& st, const std::string& nam
   return v;
 }
 inline Rng read_rng(const io::SafeTensors& st, const std::string& name) {
-  require_tensor_of<std::int64_t>(st, name, 6);
+  constexpr std::size_t n = Rng::State::packed_size;
+  require_tensor_of<std::int64_t>(st, name, static_cast<std::int64_t>(n));
   const auto v = st.get<std::int64_t>(name);
-  std::array<std::uint64_t, 6> s{};
-  for (std::size_t i = 0; i < 6; ++i) s[i] = static_cast<std::uint64_t>(v[i]);
+  std::array<std::uint64_t, n> s{};
+  for (std::size_t i = 0; i < n; ++i) s[i] = static_cast<std::uint64_t>(v[i]);
+  const Rng::State state = Rng::State::unpack(s);
   if ((s[0] | s[1] | s[2] | s[3]) == 0)
     throw IoError(pprl::detail::cat(st.source(), ": tensor '", name,
                                     "' holds the all-zero generator state (degenerate: it draws only zeros)"));
   if (s[5] > 1)
     throw IoError(pprl::detail::cat(st.source(), ": tensor '", name, "' entry 5 (the cached-draw flag) is ", v[5],
                                     ", expected 0 or 1"));
-  if (!Rng::valid_state(s))
+  if (!state.valid())
     throw IoError(pprl::detail::cat(st.source(), ": tensor '", name, "' entry 4 (the cached normal draw) is not finite"));
   Rng r;
-  r.set_state(s);
+  r.set_state(state);
   return r;
 }
 /// Checks the layout VectorEnv::save_state writes for n environments: [n, the seed counter's bits, then per
@@ -188,14 +190,14 @@ void archive_agent(SacT& sac, TensorArchive& ar) {
   sac.for_each_buffer(add);
   sac.for_each_rng([&](const std::string& name, Rng& r) { ar.add_rng("rng." + name, r); });
   sac.for_each_optimizer([&](const std::string& oname, auto& opt, auto&& visit) {
+    using O = std::decay_t<decltype(opt)>;
     ar.add_copy<std::int64_t>(oname + ".step", {opt.steps()});
     std::size_t i = 0;
     visit([&](const std::string& pname, auto& p) {
       using T = typename std::decay_t<decltype(p.value)>::Scalar;
-      if (i < opt.first_moments().size()) {
-        ar.add<T>(oname + ".exp_avg." + pname, p.shape, opt.first_moments()[i].data());
-        ar.add<T>(oname + ".exp_avg_sq." + pname, p.shape, opt.second_moments()[i].data());
-      }
+      for (std::size_t k = 0; k < O::slot_names.size(); ++k)  // each slot of the optimiser's per-parameter state
+        if (i < opt.slot(k).size())
+          ar.add<T>(oname + "." + std::string(O::slot_names[k]) + "." + pname, p.shape, opt.slot(k)[i].data());
       ++i;
     });
   });
@@ -203,7 +205,7 @@ void archive_agent(SacT& sac, TensorArchive& ar) {
 }
 
 /// Restores what archive_agent wrote. check_only: verifies names, sizes and values without changing anything
-/// (every value finite, Adam's second moments >= 0, the step and update counts in [0, 2^62], the generators
+/// (every value finite, the optimisers' non-negative slots (Adam's second moments) >= 0, the step and update counts in [0, 2^62], the generators
 /// valid); the restore itself expects a file that passed the check.
 template <class SacT>
 void restore_agent(SacT& sac, const io::SafeTensors& st, bool check_only) {
@@ -229,29 +231,27 @@ void restore_agent(SacT& sac, const io::SafeTensors& st, bool check_only) {
     if (!check_only) r = saved;
   });
   sac.for_each_optimizer([&](const std::string& oname, auto& opt, auto&& visit) {
+    using O = std::decay_t<decltype(opt)>;
+    using T = typename O::Scalar;
     const std::int64_t steps = detail::read_count(st, oname + ".step");
-    using T = typename std::decay_t<decltype(opt.first_moments())>::value_type::Scalar;
-    std::vector<nn::Mat<T>> m, v;
+    std::array<std::vector<nn::Mat<T>>, O::slot_names.size()> slots;
     visit([&](const std::string& pname, auto& p) {
       if (steps == 0) return;
-      const std::string a = oname + ".exp_avg." + pname, b = oname + ".exp_avg_sq." + pname;
-      detail::require_tensor(st, a, p.value.size());
-      detail::require_tensor(st, b, p.value.size());
-      const auto av = st.get<T>(a), bv = st.get<T>(b);
-      if (check_only) {
-        finite(a, av, false);
-        finite(b, bv, true);
-        return;
+      for (std::size_t k = 0; k < O::slot_names.size(); ++k) {
+        const std::string name = oname + "." + std::string(O::slot_names[k]) + "." + pname;
+        detail::require_tensor(st, name, p.value.size());
+        const auto v = st.get<T>(name);
+        if (check_only) {
+          finite(name, v, O::slot_non_negative(k));
+          continue;
+        }
+        nn::Mat<T> m(p.value.rows(), p.value.cols());
+        std::copy(v.begin(), v.end(), m.data());
+        slots[k].push_back(std::move(m));
       }
-      nn::Mat<T> ma(p.value.rows(), p.value.cols()), va(p.value.rows(), p.value.cols());
-      std::copy(av.begin(), av.end(), ma.data());
-      std::copy(bv.begin(), bv.end(), va.data());
-      m.push_back(std::move(ma));
-      v.push_back(std::move(va));
     });
     if (!check_only) {
-      opt.first_moments() = std::move(m);
-      opt.second_moments() = std::move(v);
+      for (std::size_t k = 0; k < O::slot_names.size(); ++k) opt.slot(k) = std::move(slots[k]);
       opt.set_steps(steps);
     }
   });

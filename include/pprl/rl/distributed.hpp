@@ -37,7 +37,7 @@ std::uint64_t replica_hash(SacT& sac) {
     bytes(b.value.data(), sizeof(T) * static_cast<std::size_t>(b.value.size()));
   });
   sac.for_each_rng([&](const std::string&, Rng& r) {
-    const auto st = r.state();
+    const auto st = r.state().pack();
     bytes(st.data(), sizeof st);
   });
   bytes(&sac.updates, sizeof sac.updates);

@@ -13,13 +13,15 @@
 #include "pprl/aux/reconstruction.hpp"
 #include "pprl/encoder/encoder.hpp"
 #include "pprl/encoder/pointnet.hpp"
+#include "pprl/nn/module.hpp"
 #include "pprl/rl/environment.hpp"
 
 namespace pprl::rl {
 
 /// What SAC needs of an encoder.
 template <class E>
-concept RlEncoder = requires(E e, const ObsBatch<E::cloud_width, E::state_dim>& obs, nn::Mat<typename E::T>& out,
+concept RlEncoder = nn::StochasticModule<E> && nn::CachedModule<E> &&
+                    requires(E e, const ObsBatch<E::cloud_width, E::state_dim>& obs, nn::Mat<typename E::T>& out,
                              typename E::Cache& cache) {
   { E::output_width } -> std::convertible_to<int>;
   { E::has_aux } -> std::convertible_to<bool>;

@@ -516,8 +516,7 @@ class ReplayBuffer {
         }
       }
     }
-    if (!Rng::valid_state(s.rng.state()))
-      fail("rng", "holds an invalid generator state (all-zero words, a flag other than 0 or 1, or a non-finite spare)");
+    if (const char* why = s.rng.state().invalid_because()) fail("rng", "holds an invalid generator state: ", why);
   }
   /// Exchanges the buffer's contents with saved ones that check() accepted (the previous contents end up in s,
   /// so that a restore can be undone).

@@ -54,6 +54,7 @@ struct SacConfig {
   bool learn_alpha = true;
   double target_entropy = std::numeric_limits<double>::quiet_NaN();  ///< NaN: -action_dim
   double max_grad_norm = 1e8;  ///< per module; 0 or infinity: no clipping
+  double momentum = 0.0;       ///< for optimisers with momentum (nn::Sgd); Adam has its betas
   double aux_coeff = 1.0;      ///< scales the reconstruction loss (its 0.5 / 0.1 weights are in the loss policy)
   /// Parts the batch of an update is cut into (the last ones a row shorter when it does not divide), each run
   /// whole through the networks on one thread of the default team with the gradients summed over the parts in
@@ -61,6 +62,11 @@ struct SacConfig {
   /// product and pass cut among the threads instead. The result depends on the number of parts (the order of
   /// the sums) but not on the number of threads; more parts than rows run as many parts as rows.
   int shards = 1;
+
+  /// The settings of an optimiser with this learning rate.
+  nn::OptimizerSettings optimizer(double lr) const {
+    return nn::OptimizerSettings{lr, adam_beta1, adam_beta2, adam_eps, momentum, 0.0};
+  }
 
   void validate() const {
     require(gamma >= 0.0 && gamma <= 1.0, "SacConfig: gamma must be in [0, 1], got ", gamma);
@@ -90,10 +96,13 @@ struct LogAlpha {
   void for_each_buffer(F&&, const std::string& = "") {}
 };
 
-/// SAC over observations embedded by EncoderT, with ActionDim actions in [-1, 1].
-template <RlEncoder EncoderT, int ActionDim, class ActorHead = PaperHead, class CriticHead = PaperHead>
+/// SAC over observations embedded by EncoderT, with ActionDim actions in [-1, 1], its three optimisers of type
+/// Optim (nn::Adam, as the reference; nn::Sgd, or any type that satisfies nn::Optimizer).
+template <RlEncoder EncoderT, int ActionDim, class ActorHead = PaperHead, class CriticHead = PaperHead,
+          nn::Optimizer Optim = nn::Adam<typename EncoderT::T>>
 class Sac {
  public:
+  using Optimizer = Optim;
   using Encoder = EncoderT;
   using T = typename EncoderT::T;
   static constexpr int A = ActionDim;
@@ -106,6 +115,8 @@ class Sac {
   using Batch = TransitionBatch<cloud_width, state_dim, A>;
   using CMatMap = nn::CMatMap<T>;
   static_assert(ActionDim > 0, "Sac: ActionDim must be positive");
+  static_assert(std::is_same_v<typename Optim::Scalar, T>, "Sac: the optimiser's scalar differs from the encoder's");
+  static_assert(nn::CachedModule<Actor> && nn::CachedModule<Critic>, "Sac: the heads must be modules with a Cache");
   /// The encoder's BatchNorm synchronisation points in a sharded update; shardable: it can run in shards.
   static constexpr int sync_points = sync_points_v<EncoderT>;
   static constexpr bool shardable = sync_points >= 0;
@@ -115,7 +126,7 @@ class Sac {
   Actor actor;
   Critic q1, q2, q1_target, q2_target;
   LogAlpha<T> log_alpha;
-  nn::Adam<T> critic_opt, actor_opt, alpha_opt;
+  Optim critic_opt, actor_opt, alpha_opt;
   Rng rng;                    ///< the noise of the updates' policy samples
   std::int64_t updates = 0;   ///< updates done
 
@@ -131,9 +142,9 @@ class Sac {
     q1_target = q1;
     q2_target = q2;
     log_alpha.value.value(0, 0) = static_cast<T>(std::log(config.initial_alpha));
-    critic_opt = nn::Adam<T>(config.critic_lr, config.adam_beta1, config.adam_beta2, config.adam_eps);
-    actor_opt = nn::Adam<T>(config.actor_lr, config.adam_beta1, config.adam_beta2, config.adam_eps);
-    alpha_opt = nn::Adam<T>(config.alpha_lr, config.adam_beta1, config.adam_beta2, config.adam_eps);
+    critic_opt = Optim(config.optimizer(config.critic_lr));
+    actor_opt = Optim(config.optimizer(config.actor_lr));
+    alpha_opt = Optim(config.optimizer(config.alpha_lr));
   }
 
   /// Data-parallel training over the ranks of `world` (null or one rank: this process alone). Every rank holds
@@ -167,7 +178,7 @@ class Sac {
       Policy::act(none, noise, mode, fixed_std, actions);
       return;
     }
-    nn::MatMap<T> emb = w_act_emb_.view(B, E), params = w_act_params_.view(B, 2 * A);
+    nn::MatMap<T> emb = acting_.emb.view(B, E), params = acting_.params.view(B, 2 * A);
     encoder.forward(obs, emb, nn::Mode::eval, nullptr);
     actor.forward(emb, params, nn::Mode::eval);
     Policy::act(params, noise, mode, fixed_std, actions);
@@ -187,18 +198,19 @@ class Sac {
     }
     UpdateInfo info;
     info.alpha = alpha();
-    nn::MatMap<T> y = w_y_.view(B, 1);
+    Scratch& w = ws_;
+    nn::MatMap<T> y = w.target.y.view(B, 1);
     // the target first: its two forwards on s' use the cache that the critic pass then fills (one set of
     // encoder activations instead of three: at the paper's batch of 512 three do not fit in 24 GB)
-    td_target(batch, y);
-    critic_forward(batch, &info.q_mean);
-    info.critic_loss = critic_loss(y);
-    info.aux_loss = critic_backward(batch, y);
+    td_target_into(batch, w.target, y);
+    critic_forward(batch, w.critic, &info.q_mean);
+    info.critic_loss = critic_loss_of(w.critic, B, y);
+    info.aux_loss = critic_backward(batch, w.critic, B, y);
     clip(q1);
     clip(q2);
     clip(encoder);
     critic_opt.step(q1, q2, encoder);
-    info.actor_loss = actor_step(embedding(), &info.log_prob_mean);
+    info.actor_loss = actor_step(CMatMap(w.critic.emb.data(), B, E), &info.log_prob_mean);
     info.alpha_loss = alpha_step(info.log_prob_mean);
     update_targets();
     return info;
@@ -222,28 +234,28 @@ class Sac {
     // the TD target: the online encoder and the actor on s', the target encoder and target critics on s'
     staged_forward(&Shard::encoder, encoder, /*next=*/true, [&](Shard& sh) {
       const Eigen::Index n = sh.rows;
-      nn::MatMap<T> emb_next = sh.w_emb_next.view(n, E), params = sh.w_params.view(n, 2 * A);
+      nn::MatMap<T> emb_next = sh.ws.target.emb_next.view(n, E), params = sh.ws.target.params.view(n, 2 * A);
       sh.actor.forward(emb_next, params, nn::Mode::train);
-      Policy::sample(params, sh.rng, sh.w_a_next.view(n, A), sh.w_lp_next.view(n, 1), nullptr);
+      Policy::sample(params, sh.rng, sh.ws.target.a_next.view(n, A), sh.ws.target.lp_next.view(n, 1), nullptr);
     });
     staged_forward(&Shard::target_encoder, target_encoder, true, [&](Shard& sh) {
       const Eigen::Index n = sh.rows;
-      nn::MatMap<T> xt = sh.w_xt.view(n, E + A), t1 = sh.w_t1.view(n, 1), t2 = sh.w_t2.view(n, 1);
-      xt.leftCols(E) = sh.w_temb_next.view(n, E);
-      xt.rightCols(A) = sh.w_a_next.view(n, A);
+      nn::MatMap<T> xt = sh.ws.target.xt.view(n, E + A), t1 = sh.ws.target.t1.view(n, 1), t2 = sh.ws.target.t2.view(n, 1);
+      xt.leftCols(E) = sh.ws.target.temb_next.view(n, E);
+      xt.rightCols(A) = sh.ws.target.a_next.view(n, A);
       sh.q1_target.forward(xt, t1, nn::Mode::train);
       sh.q2_target.forward(xt, t2, nn::Mode::train);
-      soft_target(sh.batch, t1, t2, sh.w_lp_next.view(n, 1), alpha_now, gamma, sh.w_y.view(n, 1));
+      soft_target(sh.batch, t1, t2, sh.ws.target.lp_next.view(n, 1), alpha_now, gamma, sh.ws.target.y.view(n, 1));
     });
     // the critic pass on s, its loss and the gradient of the loss in the critics' outputs
     staged_forward(&Shard::encoder, encoder, false, [&](Shard& sh) {
       const Eigen::Index n = sh.rows;
-      nn::MatMap<T> xq = sh.w_xq.view(n, E + A), v1 = sh.w_q1.view(n, 1), v2 = sh.w_q2.view(n, 1);
-      xq.leftCols(E) = sh.w_emb.view(n, E);
+      nn::MatMap<T> xq = sh.ws.critic.xq.view(n, E + A), v1 = sh.ws.critic.q1.view(n, 1), v2 = sh.ws.critic.q2.view(n, 1);
+      xq.leftCols(E) = sh.ws.critic.emb.view(n, E);
       xq.rightCols(A) = sh.batch.actions.template cast<T>();
-      sh.q1.forward(xq, v1, nn::Mode::train, &sh.q1_cache);
-      sh.q2.forward(xq, v2, nn::Mode::train, &sh.q2_cache);
-      const nn::MatMap<T> y = sh.w_y.view(n, 1);
+      sh.q1.forward(xq, v1, nn::Mode::train, &sh.ws.critic.q1_cache);
+      sh.q2.forward(xq, v2, nn::Mode::train, &sh.ws.critic.q2_cache);
+      const nn::MatMap<T> y = sh.ws.target.y.view(n, 1);
       sh.q_sum = static_cast<double>((v1 + v2).sum());
       sh.loss_sum = squared_errors(v1, v2, y);
     });
@@ -277,20 +289,20 @@ class Sac {
       nn::parallel_shards(S, [&](std::int64_t s) {
         Shard& sh = *shards_.v[static_cast<std::size_t>(s)];
         const Eigen::Index n = sh.rows;
-        nn::MatMap<T> demb = sh.w_demb.view(n, E);
+        nn::MatMap<T> demb = sh.ws.critic.demb.view(n, E);
         if (k == 0) {
           nn::zero_grad(sh.encoder);
           nn::zero_grad(sh.q1);
           nn::zero_grad(sh.q2);
-          nn::MatMap<T> d1 = sh.w_d1.view(n, 1), d2 = sh.w_d2.view(n, 1);
-          const nn::MatMap<T> y = sh.w_y.view(n, 1);
-          d1 = (sh.w_q1.view(n, 1) - y) * inv_b;  // d/dQ1 of 0.5 mean (y - Q1)^2 over the whole batch
-          d2 = (sh.w_q2.view(n, 1) - y) * inv_b;
-          const nn::MatMap<T> xq = sh.w_xq.view(n, E + A);
-          nn::MatMap<T> dx1 = sh.w_dx1.view(n, E + A), dx2 = sh.w_dx2.view(n, E + A);
+          nn::MatMap<T> d1 = sh.ws.critic.d1.view(n, 1), d2 = sh.ws.critic.d2.view(n, 1);
+          const nn::MatMap<T> y = sh.ws.target.y.view(n, 1);
+          d1 = (sh.ws.critic.q1.view(n, 1) - y) * inv_b;  // d/dQ1 of 0.5 mean (y - Q1)^2 over the whole batch
+          d2 = (sh.ws.critic.q2.view(n, 1) - y) * inv_b;
+          const nn::MatMap<T> xq = sh.ws.critic.xq.view(n, E + A);
+          nn::MatMap<T> dx1 = sh.ws.critic.dx1.view(n, E + A), dx2 = sh.ws.critic.dx2.view(n, E + A);
           nn::Out<T> dx1o(dx1), dx2o(dx2);
-          sh.q1.backward(xq, d1, sh.q1_cache, &dx1o);
-          sh.q2.backward(xq, d2, sh.q2_cache, &dx2o);
+          sh.q1.backward(xq, d1, sh.ws.critic.q1_cache, &dx1o);
+          sh.q2.backward(xq, d2, sh.ws.critic.q2_cache, &dx2o);
           demb = dx1.leftCols(E) + dx2.leftCols(E);
         }
         sh.encoder.backward_stage(k, demb, sh.enc_cache, k > 0 ? &grad_batch_[stage_slot(k - 1)] : nullptr,
@@ -317,27 +329,27 @@ class Sac {
     nn::parallel_shards(S, [&](std::int64_t s) {
       Shard& sh = *shards_.v[static_cast<std::size_t>(s)];
       const Eigen::Index n = sh.rows;
-      const nn::MatMap<T> emb = sh.w_emb.view(n, E);
-      nn::MatMap<T> params = sh.w_params.view(n, 2 * A), a = sh.w_a.view(n, A), lp = sh.w_lp.view(n, 1);
+      const nn::MatMap<T> emb = sh.ws.critic.emb.view(n, E);
+      nn::MatMap<T> params = sh.ws.actor.params.view(n, 2 * A), a = sh.ws.actor.a.view(n, A), lp = sh.ws.actor.lp.view(n, 1);
       nn::zero_grad(sh.actor);
-      sh.actor.forward(emb, params, nn::Mode::train, &sh.actor_cache);
-      Policy::sample(params, sh.rng, a, lp, &sh.policy_cache);
-      nn::MatMap<T> xa = sh.w_xa.view(n, E + A), v1 = sh.w_qa1.view(n, 1), v2 = sh.w_qa2.view(n, 1);
+      sh.actor.forward(emb, params, nn::Mode::train, &sh.ws.actor.actor_cache);
+      Policy::sample(params, sh.rng, a, lp, &sh.ws.actor.policy_cache);
+      nn::MatMap<T> xa = sh.ws.actor.xa.view(n, E + A), v1 = sh.ws.actor.qa1.view(n, 1), v2 = sh.ws.actor.qa2.view(n, 1);
       xa.leftCols(E) = emb;
       xa.rightCols(A) = a;
-      sh.q1.forward(xa, v1, nn::Mode::train, &sh.qa1_cache);
-      sh.q2.forward(xa, v2, nn::Mode::train, &sh.qa2_cache);
-      nn::MatMap<T> d1 = sh.w_d1.view(n, 1), d2 = sh.w_d2.view(n, 1);
+      sh.q1.forward(xa, v1, nn::Mode::train, &sh.ws.actor.qa1_cache);
+      sh.q2.forward(xa, v2, nn::Mode::train, &sh.ws.actor.qa2_cache);
+      nn::MatMap<T> d1 = sh.ws.actor.d1.view(n, 1), d2 = sh.ws.actor.d2.view(n, 1);
       actor_objective(v1, v2, lp, alpha_now, inv_b, d1, d2, sh.loss_sum, sh.q_sum);
-      nn::MatMap<T> dx1 = sh.w_dx1.view(n, E + A), dx2 = sh.w_dx2.view(n, E + A);
+      nn::MatMap<T> dx1 = sh.ws.actor.dx1.view(n, E + A), dx2 = sh.ws.actor.dx2.view(n, E + A);
       nn::Out<T> dx1o(dx1), dx2o(dx2);
-      sh.q1.backward(xa, d1, sh.qa1_cache, &dx1o, /*param_grads=*/false);
-      sh.q2.backward(xa, d2, sh.qa2_cache, &dx2o, /*param_grads=*/false);
-      nn::MatMap<T> da = sh.w_da.view(n, A), dlp = sh.w_dlp.view(n, 1), dparams = sh.w_dparams.view(n, 2 * A);
+      sh.q1.backward(xa, d1, sh.ws.actor.qa1_cache, &dx1o, /*param_grads=*/false);
+      sh.q2.backward(xa, d2, sh.ws.actor.qa2_cache, &dx2o, /*param_grads=*/false);
+      nn::MatMap<T> da = sh.ws.actor.da.view(n, A), dlp = sh.ws.actor.dlp.view(n, 1), dparams = sh.ws.actor.dparams.view(n, 2 * A);
       da = dx1.rightCols(A) + dx2.rightCols(A);
       dlp.setConstant(alpha_now * inv_b);
-      Policy::backward(sh.policy_cache, da, dlp, dparams);
-      sh.actor.backward(emb, dparams, sh.actor_cache, nullptr);
+      Policy::backward(sh.ws.actor.policy_cache, da, dlp, dparams);
+      sh.actor.backward(emb, dparams, sh.ws.actor.actor_cache, nullptr);
     });
     std::array<double, 2> actor_sums{};  // the loss, log pi
     for (auto& sh : shards_.v) {
@@ -356,67 +368,162 @@ class Sac {
     return info;
   }
 
+  // ---- The update's steps, one by one (tests use them: finite differences of each loss). Each call runs
+  // whole: its forward passes and the backward that uses them, so that no order of calls can mix one pass's
+  // caches with another's.
+
   /// The TD target y = r + gamma (1 - terminated) (min(Q1', Q2')(enc'(s'), a') - alpha log pi(a'|s')), with
   /// a' drawn from the actor on the online encoder's embedding of s' (no gradient; train mode as the reference).
-  void td_target(const Batch& batch, nn::Out<T> y) {
+  nn::Mat<T> td_target(const Batch& batch) {
+    nn::Mat<T> y(batch.size(), 1);
+    td_target_into(batch, ws_.target, y);
+    return y;
+  }
+  /// L_Q = 0.5 mean((y - Q1)^2 + (y - Q2)^2) of the critics on [enc(s) ; a] (train mode) for a target y.
+  double critic_loss(const Batch& batch, nn::In<T> y) {
+    critic_forward(batch, ws_.critic);
+    return critic_loss_of(ws_.critic, batch.size(), y);
+  }
+  /// What critic_gradients measured, and the embedding enc(s) that the actor step takes detached.
+  struct CriticPass {
+    double loss = 0, q_mean = 0, aux_loss = 0;
+    nn::Mat<T> embedding;
+  };
+  /// The critic step's gradients for a target y (set, not accumulated): of L_Q into Q1, Q2 and the encoder,
+  /// plus, with PPRL+Aux, of aux_coeff times the reconstruction loss. No parameter moves.
+  CriticPass critic_gradients(const Batch& batch, nn::In<T> y) {
+    CriticPass out;
+    const Eigen::Index B = batch.size();
+    critic_forward(batch, ws_.critic, &out.q_mean);
+    out.loss = critic_loss_of(ws_.critic, B, y);
+    out.aux_loss = critic_backward(batch, ws_.critic, B, y);
+    out.embedding = CMatMap(ws_.critic.emb.data(), B, E);
+    return out;
+  }
+
+  /// The actor's loss L_pi = mean(alpha log pi(a~|s) - min(Q1, Q2)(s, a~)) on a detached embedding, with a~ drawn
+  /// from rng; with backward, sets the actor's gradients (the critics are frozen: their parameters and
+  /// gradients are left as they were). log_prob_mean receives mean log pi.
+  double actor_loss(nn::In<T> emb, bool backward, double* log_prob_mean = nullptr) {
+    const Eigen::Index B = emb.rows();
+    ActorScratch& w = ws_.actor;
+    const T alpha_now = static_cast<T>(alpha());
+    nn::MatMap<T> params = w.params.view(B, 2 * A), a = w.a.view(B, A), lp = w.lp.view(B, 1);
+    actor.forward(emb, params, nn::Mode::train, &w.actor_cache);
+    Policy::sample(params, rng, a, lp, &w.policy_cache);
+    nn::MatMap<T> xa = w.xa.view(B, E + A);
+    xa.leftCols(E) = emb;
+    xa.rightCols(A) = a;
+    nn::MatMap<T> v1 = w.qa1.view(B, 1), v2 = w.qa2.view(B, 1);
+    q1.forward(xa, v1, nn::Mode::train, &w.qa1_cache);
+    q2.forward(xa, v2, nn::Mode::train, &w.qa2_cache);
+    double la = 0.0, lpm = 0.0;
+    nn::MatMap<T> d1 = w.d1.view(B, 1), d2 = w.d2.view(B, 1);
+    actor_objective(v1, v2, lp, alpha_now, T(1) / static_cast<T>(B), d1, d2, la, lpm);
+    if (log_prob_mean) *log_prob_mean = lpm / static_cast<double>(B);
+    if (backward) {
+      nn::zero_grad(actor);
+      // dQ/da through the frozen critics: input gradients only, their parameter gradients are left as they were
+      nn::MatMap<T> dx1 = w.dx1.view(B, E + A), dx2 = w.dx2.view(B, E + A);
+      nn::Out<T> dx1o(dx1), dx2o(dx2);
+      q1.backward(xa, d1, w.qa1_cache, &dx1o, /*param_grads=*/false);
+      q2.backward(xa, d2, w.qa2_cache, &dx2o, /*param_grads=*/false);
+      nn::MatMap<T> da = w.da.view(B, A), dlp = w.dlp.view(B, 1), dparams = w.dparams.view(B, 2 * A);
+      da = dx1.rightCols(A) + dx2.rightCols(A);
+      dlp.setConstant(alpha_now / static_cast<T>(B));
+      Policy::backward(w.policy_cache, da, dlp, dparams);
+      actor.backward(emb, dparams, w.actor_cache, nullptr);
+    }
+    return la / static_cast<double>(B);
+  }
+  /// The actor step: actor_loss with backward, clipping, one optimiser step of the actor. Returns the loss.
+  double actor_step(nn::In<T> emb, double* log_prob_mean = nullptr) {
+    const double l = actor_loss(emb, true, log_prob_mean);
+    clip(actor);
+    actor_opt.step(actor);
+    return l;
+  }
+
+ private:
+  // The update's scratch, by step (a sharded update's parts have one each): the TD target's, the critic
+  // pass's, the actor step's; and acting's.
+  struct TargetScratch {
+    nn::Workspace<T> emb_next, params, a_next, lp_next, temb_next, xt, t1, t2, y;
+  };
+  struct CriticScratch {
+    nn::Workspace<T> emb, xq, q1, q2, d1, d2, dx1, dx2, demb;
+    typename Critic::Cache q1_cache, q2_cache;
+  };
+  struct ActorScratch {
+    nn::Workspace<T> params, a, lp, xa, qa1, qa2, d1, d2, dx1, dx2, da, dlp, dparams;
+    typename Critic::Cache qa1_cache, qa2_cache;
+    typename Actor::Cache actor_cache;
+    typename Policy::Cache policy_cache;
+  };
+  struct Scratch {
+    TargetScratch target;
+    CriticScratch critic;
+    ActorScratch actor;
+  };
+  struct ActingScratch {
+    nn::Workspace<T> emb, params;
+  };
+
+  // td_target into y, on the whole batch (its forwards on s' keep nothing for a backward: they borrow the
+  // critic pass's encoder cache, as an encoder's activations take several GB at the paper's batch of 512; the
+  // critic pass that follows fills it anew)
+  void td_target_into(const Batch& batch, TargetScratch& w, nn::Out<T> y) {
     const Eigen::Index B = batch.size();
     nn::check_shape(y, B, 1, "Sac::td_target output");
     const T alpha_now = static_cast<T>(alpha());
-    nn::MatMap<T> emb_next = w_emb_next_.view(B, E), params = w_params_next_.view(B, 2 * A);
-    nn::MatMap<T> a_next = w_a_next_.view(B, A), lp_next = w_lp_next_.view(B, 1);
-    // the forwards on s' keep nothing for a backward: they borrow the critic pass's cache (call before
-    // critic_forward), as an encoder's activations take several GB at the paper's batch of 512
+    nn::MatMap<T> emb_next = w.emb_next.view(B, E), params = w.params.view(B, 2 * A);
+    nn::MatMap<T> a_next = w.a_next.view(B, A), lp_next = w.lp_next.view(B, 1);
     encoder.forward(batch.next_obs, emb_next, nn::Mode::train, &enc_cache_);
     actor.forward(emb_next, params, nn::Mode::train);
     Policy::sample(params, rng, a_next, lp_next, nullptr);
-    nn::MatMap<T> temb_next = w_temb_next_.view(B, E);
+    nn::MatMap<T> temb_next = w.temb_next.view(B, E);
     target_encoder.forward(batch.next_obs, temb_next, nn::Mode::train, &enc_cache_);
-    nn::MatMap<T> xt = w_xt_.view(B, E + A);
+    nn::MatMap<T> xt = w.xt.view(B, E + A);
     xt.leftCols(E) = temb_next;
     xt.rightCols(A) = a_next;
-    nn::MatMap<T> t1 = w_t1_.view(B, 1), t2 = w_t2_.view(B, 1);
+    nn::MatMap<T> t1 = w.t1.view(B, 1), t2 = w.t2.view(B, 1);
     q1_target.forward(xt, t1, nn::Mode::train);
     q2_target.forward(xt, t2, nn::Mode::train);
     soft_target(batch, t1, t2, lp_next, alpha_now, static_cast<T>(config.gamma), y);
   }
-
-  /// The critic pass: e = enc(s) in train mode, Q1 and Q2 on [e ; a] (the loss needs the target: see
-  /// critic_loss). q_mean receives mean (Q1 + Q2) / 2.
-  void critic_forward(const Batch& batch, double* q_mean = nullptr) {
+  // the critic pass: e = enc(s) in train mode, Q1 and Q2 on [e ; a]; q_mean receives mean (Q1 + Q2) / 2
+  void critic_forward(const Batch& batch, CriticScratch& w, double* q_mean = nullptr) {
     const Eigen::Index B = batch.size();
-    nn::MatMap<T> emb = w_emb_.view(B, E);
+    nn::MatMap<T> emb = w.emb.view(B, E);
     encoder.forward(batch.obs, emb, nn::Mode::train, &enc_cache_);
-    nn::MatMap<T> xq = w_xq_.view(B, E + A);
+    nn::MatMap<T> xq = w.xq.view(B, E + A);
     xq.leftCols(E) = emb;
     xq.rightCols(A) = batch.actions.template cast<T>();
-    nn::MatMap<T> v1 = w_q1_.view(B, 1), v2 = w_q2_.view(B, 1);
-    q1.forward(xq, v1, nn::Mode::train, &q1_cache_);
-    q2.forward(xq, v2, nn::Mode::train, &q2_cache_);
+    nn::MatMap<T> v1 = w.q1.view(B, 1), v2 = w.q2.view(B, 1);
+    q1.forward(xq, v1, nn::Mode::train, &w.q1_cache);
+    q2.forward(xq, v2, nn::Mode::train, &w.q2_cache);
     if (q_mean) *q_mean = 0.5 * static_cast<double>((v1 + v2).sum()) / static_cast<double>(B);
-    rows_ = B;
   }
-  /// L_Q = 0.5 mean((y - Q1)^2 + (y - Q2)^2) of the last critic_forward.
-  double critic_loss(nn::In<T> y) const {
-    const CMatMap v1(w_q1_.data(), rows_, 1), v2(w_q2_.data(), rows_, 1);
-    return 0.5 * squared_errors(v1, v2, y) / static_cast<double>(rows_);
+  // L_Q of the critic pass in w
+  static double critic_loss_of(const CriticScratch& w, Eigen::Index B, nn::In<T> y) {
+    const CMatMap v1(w.q1.data(), B, 1), v2(w.q2.data(), B, 1);
+    return 0.5 * squared_errors(v1, v2, y) / static_cast<double>(B);
   }
-  /// The critic step's gradients (set, not accumulated): of L_Q into Q1, Q2 and the encoder, plus, with
-  /// PPRL+Aux, of aux_coeff times the reconstruction loss (whose value is returned; 0 otherwise).
-  double critic_backward(const Batch& batch, nn::In<T> y) {
-    const Eigen::Index B = rows_;
+  // the gradients of the critic pass in w (see critic_gradients); returns the reconstruction loss (0 without)
+  double critic_backward(const Batch& batch, CriticScratch& w, Eigen::Index B, nn::In<T> y) {
     nn::zero_grad(encoder);
     nn::zero_grad(q1);
     nn::zero_grad(q2);
-    const CMatMap v1(w_q1_.data(), B, 1), v2(w_q2_.data(), B, 1);
-    nn::MatMap<T> d1 = w_d1_.view(B, 1), d2 = w_d2_.view(B, 1);
+    const CMatMap v1(w.q1.data(), B, 1), v2(w.q2.data(), B, 1);
+    nn::MatMap<T> d1 = w.d1.view(B, 1), d2 = w.d2.view(B, 1);
     d1 = (v1 - y) / static_cast<T>(B);  // d/dQ1 of 0.5 mean (y - Q1)^2
     d2 = (v2 - y) / static_cast<T>(B);
-    const CMatMap xq(w_xq_.data(), B, E + A);
-    nn::MatMap<T> dx1 = w_dx1_.view(B, E + A), dx2 = w_dx2_.view(B, E + A);
+    const CMatMap xq(w.xq.data(), B, E + A);
+    nn::MatMap<T> dx1 = w.dx1.view(B, E + A), dx2 = w.dx2.view(B, E + A);
     nn::Out<T> dx1o(dx1), dx2o(dx2);
-    q1.backward(xq, d1, q1_cache_, &dx1o);
-    q2.backward(xq, d2, q2_cache_, &dx2o);
-    nn::MatMap<T> demb = w_demb_.view(B, E);
+    q1.backward(xq, d1, w.q1_cache, &dx1o);
+    q2.backward(xq, d2, w.q2_cache, &dx2o);
+    nn::MatMap<T> demb = w.demb.view(B, E);
     demb = dx1.leftCols(E) + dx2.leftCols(E);
     double aux_loss = 0.0;
     if constexpr (EncoderT::has_aux) aux_loss = encoder.aux_forward(batch.obs, nn::Mode::train, aux_cache_);
@@ -424,53 +531,8 @@ class Sac {
     if constexpr (EncoderT::has_aux) encoder.aux_backward(aux_cache_, static_cast<T>(config.aux_coeff));
     return aux_loss;
   }
-  /// The embedding of the last critic_forward ([B, E]), which the actor step uses detached.
-  CMatMap embedding() const { return CMatMap(w_emb_.data(), rows_, E); }
-
-  /// The actor's loss L_pi = mean(alpha log pi(a~|s) - min(Q1, Q2)(s, a~)) on a detached embedding, with a~ drawn
-  /// from rng; with backward, sets the actor's gradients (the critics are frozen: their parameters and
-  /// gradients are left as they were). log_prob_mean receives mean log pi.
-  double actor_loss(nn::In<T> emb, bool backward, double* log_prob_mean = nullptr) {
-    const Eigen::Index B = emb.rows();
-    const T alpha_now = static_cast<T>(alpha());
-    nn::MatMap<T> params = w_params_.view(B, 2 * A), a = w_a_.view(B, A), lp = w_lp_.view(B, 1);
-    actor.forward(emb, params, nn::Mode::train, &actor_cache_);
-    Policy::sample(params, rng, a, lp, &policy_cache_);
-    nn::MatMap<T> xa = w_xa_.view(B, E + A);
-    xa.leftCols(E) = emb;
-    xa.rightCols(A) = a;
-    nn::MatMap<T> v1 = w_qa1_.view(B, 1), v2 = w_qa2_.view(B, 1);
-    q1.forward(xa, v1, nn::Mode::train, &qa1_cache_);
-    q2.forward(xa, v2, nn::Mode::train, &qa2_cache_);
-    double la = 0.0, lpm = 0.0;
-    nn::MatMap<T> d1 = w_d1_.view(B, 1), d2 = w_d2_.view(B, 1);
-    actor_objective(v1, v2, lp, alpha_now, T(1) / static_cast<T>(B), d1, d2, la, lpm);
-    if (log_prob_mean) *log_prob_mean = lpm / static_cast<double>(B);
-    if (backward) {
-      nn::zero_grad(actor);
-      // dQ/da through the frozen critics: input gradients only, their parameter gradients are left as they were
-      nn::MatMap<T> dx1 = w_dx1_.view(B, E + A), dx2 = w_dx2_.view(B, E + A);
-      nn::Out<T> dx1o(dx1), dx2o(dx2);
-      q1.backward(xa, d1, qa1_cache_, &dx1o, /*param_grads=*/false);
-      q2.backward(xa, d2, qa2_cache_, &dx2o, /*param_grads=*/false);
-      nn::MatMap<T> da = w_da_.view(B, A), dlp = w_dlp_.view(B, 1), dparams = w_dparams_.view(B, 2 * A);
-      da = dx1.rightCols(A) + dx2.rightCols(A);
-      dlp.setConstant(alpha_now / static_cast<T>(B));
-      Policy::backward(policy_cache_, da, dlp, dparams);
-      actor.backward(emb, dparams, actor_cache_, nullptr);
-    }
-    return la / static_cast<double>(B);
-  }
-  /// The actor step: actor_loss with backward, clipping, one Adam step of the actor. Returns the loss.
-  double actor_step(nn::In<T> emb, double* log_prob_mean = nullptr) {
-    const double l = actor_loss(emb, true, log_prob_mean);
-    clip(actor);
-    actor_opt.step(actor);
-    return l;
-  }
-  /// The temperature step on the actor step's mean log pi: L = -log alpha (mean log pi + target entropy), whose
-  /// gradient in log alpha is -(mean log pi + target entropy). Returns the loss (the step is skipped when alpha is
-  /// not learned).
+  // the temperature step on the actor step's mean log pi: L = -log alpha (mean log pi + target entropy), whose
+  // gradient in log alpha is -(mean log pi + target entropy); returns the loss (no step when alpha is not learned)
   double alpha_step(double log_prob_mean) {
     const double gap = log_prob_mean + target_entropy();
     const double loss = -static_cast<double>(log_alpha.value.value(0, 0)) * gap;
@@ -480,7 +542,7 @@ class Sac {
     }
     return loss;
   }
-  /// Counts the update and blends the targets every target_update_interval updates.
+  // counts the update and blends the targets every target_update_interval updates
   void update_targets() {
     ++updates;
     if (updates % config.target_update_interval == 0) {
@@ -489,6 +551,8 @@ class Sac {
       nn::polyak_update(q2_target, q2, config.tau);
     }
   }
+
+ public:
 
   /// The inference policy (encoder + actor) under the names encoder.* and actor.*.
   template <class F>
@@ -583,15 +647,11 @@ class Sac {
     Eigen::Index rows = 0;
     double q_sum = 0, loss_sum = 0;
     typename EncoderT::Cache enc_cache;
-    typename Critic::Cache q1_cache, q2_cache, qa1_cache, qa2_cache;
-    typename Actor::Cache actor_cache;
-    typename Policy::Cache policy_cache;
-    nn::Workspace<T> w_emb, w_emb_next, w_temb_next, w_params, w_a_next, w_lp_next, w_xt, w_t1, w_t2, w_y, w_xq, w_q1,
-        w_q2, w_d1, w_d2, w_dx1, w_dx2, w_demb, w_a, w_lp, w_xa, w_qa1, w_qa2, w_da, w_dlp, w_dparams;
+    Scratch ws;
     // where each encoder pass writes its embedding
     nn::MatMap<T> out_of(EncoderT Shard::*which, bool next) {
-      if (which == &Shard::target_encoder) return w_temb_next.view(rows, E);
-      return next ? w_emb_next.view(rows, E) : w_emb.view(rows, E);
+      if (which == &Shard::target_encoder) return ws.target.temb_next.view(rows, E);
+      return next ? ws.target.emb_next.view(rows, E) : ws.critic.emb.view(rows, E);
     }
   };
 
@@ -803,7 +863,7 @@ class Sac {
   std::vector<T> flat_;                 // the gradients of an all-reduce
   std::vector<std::uint64_t> shares_;   // every rank's rows
   std::vector<Rng*> stream_rngs_;       // the encoder's generators, and their states, in the reconstruction pass
-  std::vector<std::array<std::uint64_t, 6>> stream_states_;
+  std::vector<Rng::State> stream_states_;
 
   template <class M>
   void clip(M& m) {
@@ -812,13 +872,26 @@ class Sac {
 
   typename EncoderT::Cache enc_cache_;
   [[no_unique_address]] typename AuxCacheOf<EncoderT>::type aux_cache_{};
-  Eigen::Index rows_ = 0;
-  typename Critic::Cache q1_cache_, q2_cache_, qa1_cache_, qa2_cache_;
-  typename Actor::Cache actor_cache_;
-  typename Policy::Cache policy_cache_;
-  nn::Workspace<T> w_emb_, w_xq_, w_q1_, w_q2_, w_y_, w_emb_next_, w_params_next_, w_a_next_, w_lp_next_, w_temb_next_,
-      w_xt_, w_t1_, w_t2_, w_d1_, w_d2_, w_dx1_, w_dx2_, w_demb_, w_params_, w_a_, w_lp_, w_da_, w_dlp_, w_dparams_, w_xa_, w_qa1_, w_qa2_,
-      w_act_emb_, w_act_params_;
+  Scratch ws_;
+  ActingScratch acting_;
 };
+
+/// What the training loop (Trainer) needs of an agent: it acts on a batch of observations, updates on a batch of
+/// transitions (over the ranks of its collective, if any), counts its updates, and is a module whose
+/// parameters, buffers, generators and optimisers are named, so that the loop can checkpoint, fingerprint and
+/// copy it. Sac models it.
+template <class Ag>
+concept TrainableAgent = nn::StochasticModule<Ag> &&
+    requires(Ag& a, const Ag& ca, const typename Ag::Obs& obs, nn::Mat<typename Ag::T>& actions, Rng& rng,
+             const typename Ag::Batch& batch) {
+      typename Ag::Encoder;
+      { Ag::A } -> std::convertible_to<int>;
+      a.act(obs, actions, ActMode::stochastic, rng);
+      { a.update(batch) } -> std::same_as<UpdateInfo>;
+      { ca.collective() } -> std::same_as<Collective*>;
+      { a.updates } -> std::convertible_to<std::int64_t>;
+      a.for_each_optimizer([](const std::string&, auto&, auto&&) {});
+      a.for_each_policy_param([](const std::string&, auto&) {});
+    };
 
 }  // namespace pprl::rl

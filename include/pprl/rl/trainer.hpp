@@ -35,101 +35,23 @@
 #include <vector>
 
 #include "pprl/rl/checkpoint.hpp"
+#include "pprl/rl/observers.hpp"
 #include "pprl/rl/distributed.hpp"
 #include "pprl/rl/evaluation.hpp"
 #include "pprl/rl/replay.hpp"
 
 namespace pprl::rl {
 
-/// The loop's settings (environment steps count every environment's step). The defaults are the reference's
-/// PPRL run (docs/reference.md section 6): 1 M steps, 10,000 warm-up steps acting with a fixed std of 0.75,
-/// batch 512 at a replay ratio of 64 (0.125 updates per step), 100 stochastic evaluation episodes every 20,000
-/// steps. Small tasks set their own (examples/train_pendulum.cpp uses the zoo's Pendulum settings).
-struct TrainerConfig {
-  std::int64_t total_steps = 1000000;  ///< environment steps to train for
-  std::int64_t warmup_steps = 10000;   ///< steps before the first update, acting with warmup_mode
-  ActMode warmup_mode = ActMode::fixed_std;
-  double warmup_std = 0.75;            ///< the std of ActMode::fixed_std
-  std::int64_t batch_size = 512;
-  double updates_per_step = 0.125;     ///< SAC updates per environment step after the warm-up
-  std::int64_t eval_every = 20000;     ///< environment steps between evaluations (0: only at the end)
-  int eval_episodes = 100;
-  bool eval_deterministic = false;     ///< false: sampled actions, as the reference; true: tanh(mean)
-  /// evaluation episodes are seeded eval_seed, eval_seed + 1, ...; 0: evaluation_seed(seed, 0) (environment.hpp:
-  /// apart from the training episodes, and different for every run seed); the same episodes at every evaluation
-  /// of a run, so that its learning curve compares like with like
-  std::uint64_t eval_seed = 0;
-  std::int64_t log_every = 1000;       ///< environment steps per loss-CSV row and plain progress line
-  std::string eval_csv, loss_csv;      ///< empty: no file
-  std::string checkpoint_dir;          ///< empty: no checkpoints
-  std::int64_t checkpoint_every = 0;   ///< environment steps between checkpoints (0: only at the end)
-  bool checkpoint_replay = true;       ///< include the replay buffer (needed for an exact resume)
-  bool progress = true;                ///< print progress (a one-line display on a terminal)
-  /// Acting beside the learner: each loop step's actions and environment steps run on a thread of their own
-  /// (with a copy of the policy, refreshed from the agent every actor_refresh_every updates, and
-  /// actor_threads threads for the policy and the environments) while the learner does the updates that the
-  /// steps before owe, on the transitions up to the step before. The same updates as the synchronous loop, on a
-  /// replay one step behind and a policy up to one refresh behind: another run than the synchronous one, but as
-  /// reproducible, and resumable bit-identically (a checkpoint first does the updates owed and refreshes the
-  /// copy). false (the default): the synchronous loop.
-  bool overlap_acting = false;
-  /// Written into the policy file's metadata at each checkpoint (a program's settings of the run).
-  std::map<std::string, std::string> policy_metadata;
-  std::int64_t actor_refresh_every = 1;
-  int actor_threads = 1;
-  std::uint64_t seed = 0;              ///< environment episodes are seeded from it; acting noise too
-
-  void validate() const {
-    require(total_steps >= 0 && warmup_steps >= 0, "TrainerConfig: step counts must be >= 0");
-    require(batch_size > 0, "TrainerConfig: batch_size must be positive");
-    require(updates_per_step >= 0.0, "TrainerConfig: updates_per_step must be >= 0");
-    require(eval_episodes > 0, "TrainerConfig: eval_episodes must be positive");
-    require(log_every > 0, "TrainerConfig: log_every must be positive");
-    require(actor_refresh_every > 0 && actor_threads > 0, "TrainerConfig: actor_refresh_every and actor_threads must "
-            "be positive");
-  }
-};
-
-/// Where the wall-clock time of a training run went (seconds, this process's run() calls): the policy choosing
-/// actions, the environments' steps (physics and sensing), the replay buffer (storing and sampling), the SAC
-/// updates, the evaluations, the checkpoints, and the rest (logs, progress, the loop itself).
-/// With TrainerConfig::overlap_acting, acting and environment are the actor thread's (beside the updates, not part
-/// of the sum), and waiting is the learner's time waiting for the actor's step.
-struct TimeBreakdown {
-  double acting = 0, environment = 0, replay = 0, updates = 0, evaluation = 0, checkpoints = 0, total = 0;
-  double waiting = 0;
-  bool overlapped = false;
-  double other() const {
-    return total - (overlapped ? waiting : acting + environment) - replay - updates - evaluation - checkpoints;
-  }
-  /// One line per part with its share of the total, as `train` prints it and writes to timing.txt.
-  std::string table() const {
-    std::string out;
-    char buf[128];
-    auto row = [&](const char* name, double t) {
-      std::snprintf(buf, sizeof buf, "%-12s %9.1f s  %5.1f %%\n", name, t, total > 0 ? 100.0 * t / total : 0.0);
-      out += buf;
-    };
-    row(overlapped ? "acting*" : "acting", acting);
-    row(overlapped ? "environment*" : "environment", environment);
-    if (overlapped) row("waiting", waiting);
-    row("replay", replay);
-    row("updates", updates);
-    row("evaluation", evaluation);
-    row("checkpoints", checkpoints);
-    row("other", other());
-    row("total", total);
-    if (overlapped) out += "* on the actor thread, beside the updates\n";
-    return out;
-  }
-};
-
-/// Trains a Sac agent on a VectorEnv of Env, storing transitions in a ReplayT.
-template <class SacT, Environment Env, class ReplayT>
+/// Trains a Sac agent on a VectorEnv of Env, storing transitions in a ReplayT: the core loop (act, step, store,
+/// update) and its observers (observers.hpp: the logs, the replicas' check, the evaluations, the checkpoints, the
+/// progress display, then any added with add_observer).
+template <TrainableAgent SacT, Environment Env, class ReplayT>
 class Trainer {
   using Clock = std::chrono::steady_clock;
 
  public:
+  using Agent = SacT;
+  using Observer = TrainingObserver<Trainer>;
   using Obs = typename Env::Obs;
   static_assert(SacT::A == Env::action_dim, "Trainer: the agent's action dimension differs from the environment's");
   static_assert(SacT::cloud_width == Obs::cloud_width && SacT::state_dim == Obs::state_dim,
@@ -152,7 +74,14 @@ class Trainer {
             replay.num_envs(), " environments, the vector has ", envs.size());
     require(config.batch_size % ranks_ == 0, "Trainer: batch_size ", config.batch_size, " does not divide among ",
             ranks_, " ranks (each takes the same share of the global batch)");
+    observers_ = {&csv_, &replicas_, &evaluation_, &checkpoints_, &console_};
   }
+  // the observers are the trainer's own members: neither copied nor moved
+  Trainer(const Trainer&) = delete;
+  Trainer& operator=(const Trainer&) = delete;
+
+  /// Adds an observer, called after the built-in ones at every hook (on every rank); it must outlive the runs.
+  void add_observer(Observer& o) { observers_.push_back(&o); }
 
   /// With overlap_acting: does the updates owed and refreshes the acting copy, so that the state is the whole
   /// run's (save_state calls it; a resumed run starts from a fresh copy of the agent, as this one goes on).
@@ -169,8 +98,6 @@ class Trainer {
   void run() {
     start_ = Clock::now();
     steps_at_start_ = env_steps;
-    tty_ = config.progress && leader() && isatty(fileno(stdout));
-    if (world_) check_replicas(agent, *world_, pprl::detail::cat("at the start of training (step ", env_steps, ")"));
     if (!started_) {
       // a fresh run, or a resumed one whose environments could not be restored: they start new episodes
       // (seeded past the ones already run)
@@ -181,7 +108,7 @@ class Trainer {
         replay.start(first);
       started_ = true;
     }
-    open_logs();
+    for (Observer* o : observers_) o->on_start(*this);
     const auto N = static_cast<std::int64_t>(envs.size());
     const std::int64_t share = config.batch_size / ranks_;  // this rank's rows of each update's batch
     nn::Mat<float> actions(N, SacT::A);
@@ -192,14 +119,34 @@ class Trainer {
       loop(actions, share);
     }
     auto t0 = Clock::now();
-    if (!last_eval || last_eval_step_ != env_steps) run_evaluation();
-    lap(t0, timing_.evaluation);
-    if (!config.checkpoint_dir.empty()) save_checkpoint();
-    lap(t0, timing_.checkpoints);
+    for (Observer* o : observers_) {
+      o->on_end(*this);
+      lap(t0, o->time_slot() ? timing_.*(o->time_slot()) : scratch_time_);
+    }
     timing_.total += elapsed();
-    show_progress(true);
-    if (tty_) std::printf("\n");
-    std::fflush(stdout);
+  }
+
+  /// For observers: whether this process is rank 0 or alone (it logs and writes the policy), the ranks (null:
+  /// alone), whether the state was loaded from a checkpoint, the step of the last evaluation (-1: none yet),
+  /// the episodes finished, the mean return and success of the last 20 finished episodes (NaN before the
+  /// first), and the seconds and steps per second of this run() call.
+  Collective* world() const { return world_; }
+  bool resumed() const { return resumed_; }
+  std::int64_t evaluated_at() const { return last_eval_step_; }
+  std::int64_t episodes() const { return episodes_; }
+  std::pair<double, double> recent() const {
+    if (recent_.empty()) return {std::nan(""), std::nan("")};
+    double r = 0, s = 0;
+    for (const auto& e : recent_) {
+      r += e.ret;
+      s += e.success ? 1.0 : 0.0;
+    }
+    return {r / static_cast<double>(recent_.size()), s / static_cast<double>(recent_.size())};
+  }
+  double elapsed() const { return std::chrono::duration<double>(Clock::now() - start_).count(); }
+  double steps_per_second() const {
+    const double t = elapsed();
+    return t > 0 ? static_cast<double>(env_steps - steps_at_start_) / t : 0.0;
   }
 
  private:
@@ -238,23 +185,12 @@ class Trainer {
     return before;
   }
 
-  // what follows a step in either loop: logs, the replicas' check, evaluations, checkpoints, progress
+  // what follows a step in either loop: the observers, each one's time counted where it says
   void after_step(std::int64_t before, Clock::time_point& t0) {
-    if (crossed(before, config.log_every)) {
-      log_losses();
-      if (world_) check_replicas(agent, *world_, pprl::detail::cat("at step ", env_steps));
+    for (Observer* o : observers_) {
+      o->on_step(*this, before);
+      lap(t0, o->time_slot() ? timing_.*(o->time_slot()) : scratch_time_);
     }
-    if (config.eval_every > 0 && crossed(before, config.eval_every)) {
-      lap(t0, scratch_time_);
-      run_evaluation();
-      lap(t0, timing_.evaluation);
-    }
-    if (!config.checkpoint_dir.empty() && config.checkpoint_every > 0 && crossed(before, config.checkpoint_every)) {
-      lap(t0, scratch_time_);
-      save_checkpoint();
-      lap(t0, timing_.checkpoints);
-    }
-    show_progress(false);
   }
 
   // the updates owed (debt_ >= 1), on the calling thread
@@ -262,8 +198,9 @@ class Trainer {
     while (debt_ >= 1.0) {
       replay.sample(share, batch_);
       lap(t0, timing_.replay);
-      accumulate(agent.update(batch_));
+      const UpdateInfo u = agent.update(batch_);
       lap(t0, timing_.updates);
+      for (Observer* o : observers_) o->on_update(*this, u);
       debt_ -= 1.0;
     }
   }
@@ -353,7 +290,7 @@ class Trainer {
   EvalResult run_evaluation() {
     // evaluation must not perturb training: the agent's generators (the encoder's FPS starts are drawn in eval
     // mode too) are restored afterwards, so a run with more or fewer evaluations trains identically
-    std::vector<std::array<std::uint64_t, 6>> saved;
+    std::vector<Rng::State> saved;
     agent.for_each_rng([&](const std::string&, Rng& r) { saved.push_back(r.state()); });
     const std::uint64_t eval_seed = config.eval_seed != 0 ? config.eval_seed : evaluation_seed(config.seed, 0);
     const ActMode mode = config.eval_deterministic ? ActMode::deterministic : ActMode::stochastic;
@@ -385,19 +322,7 @@ class Trainer {
     agent.for_each_rng([&](const std::string&, Rng& r) { r.set_state(saved[k++]); });
     last_eval = res;
     last_eval_step_ = env_steps;
-    if (eval_file_.is_open()) {
-      eval_file_ << env_steps << ',' << agent.updates << ',' << elapsed() << ',' << res.ret.mean << ',' << res.ret.low
-                 << ',' << res.ret.high << ',' << res.success.mean << ',' << res.returns.size() << ','
-                 << res.success.low << ',' << res.success.high << '\n';
-      eval_file_.flush();
-    }
-    if (config.progress && leader()) {
-      if (tty_) std::printf("\r\x1b[K");
-      std::printf("eval @ %lld steps: return %.1f [%.1f, %.1f] success %.2f (%zu episodes)\n",
-                  static_cast<long long>(env_steps), res.ret.mean, res.ret.low, res.ret.high, res.success.mean,
-                  res.returns.size());
-      std::fflush(stdout);
-    }
+    for (Observer* o : observers_) o->on_evaluation(*this, res);
     return res;
   }
 
@@ -445,7 +370,9 @@ class Trainer {
     if (with_replay) archive_replay(replay, ar);
     if constexpr (CheckpointableEnvironment<Env>)
       if (with_replay && started_) ar.add_copy<double>("envs.state", envs.save_state());
-    ar.add_copy<std::int64_t>("trainer.counters", {env_steps, episodes_, started_ ? 1 : 0});
+    ar.add_copy<std::int64_t>("trainer.env_steps", {env_steps});
+    ar.add_copy<std::int64_t>("trainer.episodes", {episodes_});
+    ar.add_copy<std::int64_t>("trainer.started", {started_ ? 1 : 0});
     ar.add_copy<double>("trainer.debt", {debt_});
     ar.add_rng("trainer.act_rng", act_rng_);
     ar.save(path, {{"pprl", "training_state"}, {"env_steps", std::to_string(env_steps)},
@@ -509,6 +436,28 @@ class Trainer {
   }
 
  private:
+  // the loop's counters: environment steps, episodes, whether the run had started (files before the named tensors
+  // held the three in one tensor, trainer.counters, which is still read)
+  static std::array<std::int64_t, 3> read_counters(const io::SafeTensors& st) {
+    std::array<std::int64_t, 3> c{};
+    if (st.contains("trainer.counters") && !st.contains("trainer.env_steps")) {
+      detail::require_tensor_of<std::int64_t>(st, "trainer.counters", 3);
+      const auto cv = st.get<std::int64_t>("trainer.counters");
+      std::copy(cv.begin(), cv.end(), c.begin());
+      for (int i = 0; i < 2; ++i)
+        require<IoError>(c[i] >= 0 && c[i] <= detail::max_count, st.source(), ": tensor 'trainer.counters' entry ", i,
+                         " is ", c[i], ", outside [0, 2^62]");
+      require<IoError>(c[2] == 0 || c[2] == 1, st.source(), ": tensor 'trainer.counters' entry 2 (started) is ", c[2],
+                       ", expected 0 or 1");
+      return c;
+    }
+    c[0] = detail::read_count(st, "trainer.env_steps");
+    c[1] = detail::read_count(st, "trainer.episodes");
+    c[2] = detail::read_count(st, "trainer.started");
+    require<IoError>(c[2] <= 1, st.source(), ": tensor 'trainer.started' is ", c[2], ", expected 0 or 1");
+    return c;
+  }
+
   // restores the agent from agent_st and the rest from st (the same file without ranks)
   void load_from(const io::SafeTensors& agent_st, const io::SafeTensors& st, bool over_ranks = false) {
     const std::string& src = st.source();
@@ -521,15 +470,7 @@ class Trainer {
     std::vector<double> env_state;
     std::string failed;
     try {  // check (over ranks, every rank's checks end in agree() before anything changes)
-      detail::require_tensor_of<std::int64_t>(st, "trainer.counters", 3);
-      const auto cv = st.get<std::int64_t>("trainer.counters");
-      std::copy(cv.begin(), cv.end(), c.begin());
-      require<IoError>(c[0] >= 0 && c[0] <= detail::max_count, src, ": tensor 'trainer.counters' entry 0 (environment "
-                       "steps) is ", c[0], ", outside [0, 2^62]");
-      require<IoError>(c[1] >= 0 && c[1] <= detail::max_count, src, ": tensor 'trainer.counters' entry 1 (episodes) "
-                       "is ", c[1], ", outside [0, 2^62]");
-      require<IoError>(c[2] == 0 || c[2] == 1, src, ": tensor 'trainer.counters' entry 2 (started) is ", c[2],
-                       ", expected 0 or 1");
+      c = read_counters(st);
       detail::require_tensor_of<double>(st, "trainer.debt", 1);
       debt = st.get<double>("trainer.debt")[0];
       require<IoError>(debt >= 0.0 && debt < 1.0, src, ": tensor 'trainer.debt' is ", debt,
@@ -539,7 +480,7 @@ class Trainer {
       with_replay = st.contains("replay.counters");
       if (with_replay) {
         saved = read_replay(replay, st);
-        require<IoError>(c[2] == 0 || saved.counters[1] >= 0, src, ": tensor 'trainer.counters' says the run had "
+        require<IoError>(c[2] == 0 || saved.counters[1] >= 0, src, ": tensor 'trainer.started' says the run had "
                          "started, but the saved replay buffer has not");
       }
       if constexpr (CheckpointableEnvironment<Env>) {
@@ -609,98 +550,11 @@ class Trainer {
     to += std::chrono::duration<double>(now - t0).count();
     t0 = now;
   }
-  bool crossed(std::int64_t before, std::int64_t every) const { return before / every != env_steps / every; }
-  double elapsed() const { return std::chrono::duration<double>(Clock::now() - start_).count(); }
-
   std::vector<Obs> current_observations() const {
     std::vector<Obs> o;
     o.reserve(envs.size());
     for (const auto& r : envs.current()) o.push_back(r.observation);
     return o;
-  }
-
-  void open_logs() {
-    if (!leader()) return;
-    const auto mode = resumed_ ? std::ios::app : std::ios::trunc;
-    if (!config.eval_csv.empty() && !eval_file_.is_open()) {
-      const bool fresh = !resumed_ || !std::filesystem::exists(config.eval_csv);
-      eval_file_.open(config.eval_csv, std::ios::out | mode);
-      require<IoError>(eval_file_.good(), "Trainer: cannot write ", config.eval_csv);
-      if (fresh) eval_file_ << "env_steps,updates,wall_seconds,mean_return,return_ci_low,return_ci_high,success_rate,episodes,"
-                               "success_ci_low,success_ci_high\n";
-    }
-    if (!config.loss_csv.empty() && !loss_file_.is_open()) {
-      const bool fresh = !resumed_ || !std::filesystem::exists(config.loss_csv);
-      loss_file_.open(config.loss_csv, std::ios::out | mode);
-      require<IoError>(loss_file_.good(), "Trainer: cannot write ", config.loss_csv);
-      if (fresh)
-        loss_file_ << "env_steps,updates,critic_loss,actor_loss,alpha_loss,alpha,aux_loss,q_mean,log_prob_mean,"
-                      "recent_return,recent_success,steps_per_second\n";
-    }
-  }
-
-  void accumulate(const UpdateInfo& u) {
-    sum_.critic_loss += u.critic_loss;
-    sum_.actor_loss += u.actor_loss;
-    sum_.alpha_loss += u.alpha_loss;
-    sum_.alpha += u.alpha;
-    sum_.aux_loss += u.aux_loss;
-    sum_.q_mean += u.q_mean;
-    sum_.log_prob_mean += u.log_prob_mean;
-    ++n_sum_;
-    last_ = u;
-  }
-  std::pair<double, double> recent() const {
-    if (recent_.empty()) return {std::nan(""), std::nan("")};
-    double r = 0, s = 0;
-    for (const auto& e : recent_) {
-      r += e.ret;
-      s += e.success ? 1.0 : 0.0;
-    }
-    return {r / static_cast<double>(recent_.size()), s / static_cast<double>(recent_.size())};
-  }
-  double steps_per_second() const {
-    const double t = elapsed();
-    return t > 0 ? static_cast<double>(env_steps - steps_at_start_) / t : 0.0;
-  }
-  void log_losses() {
-    const double n = n_sum_ > 0 ? static_cast<double>(n_sum_) : 1.0;
-    const auto [rr, rs] = recent();
-    if (loss_file_.is_open()) {
-      loss_file_ << env_steps << ',' << agent.updates << ',' << sum_.critic_loss / n << ',' << sum_.actor_loss / n
-                 << ',' << sum_.alpha_loss / n << ',' << sum_.alpha / n << ',' << sum_.aux_loss / n << ','
-                 << sum_.q_mean / n << ',' << sum_.log_prob_mean / n << ',' << rr << ',' << rs << ','
-                 << steps_per_second() << '\n';
-      loss_file_.flush();
-    }
-    if (config.progress && !tty_ && leader()) {
-      std::printf("%s\n", status_line().c_str());
-      std::fflush(stdout);
-    }
-    sum_ = UpdateInfo{};
-    n_sum_ = 0;
-  }
-  std::string status_line() const {
-    const auto [rr, rs] = recent();
-    const double sps = steps_per_second();
-    const double eta = sps > 0 ? static_cast<double>(config.total_steps - env_steps) / sps : 0.0;
-    char recent_buf[64] = "return -  success -";  // no episode has ended yet
-    if (!std::isnan(rr)) std::snprintf(recent_buf, sizeof recent_buf, "return %.1f  success %.2f", rr, rs);
-    char buf[320];
-    std::snprintf(buf, sizeof buf, "step %lld/%lld  %.0f steps/s  ETA %dm%02ds  %s  Lq %.3g  Lpi %.3g  alpha %.3g%s",
-                  static_cast<long long>(env_steps), static_cast<long long>(config.total_steps), sps,
-                  static_cast<int>(eta) / 60, static_cast<int>(eta) % 60, recent_buf, last_.critic_loss,
-                  last_.actor_loss, last_.alpha,
-                  SacT::Encoder::has_aux ? (" aux " + std::to_string(last_.aux_loss)).c_str() : "");
-    return buf;
-  }
-  void show_progress(bool force) {
-    if (!tty_) return;
-    const auto now = Clock::now();
-    if (!force && now - last_draw_ < std::chrono::milliseconds(250)) return;
-    last_draw_ = now;
-    std::printf("\r\x1b[K%s", status_line().c_str());
-    std::fflush(stdout);
   }
 
   Collective* world_;  // the agent's ranks (null: this process alone)
@@ -718,13 +572,16 @@ class Trainer {
   std::deque<typename VectorEnv<Env>::Episode> recent_;
   std::int64_t episodes_ = 0, last_eval_step_ = -1, steps_at_start_ = 0;
   double debt_ = 0.0;
-  bool started_ = false, resumed_ = false, tty_ = false, replay_started_ = false;
-  UpdateInfo sum_, last_;
-  std::int64_t n_sum_ = 0;
-  std::ofstream eval_file_, loss_file_;
-  Clock::time_point start_{}, last_draw_{};
+  bool started_ = false, resumed_ = false, replay_started_ = false;
+  Clock::time_point start_{};
   TimeBreakdown timing_;
-  double scratch_time_ = 0;  // the log and progress time before an evaluation or a checkpoint (counted as other)
+  double scratch_time_ = 0;  // the time of the observers that count as "other" (logs, progress)
+  CsvLog<Trainer> csv_;
+  ReplicaCheck<Trainer> replicas_;
+  PeriodicEvaluation<Trainer> evaluation_;
+  PeriodicCheckpoints<Trainer> checkpoints_;
+  ConsoleProgress<Trainer> console_;
+  std::vector<Observer*> observers_;
 };
 
 }  // namespace pprl::rl

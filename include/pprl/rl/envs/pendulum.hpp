@@ -52,9 +52,17 @@ struct PendulumDynamics {
     require<IoError>(std::isfinite(s[0]) && std::isfinite(s[1]), who, ": the saved angle or angular velocity is not finite");
     require<IoError>(s[2] >= 0.0 && s[2] <= 1e9 && std::floor(s[2]) == s[2], who, ": the saved step count ", s[2],
                      " is not a count in [0, 1e9]");
-    std::array<std::uint64_t, 6> st{};
-    for (std::size_t i = 0; i < 6; ++i) st[i] = std::bit_cast<std::uint64_t>(rng_words[i]);
-    require<IoError>(Rng::valid_state(st), who, ": the saved generator state is not valid");
+    const char* why = rng_state(rng_words).invalid_because();
+    require<IoError>(why == nullptr, who, ": the saved generator state is not valid: ", why ? why : "");
+  }
+  /// A generator's state as doubles (the bits of Rng::State's packed numbers), appended to s; and back.
+  static void append_rng(std::vector<double>& s, const Rng& rng) {
+    for (auto w : rng.state().pack()) s.push_back(std::bit_cast<double>(w));
+  }
+  static Rng::State rng_state(std::span<const double> words) {
+    std::array<std::uint64_t, Rng::State::packed_size> v{};
+    for (std::size_t i = 0; i < v.size(); ++i) v[i] = std::bit_cast<std::uint64_t>(words[i]);
+    return Rng::State::unpack(v);
   }
 };
 
@@ -79,7 +87,7 @@ class Pendulum {
 
   std::vector<double> save_state() const {
     std::vector<double> s{dyn_.theta, dyn_.theta_dot, static_cast<double>(dyn_.steps)};
-    for (auto w : rng_.state()) s.push_back(std::bit_cast<double>(w));
+    PendulumDynamics::append_rng(s, rng_);
     return s;
   }
   void load_state(std::span<const double> s) {
@@ -88,9 +96,7 @@ class Pendulum {
     dyn_.theta = s[0];
     dyn_.theta_dot = s[1];
     dyn_.steps = static_cast<int>(s[2]);
-    std::array<std::uint64_t, 6> st{};
-    for (std::size_t i = 0; i < 6; ++i) st[i] = std::bit_cast<std::uint64_t>(s[3 + i]);
-    rng_.set_state(st);
+    rng_.set_state(PendulumDynamics::rng_state(s.subspan(3, Rng::State::packed_size)));
   }
 
  private:
@@ -146,7 +152,7 @@ class PointCloudPendulum {
     std::vector<double> s{dyn_.theta, dyn_.theta_dot, static_cast<double>(dyn_.steps)};
     s.insert(s.end(), offset_.begin(), offset_.end());
     s.insert(s.end(), rot_.begin(), rot_.end());
-    for (auto w : rng_.state()) s.push_back(std::bit_cast<double>(w));
+    PendulumDynamics::append_rng(s, rng_);
     return s;
   }
   void load_state(std::span<const double> s) {
@@ -159,9 +165,7 @@ class PointCloudPendulum {
     dyn_.steps = static_cast<int>(s[2]);
     std::copy(s.begin() + 3, s.begin() + 6, offset_.begin());
     std::copy(s.begin() + 6, s.begin() + 15, rot_.begin());
-    std::array<std::uint64_t, 6> st{};
-    for (std::size_t i = 0; i < 6; ++i) st[i] = std::bit_cast<std::uint64_t>(s[15 + i]);
-    rng_.set_state(st);
+    rng_.set_state(PendulumDynamics::rng_state(s.subspan(15, Rng::State::packed_size)));
   }
 
  private:
