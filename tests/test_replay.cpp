@@ -436,8 +436,8 @@ TEST_CASE("replay: a saved buffer is checked before it is restored; each broken 
   Ring source(40, 2, ring_bytes(40, 2, 150), 5);
   run_ring(source, 2, 60, 3, 12, 0.25, 23, 11, /*verify_each_step=*/false);
   const Ring::Saved good = source.saved();
-  const std::int64_t oldest = good.counters[0], newest = good.counters[1], head = good.counters[2];
-  const std::int64_t T = good.counters[3];
+  const std::int64_t oldest = good.counters.oldest, newest = good.counters.newest, head = good.counters.head;
+  const std::int64_t T = good.counters.slots;
   const auto stored = static_cast<Index>(good.xyz.size() / 3);
   REQUIRE(oldest > 1);
   REQUIRE(newest - oldest + 2 < T);  // dead slots exist, and room to move the counters
@@ -485,22 +485,22 @@ TEST_CASE("replay: a saved buffer is checked before it is restored; each broken 
   refuse("a final count past the points", "'final_start'",
          [&](auto& s) { s.final_count[ended] = static_cast<std::int32_t>(stored - s.final_start[ended] + 1); });
   // counters, and counters that disagree with the arrays
-  refuse("newest past the time ring", "'counters'", [&](auto& s) { s.counters[1] = oldest + T; });
-  refuse("oldest after newest", "'counters'", [&](auto& s) { s.counters[0] = newest + 1; });
-  refuse("a negative oldest", "'counters'", [&](auto& s) { s.counters[0] = -4; });
-  refuse("the head past the stored points", "'counters'", [&](auto& s) { s.counters[2] = stored + 1; });
-  refuse("another number of slots", "'counters'", [&](auto& s) { s.counters[3] = T + 1; });
-  refuse("another point capacity", "'counters'", [&](auto& s) { s.counters[5] += 1; });
-  refuse("a time near overflow", "'counters'", [&](auto& s) {
-    s.counters[1] = std::numeric_limits<std::int64_t>::max() - 1;
-    s.counters[0] = s.counters[1] - 2;
+  refuse("newest past the time ring", "'counters.oldest'", [&](auto& s) { s.counters.newest = oldest + T; });
+  refuse("oldest after newest", "'counters.oldest'", [&](auto& s) { s.counters.oldest = newest + 1; });
+  refuse("a negative oldest", "'counters.oldest'", [&](auto& s) { s.counters.oldest = -4; });
+  refuse("the head past the stored points", "'counters.head'", [&](auto& s) { s.counters.head = stored + 1; });
+  refuse("another number of slots", "'counters.slots'", [&](auto& s) { s.counters.slots = T + 1; });
+  refuse("another point capacity", "'counters.point_capacity'", [&](auto& s) { s.counters.point_capacity += 1; });
+  refuse("a time near overflow", "'counters.oldest'", [&](auto& s) {
+    s.counters.newest = std::numeric_limits<std::int64_t>::max() - 1;
+    s.counters.oldest = s.counters.newest - 2;
   });
-  refuse("oldest one earlier than the arrays say", "'obs_start'", [&](auto& s) { s.counters[0] = oldest - 1; });
-  refuse("newest one later than the arrays say", "'obs_start'", [&](auto& s) { s.counters[1] = newest + 1; });
+  refuse("oldest one earlier than the arrays say", "'obs_start'", [&](auto& s) { s.counters.oldest = oldest - 1; });
+  refuse("newest one later than the arrays say", "'obs_start'", [&](auto& s) { s.counters.newest = newest + 1; });
   refuse("a head inside the newest points", "crosses the point ring's head", [&](auto& s) {
     const auto i = s.obs_count[newest0] > 1 ? newest0 : entry(newest, 1);
     REQUIRE(s.obs_count[i] > 1);
-    s.counters[2] = s.obs_start[i] + 1;
+    s.counters.head = s.obs_start[i] + 1;
   });
   // the links between a step and its next observation
   refuse("a final observation where no episode ended", "'final_start'", [&](auto& s) { s.flags[ended] = 0; });
@@ -553,8 +553,8 @@ TEST_CASE("replay: the checks of buffers of states, of buffers not started and o
   R::Saved fresh = rb.saved();
   CHECK_NOTHROW(rb.check(fresh, "fresh"));  // not started: oldest 0, newest -1
   auto bad = fresh;
-  bad.counters[0] = 1;
-  CHECK_THROWS_WITH_AS(rb.check(bad, "f"), doctest::Contains("'counters'"), IoError);
+  bad.counters.oldest = 1;
+  CHECK_THROWS_WITH_AS(rb.check(bad, "f"), doctest::Contains("'counters."), IoError);
   bad = fresh;
   bad.obs_start[0] = 0;
   CHECK_THROWS_WITH_AS(rb.check(bad, "f"), doctest::Contains("'obs_start'"), IoError);
@@ -574,9 +574,9 @@ TEST_CASE("replay: the checks of buffers of states, of buffers not started and o
   bad.final_start[0] = 0;  // a buffer of states keeps no points, not even for final observations
   CHECK_THROWS_WITH_AS(rb.check(bad, "s"), doctest::Contains("'final_start'"), IoError);
   bad = one;
-  bad.counters[1] = 11;  // more steps than the 11 time slots (within them, the states of a buffer of states are
+  bad.counters.newest = 11;  // more steps than the 11 time slots (within them, the states of a buffer of states are
                          // all finite values, whichever steps the counters name)
-  CHECK_THROWS_WITH_AS(rb.check(bad, "s"), doctest::Contains("'counters'"), IoError);
+  CHECK_THROWS_WITH_AS(rb.check(bad, "s"), doctest::Contains("'counters."), IoError);
   bad = one;
   bad.flags[1] = 1;  // the newest step has no action yet
   CHECK_THROWS_WITH_AS(rb.check(bad, "s"), doctest::Contains("'flags'"), IoError);

@@ -430,7 +430,7 @@ TEST_CASE("checkpoint: a damaged training state is refused naming the tensor, an
   source.trainer.run();
   source.trainer.save_state(good);
   const auto saved = source.replay.saved();
-  const std::int64_t oldest = saved.counters[0], newest = saved.counters[1], T = saved.counters[3];
+  const std::int64_t oldest = saved.counters.oldest, newest = saved.counters.newest, T = saved.counters.slots;
   REQUIRE(oldest > 0);
   std::size_t ended = 0, running = 0;
   bool found_ended = false, found_running = false;
@@ -478,8 +478,16 @@ TEST_CASE("checkpoint: a damaged training state is refused naming the tensor, an
     poke<std::int32_t>(p, "replay.final_count", ended, 100000);
   });
   refuse("counters that disagree with the arrays", "replay tensor 'obs_start'", [&](const fs::path& p) {
-    poke<std::int64_t>(p, "replay.counters", 1, newest + 1);
+    poke<std::int64_t>(p, "replay.counters.newest", 0, newest + 1);
   });
+  // every counter with all its bits flipped (a negative time or head, another configuration): refused by name
+  for (const char* c : {"oldest", "newest", "head", "slots", "envs", "point_capacity"}) {
+    const std::string name = std::string("replay.counters.") + c;
+    refuse(name.c_str(), "'counters." + std::string(c) + "'", [&](const fs::path& p) {
+      const auto v = io::SafeTensors::load(p).get<std::int64_t>(name)[0];
+      poke<std::int64_t>(p, name, 0, ~v);
+    });
+  }
   refuse("a missing final observation's flag", "replay tensor 'final_start'", [&](const fs::path& p) {
     poke<std::uint8_t>(p, "replay.flags", ended, 0);
   });
@@ -531,7 +539,7 @@ TEST_CASE("checkpoint: a damaged training state is refused naming the tensor, an
     poke<double>(p, "envs.state", 4, 22.0);
     poke<double>(p, "envs.state", 2 + 3 + 22 + 2, 20.0);
   });
-  CHECK(refused == 23);
+  CHECK(refused == 29);
   // an environment whose own generator state is degenerate refuses it too (Rng::set_state refuses the zero
   // state, whatever the environment checks itself), and nothing changes
   fs::copy_file(good, bad, fs::copy_options::overwrite_existing);
@@ -575,7 +583,7 @@ TEST_CASE("checkpoint: 16 flipped bytes in the replay's data are refused, or wha
   // flags or counters is always refused; one in float values may load (finite values), and then training on it
   // runs (the sanitizer builds check that it reads nothing out of bounds)
   const std::vector<std::string> indices = {"replay.flags", "replay.obs_start", "replay.obs_count", "replay.final_start",
-                                            "replay.final_count", "replay.counters"};
+                                            "replay.final_count"};  // (the counters: one value each, above)
   const std::vector<std::string> values = {"replay.states", "replay.final_states", "replay.actions", "replay.rewards",
                                            "replay.xyz", "replay.colour", "replay.rng"};
   int windows = 0, index_windows = 0, index_refused = 0, loaded = 0, trained = 0;

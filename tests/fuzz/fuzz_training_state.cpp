@@ -168,11 +168,11 @@ int main(int argc, char** argv) {
     for (std::size_t i = n / 2; i < n / 2 + 16; ++i) p[i] = static_cast<std::uint8_t>(~p[i]);
   });
   variant("zero_replay_rng.safetensors", "replay.rng", [](std::uint8_t* p, std::size_t) { std::memset(p, 0, 32); });
-  variant("counters_past_arrays.safetensors", "replay.counters", [](std::uint8_t* p, std::size_t) {
+  variant("counters_past_arrays.safetensors", "replay.counters.newest", [](std::uint8_t* p, std::size_t) {
     std::int64_t newest = 0;
-    std::memcpy(&newest, p + 8, 8);
+    std::memcpy(&newest, p, 8);
     ++newest;
-    std::memcpy(p + 8, &newest, 8);
+    std::memcpy(p, &newest, 8);
   });
   variant("nan_state.safetensors", "replay.states", [](std::uint8_t* p, std::size_t) {
     const float nan = std::nanf("");

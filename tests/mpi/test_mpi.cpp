@@ -298,7 +298,7 @@ TEST_CASE("mpi: the Trainer over ranks resumes bit-identically from its per-rank
   const auto names = mine.names();
   const bool has_agent = std::any_of(names.begin(), names.end(), [](const std::string& n) { return n.rfind("agent.", 0) == 0; });
   CHECK(has_agent == (r == 0));  // the agent once, in rank 0's file
-  CHECK(mine.contains("replay.counters"));
+  CHECK(mine.contains("replay.counters.oldest"));
   Run second(240);
   second.trainer->load_state(path);
   CHECK(second.trainer->env_steps == 120);

@@ -266,7 +266,8 @@ void archive_replay(ReplayT& replay, TensorArchive& ar) {
     using V = typename std::decay_t<decltype(vec)>::value_type;
     ar.add<V>(std::string("replay.") + name, {static_cast<std::int64_t>(vec.size())}, vec.data());
   });
-  ar.add_copy<std::int64_t>("replay.counters", replay.counters());
+  auto counters = replay.counters();
+  counters.for_each([&](const char* name, std::int64_t v) { ar.add_copy<std::int64_t>(std::string("replay.counters.") + name, {v}); });
   ar.add_rng("replay.rng", replay.rng());
 }
 /// Reads what archive_replay wrote into a ReplayT::Saved, checked against the buffer (names, dtypes, sizes and
@@ -274,8 +275,19 @@ void archive_replay(ReplayT& replay, TensorArchive& ar) {
 template <class ReplayT>
 typename ReplayT::Saved read_replay(const ReplayT& replay, const io::SafeTensors& st) {
   typename ReplayT::Saved saved;
-  detail::require_tensor_of<std::int64_t>(st, "replay.counters", 6);
-  saved.counters = st.get<std::int64_t>("replay.counters");
+  if (st.contains("replay.counters") && !st.contains("replay.counters.oldest")) {
+    // files before the named counters: the six in one tensor, in the order of Counters::for_each
+    detail::require_tensor_of<std::int64_t>(st, "replay.counters", 6);
+    const auto v = st.get<std::int64_t>("replay.counters");
+    std::size_t i = 0;
+    saved.counters.for_each([&](const char*, std::int64_t& c) { c = v[i++]; });
+  } else {
+    saved.counters.for_each([&](const char* name, std::int64_t& c) {
+      const std::string key = std::string("replay.counters.") + name;
+      detail::require_tensor_of<std::int64_t>(st, key, 1);
+      c = st.get<std::int64_t>(key)[0];
+    });
+  }
   saved.rng = detail::read_rng(st, "replay.rng");
   saved.for_each_array([&](const char* name, auto& vec) {
     using V = typename std::decay_t<decltype(vec)>::value_type;

@@ -313,11 +313,23 @@ class ReplayBuffer {
     if (name == "colour") return has_colour ? 3 * static_cast<std::int64_t>(point_capacity_) : 0;
     return n;
   }
-  /// Counters: the oldest and newest time, the point ring's head, the time ring's size, the number of
-  /// environments and the point capacity (the last three are checked against the buffer's configuration).
-  std::vector<std::int64_t> counters() const {
-    return {oldest_, newest_, head_, T_, E_, static_cast<std::int64_t>(point_capacity_)};
-  }
+  /// The buffer's counters: the oldest and newest time, the point ring's head, and the configuration they are
+  /// of (the time slots, the environments and the point capacity, checked against the buffer's on a restore).
+  struct Counters {
+    std::int64_t oldest = 0, newest = -1, head = 0, slots = 0, envs = 0, point_capacity = 0;
+    /// Each counter with its name (as the checkpoints save it: replay.counters.<name>).
+    template <class F>
+    void for_each(F&& f) {
+      f("oldest", oldest);
+      f("newest", newest);
+      f("head", head);
+      f("slots", slots);
+      f("envs", envs);
+      f("point_capacity", point_capacity);
+    }
+    bool operator==(const Counters&) const = default;
+  };
+  Counters counters() const { return {oldest_, newest_, head_, T_, E_, static_cast<std::int64_t>(point_capacity_)}; }
 
   /// A buffer's contents as a checkpoint holds them: the arrays, the counters and the sampling generator.
   struct Saved {
@@ -329,7 +341,7 @@ class ReplayBuffer {
     std::vector<std::int32_t> final_count;
     std::vector<float> xyz;
     std::vector<colour_type> colour;
-    std::vector<std::int64_t> counters;
+    Counters counters;
     Rng rng;
     template <class F>
     void for_each_array(F&& f) {
@@ -391,26 +403,25 @@ class ReplayBuffer {
     size_is("colour", s.colour.size(), has_colour ? s.xyz.size() : 0);
     const auto stored = static_cast<Index>(s.xyz.size() / 3);
     // the counters
-    const auto& c = s.counters;
-    if (c.size() != 6) fail("counters", "has ", c.size(), " values, expected 6");
-    if (c[3] != T_ || c[4] != E_)
-      fail("counters", "describes a buffer of ", c[3], " time slots of ", c[4], " environments, this one has ", T_,
-           " of ", E_);
-    if (c[5] != static_cast<std::int64_t>(point_capacity_))
-      fail("counters", "describes a buffer with room for ", c[5], " points, this one has room for ", point_capacity_,
-           " (another memory bound)");
-    const std::int64_t oldest = c[0], newest = c[1], head = c[2];
+    const Counters& c = s.counters;
+    if (c.slots != T_ || c.envs != E_)
+      fail("counters.slots", "and 'counters.envs' describe a buffer of ", c.slots, " time slots of ", c.envs,
+           " environments, this one has ", T_, " of ", E_);
+    if (c.point_capacity != static_cast<std::int64_t>(point_capacity_))
+      fail("counters.point_capacity", "describes a buffer with room for ", c.point_capacity, " points, this one has "
+           "room for ", point_capacity_, " (another memory bound)");
+    const std::int64_t oldest = c.oldest, newest = c.newest, head = c.head;
     if (newest < 0) {
       if (newest != -1 || oldest != 0)
-        fail("counters", "has oldest step ", oldest, " and newest step ", newest,
-             ": a buffer that has not started has 0 and -1");
+        fail("counters.newest", "is ", newest, " with 'counters.oldest' ", oldest,
+             ": a buffer that has not started has -1 and 0");
       if (stored != 0) fail("xyz", "holds ", stored, " points, but the buffer has not started");
     } else if (oldest < 0 || oldest > newest || newest - oldest >= T_ || newest > max_time()) {
-      fail("counters", "has oldest step ", oldest, " and newest step ", newest,
+      fail("counters.oldest", "and 'counters.newest' are ", oldest, " and ", newest,
            ": expected 0 <= oldest <= newest < oldest + ", T_, " (the time slots), newest <= ", max_time());
     }
     if (head < 0 || head > stored)
-      fail("counters", "puts the point ring's head at ", head, ", outside the ", stored, " stored points");
+      fail("counters.head", "puts the point ring's head at ", head, ", outside the ", stored, " stored points");
     if (CloudWidth == 0 && stored != 0) fail("xyz", "holds ", stored, " points, a buffer of states stores none");
     // the values
     auto finite = [&](const char* name, const std::vector<float>& v) {
@@ -533,9 +544,9 @@ class ReplayBuffer {
     swap(final_count_, s.final_count);
     swap(xyz_, s.xyz);
     swap(colour_, s.colour);
-    swap(oldest_, s.counters[0]);
-    swap(newest_, s.counters[1]);
-    swap(head_, s.counters[2]);
+    swap(oldest_, s.counters.oldest);
+    swap(newest_, s.counters.newest);
+    swap(head_, s.counters.head);
     swap(rng_, s.rng);
   }
   /// Checks saved contents and takes them (a refused state changes nothing).

@@ -477,10 +477,10 @@ class Trainer {
                        ", outside [0, 1) (the fraction of an update carried over)");
       act = detail::read_rng(st, "trainer.act_rng");
       restore_agent(agent, agent_st, /*check_only=*/true);
-      with_replay = st.contains("replay.counters");
+      with_replay = st.contains("replay.counters.oldest") || st.contains("replay.counters");
       if (with_replay) {
         saved = read_replay(replay, st);
-        require<IoError>(c[2] == 0 || saved.counters[1] >= 0, src, ": tensor 'trainer.started' says the run had "
+        require<IoError>(c[2] == 0 || saved.counters.newest >= 0, src, ": tensor 'trainer.started' says the run had "
                          "started, but the saved replay buffer has not");
       }
       if constexpr (CheckpointableEnvironment<Env>) {
