@@ -24,10 +24,15 @@ target_link_libraries(pprl_dart PUBLIC pprl::pprl PNG::PNG
                       PRIVATE dart dart-collision-bullet dart-utils-urdf embree pprl_dart_flags)
 target_compile_features(pprl_dart PUBLIC cxx_std_20)
 
+# What the programs share on their command lines (cli.hpp: options, parsing, run folders, the run's settings).
+# CLI11 is header-only (Debian libcli11-dev).
+add_library(pprl_dart_cli STATIC cli.cpp)
+target_link_libraries(pprl_dart_cli PUBLIC pprl_dart PRIVATE pprl_build_flags)
+
 # The programs: train, evaluate, look (they include no DART header: native flags).
 foreach(prog train evaluate look)
   add_executable(${prog} ${prog}.cpp)
-  target_link_libraries(${prog} PRIVATE pprl_dart pprl_build_flags)
+  target_link_libraries(${prog} PRIVATE pprl_dart_cli pprl_build_flags)
 endforeach()
 # train over MPI ranks (mpirun -np R train ...) when PPRL_WITH_MPI is on
 if(TARGET pprl::mpi)
@@ -36,8 +41,8 @@ endif()
 
 if(PPRL_BUILD_TESTS)
   find_package(doctest REQUIRED)
-  add_executable(test_dart test_dart.cpp)
-  target_link_libraries(test_dart PRIVATE pprl_dart dart dart-collision-bullet dart-utils-urdf doctest::doctest
+  add_executable(test_dart test_dart.cpp test_cli.cpp)
+  target_link_libraries(test_dart PRIVATE pprl_dart_cli dart dart-collision-bullet dart-utils-urdf doctest::doctest
                         pprl_dart_flags)
   add_test(NAME test_dart COMMAND test_dart)
 endif()
@@ -54,7 +59,7 @@ if(PPRL_BUILD_BENCHMARKS)
   # always was, build/<dir>/examples/bench_mpi (scripts/bench_mpi.sh).
   if(TARGET pprl::mpi)
     add_executable(bench_mpi bench_mpi.cpp)
-    target_link_libraries(bench_mpi PRIVATE pprl_dart pprl::mpi benchmark::benchmark pprl_build_flags)
+    target_link_libraries(bench_mpi PRIVATE pprl_dart_cli pprl::mpi benchmark::benchmark pprl_build_flags)
     set_target_properties(bench_mpi PROPERTIES RUNTIME_OUTPUT_DIRECTORY ${CMAKE_CURRENT_BINARY_DIR}/..)
   endif()
 endif()

@@ -31,7 +31,7 @@ template <class Enc>
 using Agent = rl::Sac<Enc, kJoints, Head, Head>;
 
 /// Builds the named encoder's type and calls f(std::type_identity<Encoder>{}, make) where make(init, seed)
-/// constructs one. Names: pprl, aux, pointnet.
+/// constructs one. Names: pprl, aux, pointnet (cli::encoder_names(), the programs' --encoder choices).
 template <class F>
 decltype(auto) with_encoder(const std::string& name, F&& f) {
   if (name == "pprl")

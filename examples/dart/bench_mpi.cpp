@@ -21,6 +21,7 @@
 #include "../../bench/agent_batches.hpp"
 #include "../../bench/cpu_info.hpp"
 #include "agents.hpp"
+#include "cli.hpp"
 #include "pprl/mpi/mpi.hpp"
 
 using namespace pprl;
@@ -99,19 +100,17 @@ int main(int argc, char** argv) {
   mpi::World world;
   Options o;
   CLI::App app{"Times SAC updates over MPI ranks (mpirun -np R bench_mpi ...).", "bench_mpi"};
+  auto agents = dart_env::cli::encoder_names();
+  agents.insert(agents.end(), {"paper-pprl", "paper-aux"});
   app.add_option("--agent", o.agent, "pprl, aux, pointnet (the DART agents) or paper-pprl, paper-aux")
-      ->check(CLI::IsMember({"pprl", "aux", "pointnet", "paper-pprl", "paper-aux"}));
+      ->check(CLI::IsMember(agents));
   app.add_option("--share", o.share, "rows of the batch per rank")->check(CLI::Range(2, 1 << 20));
   app.add_option("--updates", o.updates, "updates per repeat")->check(CLI::Range(1, 1 << 20));
   app.add_option("--repeats", o.repeats, "repeats (the median is reported)")->check(CLI::Range(1, 1 << 20));
   app.add_option("--shards", o.shards, "parts of each rank's rows (0: the agent's 8 divided among the ranks)")
       ->check(CLI::Range(0, 1 << 20));
-  app.add_option("--precision", o.precision, "matmul precision")->check(CLI::IsMember({"fp32", "bf16"}));
-  try {
-    app.parse(argc, argv);
-  } catch (const CLI::ParseError& e) {
-    return app.exit(e);
-  }
+  dart_env::cli::add_precision(app, o.precision);
+  if (const auto code = dart_env::cli::parse(app, argc, argv)) return *code;
   try {
     nn::set_matmul_precision(nn::parse_matmul_precision(o.precision));
     if (world.rank() == 0) {

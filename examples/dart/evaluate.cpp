@@ -17,7 +17,6 @@
 //            [--episodes N] [--camera PIXELS] [--max-points N] [--frame world|base|camera] [--csv FILE]
 #include <cstdio>
 #include <fstream>
-#include <map>
 #include <set>
 #include <string>
 #include <vector>
@@ -25,6 +24,7 @@
 #include <CLI/CLI.hpp>
 
 #include "agents.hpp"
+#include "cli.hpp"
 #include "pprl/nn/frozen.hpp"
 
 using namespace pprl;
@@ -32,47 +32,6 @@ using namespace pprl::rl;
 using namespace pprl::dart_env;
 
 namespace {
-
-// The run's settings: the run.* metadata that train writes into policy.safetensors (older runs: run.conf's
-// key=value lines); "source" names where they came from.
-std::map<std::string, std::string> read_conf(const std::filesystem::path& dir) {
-  std::map<std::string, std::string> kv;
-  const auto policy = dir / "policy.safetensors";
-  if (std::filesystem::exists(policy)) {
-    const auto st = io::SafeTensors::load(policy);
-    for (const auto& [k, v] : st.metadata())
-      if (k.rfind("run.", 0) == 0) kv[k.substr(4)] = v;
-    if (!kv.empty()) kv["source"] = policy.string() + " (metadata)";
-  }
-  if (kv.empty()) {
-    const auto path = dir / "run.conf";
-    std::ifstream f(path);
-    require<IoError>(f.good(), "cannot read the run's settings: ", policy.string(), " has no run.* metadata and ",
-                     path.string(), " cannot be read (is ", dir.string(), " a run of train?)");
-    std::string line;
-    while (std::getline(f, line)) {
-      const auto eq = line.find('=');
-      if (eq != std::string::npos) kv[line.substr(0, eq)] = line.substr(eq + 1);
-    }
-    kv["source"] = path.string();
-  }
-  for (const char* key : {"task", "encoder", "camera", "max_points", "seed"})
-    require<IoError>(kv.count(key), kv.at("source"), " has no '", key, "'");
-  return kv;
-}
-
-std::uint64_t seed_value(const std::string& where, const std::string& text) {
-  std::size_t used = 0;
-  std::uint64_t v = 0;
-  try {
-    v = std::stoull(text, &used);
-  } catch (const std::exception&) {
-    used = 0;
-  }
-  require<IoError>(!text.empty() && text[0] != '-' && used == text.size(), where, ": '", text,
-                   "' is not a seed (an unsigned integer)");
-  return v;
-}
 
 struct RunResult {
   std::string name, policy;
@@ -112,40 +71,31 @@ EvalResult evaluate_scripted(const EnvOptions& opt, int episodes, std::uint64_t 
 }  // namespace
 
 int main(int argc, char** argv) try {
-  Geometry geometry = Geometry::held_out;
-  int episodes = 50, baseline_runs = 3, camera = 48, max_points = 0;
+  int episodes = 50, baseline_runs = 3;
   std::uint64_t first_seed = 0;
   bool stochastic = false;
-  std::string policy = "trained", task_arg, frame = "base", csv, geometry_name = "held_out";
+  std::string policy = "trained", csv;
+  cli::EnvArgs env;  // a baseline's environment (a trained run's comes from the run), on these geometries
+  env.task.clear();
+  env.geometry = "held_out";
   std::vector<std::filesystem::path> dirs;
   CLI::App app{"Evaluates trained agents (run folders of train) or the random / zero-action baselines on a DART "
                "task.", "evaluate"};
   app.add_option("runs", dirs, "run folders of train (with --policy trained)");
   app.add_option("--policy", policy, "trained, random, zero or scripted (the task's solver, from the true state)")
       ->check(CLI::IsMember({"trained", "random", "zero", "scripted"}));
-  app.add_option("--geometry", geometry_name, "train or held_out")
-      ->check(CLI::IsMember({"train", "held_out", "held-out", "heldout"}));
+  env.add_geometry(app);
   app.add_option("--episodes", episodes, "episodes per run")->check(CLI::Range(1, 1000000000));
   app.add_flag("--stochastic", stochastic, "sampled actions instead of tanh(mean)");
   app.add_option("--csv", csv, "also write one row per run to this file");
-  app.add_option("--task", task_arg, "the task of a baseline: a registered task (reach, push, open_drawer, ...)")
-      ->check(CLI::IsMember(task_names(true)));
+  env.add_task(app, "the task of a baseline: a registered task (reach, push, open_drawer, ...)");
   app.add_option("--runs", baseline_runs, "baseline runs")->check(CLI::Range(1, 1000000000));
   app.add_option("--seed", first_seed, "the first baseline run's seed (the others follow)");
-  app.add_option("--camera", camera, "a baseline's camera resolution")->check(CLI::Range(1, 1024));
-  app.add_option("--max-points", max_points, "a baseline's scene points (default: the task's)")
-      ->check(CLI::Range(0, 1000000000));
-  app.add_option("--frame", frame, "a baseline's frame: world, base or camera")
-      ->check(CLI::IsMember({"world", "base", "camera"}));
-  try {
-    app.parse(argc, argv);
-  } catch (const CLI::ParseError& e) {
-    return app.exit(e);  // --help prints the usage and exits 0; a bad value names its option, exit 2
-  }
-  geometry = parse_geometry(geometry_name);
-  require(episodes > 0, "--episodes must be positive, got ", episodes);
-  require(policy == "trained" || policy == "random" || policy == "zero" || policy == "scripted", "--policy: '",
-          policy, "' is not one of trained, random, zero, scripted");
+  env.add_camera(app, "a baseline's camera resolution");
+  env.add_max_points(app, "a baseline's scene points (default: the task's)");
+  env.add_frame(app, "a baseline's frame: world, base or camera");
+  if (const auto code = cli::parse(app, argc, argv)) return *code;
+  const Geometry geometry = parse_geometry(env.geometry);
   const bool baseline = policy != "trained";
   // the evaluation stream: held-out and training geometries draw different episodes (the Trainer's own
   // evaluations during training are stream 0)
@@ -156,16 +106,9 @@ int main(int argc, char** argv) try {
   std::set<std::uint64_t> starts;
   if (baseline) {
     require(dirs.empty(), "--policy ", policy, " takes no run directories (it needs no training)");
-    require(!task_arg.empty(), "--policy ", policy, " needs --task");
-    require(baseline_runs > 0, "--runs must be positive, got ", baseline_runs);
-    EnvOptions opt;
-    opt.task = parse_task(task_arg);
+    require(!env.task.empty(), "--policy ", policy, " needs --task");
+    const EnvOptions opt = env.options();
     task = task_name(opt.task);
-    opt.geometry = geometry;
-    opt.camera_width = opt.camera_height = camera;
-    opt.max_points = max_points > 0 ? max_points : default_max_points(opt.task);
-    opt.frame = parse_frame(frame);
-    opt.validate();
     for (int r = 0; r < baseline_runs; ++r) {
       const std::uint64_t run_seed = first_seed + static_cast<std::uint64_t>(r);
       const std::uint64_t base = evaluation_seed(run_seed, stream);
@@ -184,21 +127,16 @@ int main(int argc, char** argv) try {
   } else {
     require(!dirs.empty(), "give at least one run directory (or --policy random|zero|scripted --task T)");
     for (const auto& dir : dirs) {
-      const auto conf = read_conf(dir);
-      if (task.empty()) task = conf.at("task");
-      require(conf.at("task") == task, dir.string(), " is a run of ", conf.at("task"), ", not ", task);
-      const std::uint64_t run_seed = seed_value(conf.at("source") + " seed", conf.at("seed"));
-      EnvOptions opt;
-      opt.task = parse_task(conf.at("task"));
-      opt.geometry = geometry;
-      opt.camera_width = opt.camera_height = std::stoi(conf.at("camera"));
-      opt.max_points = std::stoi(conf.at("max_points"));
-      if (conf.count("frame")) opt.frame = parse_frame(conf.at("frame"));
+      const auto run = cli::RunSettings::read(dir);
+      const EnvOptions opt = run.env_options(geometry);
+      if (task.empty()) task = task_name(opt.task);
+      require(task_name(opt.task) == task, dir.string(), " is a run of ", task_name(opt.task), ", not ", task);
+      const std::uint64_t run_seed = run.seed;
       const std::uint64_t base = evaluation_seed(run_seed, stream);
-      auto res = with_encoder(conf.at("encoder"), [&](auto type, auto) {
+      auto res = with_encoder(run.encoder, [&](auto type, auto) {
         using Enc = typename decltype(type)::type;
         InferencePolicy<Enc, kJoints, Head> loaded;
-        loaded.load(dir / "policy.safetensors");
+        loaded.load(cli::policy_file(dir));
         nn::Frozen<InferencePolicy<Enc, kJoints, Head>> frozen(loaded);  // acts with its weights packed once
         Rng noise(base ^ 0x5EED);
         std::function<DartEnv()> make_env = [opt] { return DartEnv(opt); };
@@ -207,7 +145,7 @@ int main(int argc, char** argv) try {
         });
       });
       for (int e = 0; e < episodes; ++e) starts.insert(base + static_cast<std::uint64_t>(e));
-      results.push_back({dir.string(), conf.at("encoder"), run_seed, std::move(res)});
+      results.push_back({dir.string(), run.encoder, run_seed, std::move(res)});
     }
   }
 
@@ -245,6 +183,5 @@ int main(int argc, char** argv) try {
   }
   return 0;
 } catch (const std::exception& e) {
-  std::fprintf(stderr, "evaluate: %s\n", e.what());
-  return 1;
+  return cli::fail("evaluate", e);
 }

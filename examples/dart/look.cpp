@@ -10,6 +10,7 @@
 
 #include <CLI/CLI.hpp>
 
+#include "cli.hpp"
 #include "pictures.hpp"
 #include "pprl/core/random.hpp"
 #include "tasks.hpp"
@@ -18,32 +19,26 @@ using namespace pprl;
 using namespace pprl::dart_env;
 
 int main(int argc, char** argv) try {
-  EnvOptions opt;
   std::uint64_t seed = 0;
-  int steps = 0, camera = 48;
+  int steps = 0;
   bool scripted = false;
   std::string out = "look";
-  std::string task = "reach", geometry = "train", frame = "base";
+  cli::EnvArgs scene;
+  // look has always kept EnvOptions' 128 scene points on every task (it takes no --max-points), not the task's
+  // default (192 on open_drawer) that train and evaluate use
+  scene.max_points = EnvOptions{}.max_points;
   CLI::App app{"Writes what an agent sees in a DART task: the observation cloud and the cameras' raw points, as PLY "
                "and PNG.", "look"};
-  app.add_option("--task", task, "a registered task: reach, push, open_drawer, ...")->check(CLI::IsMember(task_names(true)));
+  scene.add_task(app);
   app.add_option("--seed", seed, "the episode's seed");
   app.add_option("--steps", steps, "random steps before the picture")->check(CLI::Range(0, 1000000000));
   app.add_flag("--scripted", scripted, "the steps are the task's scripted solver's, not random");
-  app.add_option("--camera", camera, "camera resolution (pixels per side)")->check(CLI::Range(1, 1024));
-  app.add_option("--geometry", geometry, "train or held_out")
-      ->check(CLI::IsMember({"train", "held_out", "held-out", "heldout"}));
-  app.add_option("--frame", frame, "world, base or camera")->check(CLI::IsMember({"world", "base", "camera"}));
+  scene.add_camera(app);
+  scene.add_geometry(app);
+  scene.add_frame(app);
   app.add_option("--out", out, "the files' prefix: PREFIX_obs.ply, PREFIX_obs.png, PREFIX_raw.ply, PREFIX_raw.png");
-  try {
-    app.parse(argc, argv);
-  } catch (const CLI::ParseError& e) {
-    return app.exit(e);
-  }
-  opt.task = parse_task(task);
-  opt.geometry = parse_geometry(geometry);
-  opt.frame = parse_frame(frame);
-  opt.camera_width = opt.camera_height = camera;
+  if (const auto code = cli::parse(app, argc, argv)) return *code;
+  const EnvOptions opt = scene.options();
   DartEnv env(opt);
   auto obs = env.reset(seed);
   Rng rng(seed + 99);
@@ -69,6 +64,5 @@ int main(int argc, char** argv) try {
               out.c_str());
   return 0;
 } catch (const std::exception& e) {
-  std::fprintf(stderr, "look: %s\n", e.what());
-  return 1;
+  return cli::fail("look", e);
 }

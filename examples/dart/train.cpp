@@ -19,10 +19,8 @@
 // --resume needs the same number of ranks. A rank that fails ends the job with a message naming it.
 #include <chrono>
 #include <cstdio>
-#include <cstdlib>
 #include <filesystem>
 #include <fstream>
-#include <map>
 #include <string>
 
 #if defined(_OPENMP)
@@ -32,6 +30,7 @@
 #include <CLI/CLI.hpp>
 
 #include "agents.hpp"
+#include "cli.hpp"
 #include "pictures.hpp"
 
 #if defined(PPRL_HAVE_MPI)
@@ -41,15 +40,17 @@
 using namespace pprl;
 using namespace pprl::rl;
 using namespace pprl::dart_env;
+using pprl::dart_env::cli::EnvArgs;
 
 namespace {
 
 struct Args {
-  std::string task = "reach", encoder = "pprl", frame = "base", out;
+  EnvArgs env;
+  std::string encoder = "pprl", out, precision;
   std::int64_t steps = -1, eval_every = -1, checkpoint_every = 10000;
   std::uint64_t seed = 0;
   bool resume = false, quiet = false, overlap = false;
-  int envs = 1, camera = 48, max_points = 0, eval_episodes = 20, threads = 0, shards = -1;
+  int envs = 1, eval_episodes = 20, threads = 0, shards = -1;
   std::int64_t warmup = -1, batch = -1;
 };
 
@@ -57,22 +58,18 @@ struct Args {
 Collective* g_world = nullptr;
 bool leader() { return world_rank(g_world) == 0; }
 
-Args parse(int argc, char** argv) {
-  Args a;
-  CLI::App app{"Trains SAC with a point-cloud encoder on a DART task (examples/dart).", "train"};
-  app.add_option("--task", a.task, "a registered task: reach, push, open_drawer, reach_wam, ...")
-      ->check(CLI::IsMember(task_names(true)));
-  app.add_option("--encoder", a.encoder, "pprl, aux (PPRL+Aux) or pointnet")
-      ->check(CLI::IsMember({"pprl", "aux", "pointnet"}));
+void add_options(CLI::App& app, Args& a) {
+  a.env.add_task(app);
+  cli::add_encoder(app, a.encoder);
   app.add_option("--steps", a.steps, "environment steps (default: the task's budget)")->check(CLI::Range(0, 1000000000));
   app.add_option("--seed", a.seed, "the run's seed");
   app.add_option("--out", a.out, "the run's folder (default runs/TASK-ENCODER-sSEED)");
   app.add_flag("--resume", a.resume, "continue from OUT/training_state.safetensors");
   app.add_flag("--quiet", a.quiet, "no progress display");
   app.add_option("--envs", a.envs, "environments stepped together")->check(CLI::Range(1, 1000000000));
-  app.add_option("--camera", a.camera, "camera resolution (pixels per side)")->check(CLI::Range(1, 1024));
-  app.add_option("--max-points", a.max_points, "scene points kept (default: the task's)")->check(CLI::Range(0, 1000000000));
-  app.add_option("--frame", a.frame, "world, base or camera")->check(CLI::IsMember({"world", "base", "camera"}));
+  a.env.add_camera(app);
+  a.env.add_max_points(app);
+  a.env.add_frame(app);
   app.add_option("--warmup", a.warmup, "uniform-action steps before the first update")->check(CLI::Range(0, 1000000000));
   app.add_option("--eval-episodes", a.eval_episodes, "episodes per evaluation")->check(CLI::Range(1, 1000000000));
   app.add_option("--eval-every", a.eval_every, "steps between evaluations (0: only at the end)")
@@ -89,26 +86,16 @@ Args parse(int argc, char** argv) {
                "act and step the environments on a thread of their own beside the updates (TrainerConfig::overlap_acting)");
   app.add_option("--batch", a.batch, "rows of each update's batch, over every rank (default: the task's)")
       ->check(CLI::Range(1, 1 << 24));
-  std::string precision;
-  app.add_option("--precision", precision, "matmul precision, fp32 or bf16")->check(CLI::IsMember({"fp32", "bf16"}));
-  try {
-    app.parse(argc, argv);
-  } catch (const CLI::ParseError& e) {
-    std::exit(app.exit(e));  // --help prints the usage and exits 0; a bad value names its option, exit 2
-  }
-  if (!precision.empty()) pprl::nn::set_matmul_precision(pprl::nn::parse_matmul_precision(precision));
+  cli::add_precision(app, a.precision);
+}
+
+// What the options set beyond the Args themselves: the matmul precision, the threads, the default run folder.
+void apply(Args& a) {
+  if (!a.precision.empty()) pprl::nn::set_matmul_precision(pprl::nn::parse_matmul_precision(a.precision));
 #if defined(_OPENMP)
   if (a.threads > 0) omp_set_num_threads(a.threads);
 #endif
-  if (a.out.empty()) a.out = "runs/" + a.task + "-" + a.encoder + "-s" + std::to_string(a.seed);
-  return a;
-}
-
-// What evaluate needs to rebuild the agent and the environment, in the policy file's metadata (run.*).
-std::map<std::string, std::string> run_settings(const Args& a, const EnvOptions& o) {
-  return {{"run.task", task_name(o.task)},           {"run.encoder", a.encoder},
-          {"run.camera", std::to_string(o.camera_width)}, {"run.max_points", std::to_string(o.max_points)},
-          {"run.frame", frame_name(o.frame)},        {"run.seed", std::to_string(a.seed)}};
+  if (a.out.empty()) a.out = cli::default_run_folder(a.env.task, a.encoder, a.seed);
 }
 
 template <class Enc, class MakeEnc>
@@ -127,7 +114,7 @@ int run(const Args& a, const EnvOptions& opt, MakeEnc&& make_encoder) {
   if (a.warmup >= 0) tc.warmup_steps = a.warmup;
   if (a.batch > 0) tc.batch_size = a.batch;
   tc.overlap_acting = a.overlap;
-  tc.policy_metadata = run_settings(a, opt);
+  tc.policy_metadata = cli::RunSettings::of(opt, a.encoder, a.seed).metadata();  // what evaluate reads back
   const int rank = world_rank(g_world), ranks = world_size(g_world);
   tc.progress = tc.progress && leader();
   std::function<DartEnv()> make_env = [opt] { return DartEnv(opt); };
@@ -142,7 +129,7 @@ int run(const Args& a, const EnvOptions& opt, MakeEnc&& make_encoder) {
   Agent<Enc> sac(sc, make_encoder(init, a.seed + 1), init, a.seed);
   sac.set_collective(g_world);  // before the trainer: it seeds this rank's acting from it
   Trainer<Agent<Enc>, DartEnv, Replay> trainer(tc, sac, venv, replay, make_env);
-  const auto state = std::filesystem::path(a.out) / "training_state.safetensors";
+  const auto state = cli::training_state_file(a.out);
   if (a.resume) {
     require<IoError>(std::filesystem::exists(state), "--resume but ", state.string(), " does not exist");
     trainer.load_state(state);
@@ -205,18 +192,16 @@ int main(int argc, char** argv) try {
   static mpi::World world;
   if (world.size() > 1) g_world = &world;
 #endif
-  const Args a = parse(argc, argv);
-  EnvOptions opt;
-  opt.task = parse_task(a.task);
-  opt.camera_width = opt.camera_height = a.camera;
-  opt.frame = parse_frame(a.frame);
-  opt.max_points = a.max_points > 0 ? a.max_points : default_max_points(opt.task);
-  opt.validate();
+  Args a;
+  CLI::App app{"Trains SAC with a point-cloud encoder on a DART task (examples/dart).", "train"};
+  add_options(app, a);
+  if (const auto code = cli::parse(app, argc, argv)) return *code;
+  apply(a);
+  const EnvOptions opt = a.env.options();
   return with_encoder(a.encoder, [&](auto type, auto make) { return run<typename decltype(type)::type>(a, opt, make); });
 } catch (const std::exception& e) {
 #if defined(PPRL_HAVE_MPI)
   if (g_world) pprl::mpi::abort_job("train", e.what());  // the other ranks wait in a collective: end them all
 #endif
-  std::fprintf(stderr, "train: %s\n", e.what());
-  return 1;
+  return cli::fail("train", e);
 }
