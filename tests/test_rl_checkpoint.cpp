@@ -15,6 +15,7 @@
 #include <chrono>
 #include <cmath>
 #include <cstring>
+#include <deque>
 #include <filesystem>
 #include <fstream>
 #include <limits>
@@ -127,6 +128,68 @@ TEST_CASE("checkpoint: N steps, save, load, M steps is bit-identical to N + M st
   StateRun fresh(0);
   CHECK(flatten(fresh.sac) != flatten(whole.sac));
   fs::remove(path);
+}
+
+namespace {
+// Rewrites a training state in the layout of earlier files: the loop's and the replay's counters each in one
+// positional tensor (trainer.counters: steps, episodes, started; replay.counters: oldest, newest, head, slots,
+// envs, point capacity) instead of the named ones
+void write_legacy_layout(const fs::path& from, const fs::path& to) {
+  const auto st = io::SafeTensors::load(from);
+  std::deque<std::vector<std::uint8_t>> store;
+  std::vector<io::TensorRef> refs;
+  auto keep = [&](const std::string& name, auto tag, std::vector<std::int64_t> shape, const auto& values) {
+    using T = decltype(tag);
+    auto& bytes = store.emplace_back(values.size() * sizeof(T));
+    std::memcpy(bytes.data(), values.data(), bytes.size());
+    refs.push_back(io::TensorRef::of<T>(name, std::move(shape), reinterpret_cast<const T*>(bytes.data())));
+  };
+  for (const auto& name : st.names()) {
+    if (name.rfind("trainer.", 0) == 0 && name != "trainer.debt" && name != "trainer.act_rng") continue;
+    if (name.rfind("replay.counters.", 0) == 0) continue;
+    const auto& info = st.info(name);
+    switch (info.dtype) {
+      case io::DType::F64: keep(name, double{}, info.shape, st.get<double>(name)); break;
+      case io::DType::F32: keep(name, float{}, info.shape, st.get<float>(name)); break;
+      case io::DType::I64: keep(name, std::int64_t{}, info.shape, st.get<std::int64_t>(name)); break;
+      case io::DType::I32: keep(name, std::int32_t{}, info.shape, st.get<std::int32_t>(name)); break;
+      case io::DType::U8: keep(name, std::uint8_t{}, info.shape, st.get<std::uint8_t>(name)); break;
+      case io::DType::BOOL: FAIL("a bool tensor in a training state: ", name); break;
+    }
+  }
+  auto one = [&](const std::string& n) { return st.get<std::int64_t>(n)[0]; };
+  keep("trainer.counters", std::int64_t{}, {3},
+       std::vector<std::int64_t>{one("trainer.env_steps"), one("trainer.episodes"), one("trainer.started")});
+  std::vector<std::int64_t> rc;
+  for (const char* c : {"oldest", "newest", "head", "slots", "envs", "point_capacity"})
+    rc.push_back(one(std::string("replay.counters.") + c));
+  keep("replay.counters", std::int64_t{}, {6}, rc);
+  io::save_safetensors(to, refs, st.metadata());
+}
+}  // namespace
+
+TEST_CASE("checkpoint: a file of the earlier layout (positional counters) still loads, and resumes identically") {
+  const auto path = temp_path("named.safetensors"), legacy = temp_path("legacy.safetensors");
+  {
+    StateRun first(400);
+    first.trainer.run();
+    first.trainer.save_state(path);
+  }
+  write_legacy_layout(path, legacy);
+  const auto old = io::SafeTensors::load(legacy);
+  REQUIRE(old.contains("trainer.counters"));
+  REQUIRE_FALSE(old.contains("replay.counters.oldest"));
+  StateRun a(700), b(700);
+  a.trainer.load_state(path);
+  b.trainer.load_state(legacy);
+  CHECK(b.trainer.env_steps == 400);
+  CHECK(b.trainer.episodes() == a.trainer.episodes());
+  CHECK(b.replay.counters() == a.replay.counters());
+  a.trainer.run();
+  b.trainer.run();
+  CHECK(flatten(b.sac) == flatten(a.sac));
+  fs::remove(path);
+  fs::remove(legacy);
 }
 
 TEST_CASE("the optimiser is Sac's template parameter: an agent with nn::Sgd (momentum) resumes bit-identically") {
