@@ -301,3 +301,18 @@ TEST_CASE("evaluate: the success rate of a run is its Wilson interval, the retur
   CHECK(all.success.high == 1.0);
   CHECK(bootstrap_mean(all.successes).low == 1.0);
 }
+
+TEST_CASE("summarize_episodes: the returns' bootstrap mean and the successes' Wilson interval; sizes must agree") {
+  const std::vector<double> returns{-1.0, 2.0, 3.0, 0.5};
+  const auto a = summarize_episodes(returns, std::vector<char>{1, 0, 1, 1});
+  const auto b = summarize_episodes(returns, std::vector<double>{1.0, 0.0, 1.0, 1.0});  // summed over ranks
+  CHECK(a.success.mean == doctest::Approx(0.75));
+  CHECK(a.success.low == wilson_interval(3, 4).low);
+  CHECK(a.success.high == wilson_interval(3, 4).high);
+  CHECK(a.ret.mean == doctest::Approx(1.125));
+  CHECK(a.ret.low == b.ret.low);
+  CHECK(a.successes == std::vector<double>{1, 0, 1, 1});
+  CHECK(b.successes == a.successes);
+  CHECK_THROWS_AS(summarize_episodes(returns, std::vector<char>{1, 0}), InvalidArgument);
+  CHECK_THROWS_AS(summarize_episodes({}, std::vector<char>{}), InvalidArgument);
+}

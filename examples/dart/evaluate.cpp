@@ -56,16 +56,7 @@ EvalResult evaluate_scripted(const EnvOptions& opt, int episodes, std::uint64_t 
       if (r.terminated || r.truncated) break;
     }
   });
-  EvalResult out;
-  out.returns = ret;
-  std::int64_t succeeded = 0;
-  for (auto s : success) {
-    out.successes.push_back(s ? 1.0 : 0.0);
-    succeeded += s ? 1 : 0;
-  }
-  out.ret = bootstrap_mean(out.returns);
-  out.success = wilson_interval(succeeded, episodes);
-  return out;
+  return summarize_episodes(std::move(ret), success);
 }
 
 }  // namespace

@@ -317,6 +317,25 @@ struct EvalResult {
   std::vector<double> returns, successes;
 };
 
+/// The result of episodes with these returns and successes (any nonzero value: a success): the returns'
+/// bootstrap_mean and the successes' wilson_interval.
+template <class Flag>
+EvalResult summarize_episodes(std::vector<double> returns, const std::vector<Flag>& successes) {
+  require(!returns.empty() && returns.size() == successes.size(), "summarize_episodes: ", returns.size(),
+          " returns and ", successes.size(), " successes (expected as many, at least one)");
+  EvalResult out;
+  out.returns = std::move(returns);
+  std::int64_t succeeded = 0;
+  for (auto s : successes) {
+    const bool ok = s != Flag{};
+    out.successes.push_back(ok ? 1.0 : 0.0);
+    succeeded += ok ? 1 : 0;
+  }
+  out.ret = bootstrap_mean(out.returns);
+  out.success = wilson_interval(succeeded, static_cast<std::int64_t>(out.successes.size()));
+  return out;
+}
+
 /// Runs `episodes` episodes, one in each of `episodes` environments made by make_env and stepped together,
 /// seeded seed, seed + 1, ...; act(obs_batch, actions) chooses the actions. An episode counts as a success when
 /// any of its steps reported success. ret: bootstrap_mean of the returns; success: wilson_interval of the
@@ -357,16 +376,7 @@ EvalResult evaluate(const std::function<Env()>& make_env, int episodes, std::uin
       obs[i] = std::move(r.observation);
     });
   }
-  EvalResult out;
-  out.returns = ret;
-  std::int64_t succeeded = 0;
-  for (auto s : success) {
-    out.successes.push_back(s ? 1.0 : 0.0);
-    succeeded += s ? 1 : 0;
-  }
-  out.ret = bootstrap_mean(out.returns);
-  out.success = wilson_interval(succeeded, episodes);
-  return out;
+  return summarize_episodes(std::move(ret), success);
 }
 
 }  // namespace pprl::rl

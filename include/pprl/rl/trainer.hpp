@@ -311,12 +311,8 @@ class Trainer {
         all[static_cast<std::size_t>(E + first + i)] = res.successes[static_cast<std::size_t>(i)];
       }
       world_->allreduce_sum(all);
-      res.returns.assign(all.begin(), all.begin() + E);
-      res.successes.assign(all.begin() + E, all.end());
-      std::int64_t succeeded = 0;
-      for (double v : res.successes) succeeded += v > 0.5 ? 1 : 0;
-      res.ret = bootstrap_mean(res.returns);
-      res.success = wilson_interval(succeeded, E);
+      res = summarize_episodes(std::vector<double>(all.begin(), all.begin() + E),
+                               std::vector<double>(all.begin() + E, all.end()));
     }
     std::size_t k = 0;
     agent.for_each_rng([&](const std::string&, Rng& r) { r.set_state(saved[k++]); });
