@@ -12,8 +12,8 @@ for task in reach push open_drawer; do
   OMP_NUM_THREADS=1 "$bin/train" --task "$task" --steps 240 --warmup 120 --eval-every 0 --eval-episodes 2 \
     --camera 24 --checkpoint-every 120 --out "$out/$task" --quiet
   test -s "$out/$task/policy.safetensors" && test -s "$out/$task/training_state.safetensors" && test -s "$out/$task/curve.svg"
-  OMP_NUM_THREADS=1 "$bin/evaluate" --geometry held_out --episodes 2 --csv "$out/$task/eval.csv" "$out/$task"
-  test "$(wc -l < "$out/$task/eval.csv")" = 2
+  OMP_NUM_THREADS=1 "$bin/evaluate" --geometry held_out --episodes 2 --csv "$out/$task/evaluation.csv" "$out/$task"
+  test "$(wc -l < "$out/$task/evaluation.csv")" = 2
   OMP_NUM_THREADS=1 "$bin/evaluate" --policy random --task "$task" --runs 2 --episodes 2 --camera 24 \
     | tee "$out/$task/random.txt"
   grep -q "2 runs x 2 stochastic episodes (4 distinct start states)" "$out/$task/random.txt"

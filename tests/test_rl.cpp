@@ -592,6 +592,15 @@ TEST_CASE("Trainer: an added observer sees every update, step and evaluation; th
                        InvalidArgument);
   CHECK_THROWS_WITH_AS(read_csv_columns<EvalRow>(dir / "losses.csv", {"env_steps"}), doctest::Contains("the header is"),
                        IoError);
+  // a resumed run appends to its logs, but not to a file of other columns
+  trainer.save_state(dir / "state.safetensors");
+  {
+    std::ofstream other(dir / "eval.csv");
+    other << "run,policy,seed\n";
+  }
+  T again(tc, sac, venv, replay, [] { return Pendulum(); });
+  again.load_state(dir / "state.safetensors");
+  CHECK_THROWS_WITH_AS(again.run(), doctest::Contains("has the header 'run,policy,seed'"), IoError);
   std::filesystem::remove_all(dir);
 }
 

@@ -16,6 +16,7 @@
 #include <png.h>
 
 #include "pprl/core/error.hpp"
+#include "pprl/rl/logs.hpp"
 
 namespace pprl::dart_env {
 
@@ -92,36 +93,6 @@ inline std::vector<unsigned char> render_cloud(const float* points, std::size_t 
 }
 
 namespace detail {
-// Reads a CSV file with a header into columns by name; rows with fewer cells than the header are skipped.
-inline std::vector<std::vector<double>> read_csv_columns(const std::filesystem::path& path,
-                                                          const std::vector<std::string>& names) {
-  std::vector<std::vector<double>> out(names.size());
-  std::ifstream in(path);
-  if (!in.good()) return out;
-  std::string line;
-  std::getline(in, line);
-  std::vector<std::string> header;
-  {
-    std::stringstream ss(line);
-    std::string cell;
-    while (std::getline(ss, cell, ',')) header.push_back(cell);
-  }
-  std::vector<int> index(names.size(), -1);
-  for (std::size_t k = 0; k < names.size(); ++k)
-    for (std::size_t j = 0; j < header.size(); ++j)
-      if (header[j] == names[k]) index[k] = static_cast<int>(j);
-  while (std::getline(in, line)) {
-    std::vector<double> v;
-    std::stringstream ss(line);
-    std::string cell;
-    while (std::getline(ss, cell, ',')) v.push_back(cell.empty() ? std::nan("") : std::atof(cell.c_str()));
-    if (v.size() < header.size()) continue;
-    for (std::size_t k = 0; k < names.size(); ++k)
-      out[k].push_back(index[k] >= 0 ? v[static_cast<std::size_t>(index[k])] : std::nan(""));
-  }
-  return out;
-}
-
 /// Axis ticks at 1, 2 or 5 times a power of ten covering [lo, hi], about `want` of them, each label written with
 /// as many decimals as the step needs, so that no two labels read the same.
 struct Ticks {
@@ -165,12 +136,15 @@ inline Ticks nice_ticks(double lo, double hi, int want = 5) {
 /// false when eval.csv has no rows.
 inline bool write_learning_curve(const std::filesystem::path& eval_csv, const std::filesystem::path& svg,
                                  const std::string& title, const std::filesystem::path& loss_csv = {}) {
-  auto ev = detail::read_csv_columns(eval_csv, {"env_steps", "mean_return", "return_ci_low", "return_ci_high",
-                                                "success_rate", "success_ci_low", "success_ci_high"});
+  // the columns by name from the trainer's own table of them (pprl/rl/logs.hpp)
+  if (!std::filesystem::exists(eval_csv)) return false;
+  const auto ev = rl::read_csv_columns<rl::EvalRow>(eval_csv, {"env_steps", "mean_return", "return_ci_low", "return_ci_high",
+                                                               "success_rate", "success_ci_low", "success_ci_high"});
   const auto& steps = ev[0];
   if (steps.empty()) return false;
   std::vector<std::vector<double>> tr(2);
-  if (!loss_csv.empty()) tr = detail::read_csv_columns(loss_csv, {"env_steps", "recent_return"});
+  if (!loss_csv.empty() && std::filesystem::exists(loss_csv))
+    tr = rl::read_csv_columns<rl::LossRow>(loss_csv, {"env_steps", "recent_return"});
   const double w = 760, h = 440, l = 70, r = 70, t = 40, b = 100;
   double xmax = 1;
   for (double s : steps) xmax = std::max(xmax, s);

@@ -421,16 +421,21 @@ TEST_CASE("the learning curve: every evaluation drawn, with its bands and the tr
   const auto dir = std::filesystem::temp_directory_path() / ("pprl_curve_" + std::to_string(::getpid()));
   std::filesystem::create_directories(dir);
   {
+    // written as the trainer writes them (the columns' table of pprl/rl/logs.hpp)
     std::ofstream e(dir / "eval.csv");
-    e << "env_steps,updates,wall_seconds,mean_return,return_ci_low,return_ci_high,success_rate,episodes,"
-         "success_ci_low,success_ci_high\n";
+    e << pprl::rl::csv_header<pprl::rl::EvalRow>();
     for (int i = 1; i <= 10; ++i)
-      e << i * 1000 << ",0,0," << -5.0 + 0.1 * i << ',' << -5.5 + 0.1 * i << ',' << -4.5 + 0.1 * i << ',' << 0.1 * i
-        << ",20," << 0.05 * i << ',' << std::min(1.0, 0.15 * i) << "\n";
+      e << pprl::rl::csv_line(pprl::rl::EvalRow{i * 1000, 0, 0, -5.0 + 0.1 * i, -5.5 + 0.1 * i, -4.5 + 0.1 * i, 0.1 * i, 20, 0.05 * i,
+                                    std::min(1.0, 0.15 * i)});
     std::ofstream l(dir / "losses.csv");
-    l << "env_steps,updates,critic_loss,actor_loss,alpha_loss,alpha,aux_loss,q_mean,log_prob_mean,recent_return,"
-         "recent_success,steps_per_second\n";
-    for (int i = 1; i <= 10; ++i) l << i * 1000 << ",0,0,0,0,0,0,0,0," << -6.0 + 0.2 * i << ",0,30\n";
+    l << pprl::rl::csv_header<pprl::rl::LossRow>();
+    for (int i = 1; i <= 10; ++i) {
+      pprl::rl::LossRow row;
+      row.env_steps = i * 1000;
+      row.recent_return = -6.0 + 0.2 * i;
+      row.steps_per_second = 30;
+      l << pprl::rl::csv_line(row);
+    }
   }
   REQUIRE(write_learning_curve(dir / "eval.csv", dir / "curve.svg", "test", dir / "losses.csv"));
   std::ifstream f(dir / "curve.svg");

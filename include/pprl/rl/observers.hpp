@@ -105,9 +105,17 @@ class CsvLog : public TrainingObserver<TrainerT> {
   static void open(std::ofstream& f, const std::string& path, const std::string& header, bool resumed) {
     if (path.empty() || f.is_open()) return;
     const bool fresh = !resumed || !std::filesystem::exists(path);
+    if (!fresh) {  // rows are appended only to a file of the same columns
+      std::ifstream in(path);
+      std::string first;
+      std::getline(in, first);
+      require<IoError>(first + '\n' == header, "Trainer: ", path, " has the header '", first, "', not this log's ('",
+                       header.substr(0, header.size() - 1), "'): the resumed run would append rows of other columns "
+                       "(move the file away, or log to another file)");
+    }
     f.open(path, std::ios::out | (resumed ? std::ios::app : std::ios::trunc));
     require<IoError>(f.good(), "Trainer: cannot write ", path);
-    if (fresh) f << header;
+    if (fresh) f << header << std::flush;  // readers find the header before the first row
   }
   std::ofstream eval_, loss_;
   UpdateMeans means_;
