@@ -24,9 +24,6 @@ int main(int argc, char** argv) try {
   bool scripted = false;
   std::string out = "look";
   cli::EnvArgs scene;
-  // look has always kept EnvOptions' 128 scene points on every task (it takes no --max-points), not the task's
-  // default (192 on open_drawer) that train and evaluate use
-  scene.max_points = EnvOptions{}.max_points;
   CLI::App app{"Writes what an agent sees in a DART task: the observation cloud and the cameras' raw points, as PLY "
                "and PNG.", "look"};
   scene.add_task(app);
@@ -34,6 +31,7 @@ int main(int argc, char** argv) try {
   app.add_option("--steps", steps, "random steps before the picture")->check(CLI::Range(0, 1000000000));
   app.add_flag("--scripted", scripted, "the steps are the task's scripted solver's, not random");
   scene.add_camera(app);
+  scene.add_max_points(app);  // by default the task's, as train and evaluate: the cloud the agent sees
   scene.add_geometry(app);
   scene.add_frame(app);
   app.add_option("--out", out, "the files' prefix: PREFIX_obs.ply, PREFIX_obs.png, PREFIX_raw.ply, PREFIX_raw.png");
