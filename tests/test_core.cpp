@@ -75,6 +75,8 @@ TEST_CASE("Rng::State: a saved state continues the stream, through its packed nu
   auto packed = st.pack();
   packed[5] = 2;  // the flag
   CHECK_THROWS_WITH_AS(b.set_state(pprl::Rng::State::unpack(packed)), doctest::Contains("flag"), pprl::InvalidArgument);
+  CHECK_FALSE(pprl::Rng::State::unpack(packed) == st);  // a bad flag is not the good state it packs like
+  CHECK(pprl::Rng::State::unpack(st.pack()) == st);
   pprl::Rng::State zero = st;
   zero.words = {0, 0, 0, 0};
   CHECK_FALSE(zero.valid());

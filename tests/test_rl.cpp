@@ -592,8 +592,17 @@ TEST_CASE("Trainer: an added observer sees every update, step and evaluation; th
                        InvalidArgument);
   CHECK_THROWS_WITH_AS(read_csv_columns<EvalRow>(dir / "losses.csv", {"env_steps"}), doctest::Contains("the header is"),
                        IoError);
-  // a resumed run appends to its logs, but not to a file of other columns
+  // a resumed run appends to its logs (the header once), but not to a file of other columns
   trainer.save_state(dir / "state.safetensors");
+  {
+    TrainerConfig more = tc;
+    more.total_steps = 400;
+    T resumed(more, sac, venv, replay, [] { return Pendulum(); });
+    resumed.load_state(dir / "state.safetensors");
+    resumed.run();
+    const auto again = read_csv_columns<EvalRow>(dir / "eval.csv", {"env_steps"});
+    CHECK(again[0] == std::vector<double>{100, 200, 300, 400});
+  }
   {
     std::ofstream other(dir / "eval.csv");
     other << "run,policy,seed\n";

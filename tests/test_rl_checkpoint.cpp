@@ -55,7 +55,7 @@ std::vector<double> flatten(S& sac) {
 using StateSac = Sac<StateEncoder<3>, 1, MlpHead<nn::ReLU, 32, 32>, MlpHead<nn::ReLU, 32, 32>>;
 using StateReplay = ReplayBuffer<0, 3, 1>;
 
-template <class S = StateSac>
+template <class S = StateSac, int MomentumTenths = 9>
 struct StateRunOf {
   Rng init{3};
   S sac{sac_config(), StateEncoder<3>{}, init, 5};
@@ -65,7 +65,7 @@ struct StateRunOf {
   explicit StateRunOf(std::int64_t steps) : trainer(config(steps), sac, envs, replay, [] { return Pendulum(); }) {}
   static SacConfig sac_config() {
     SacConfig c;
-    c.momentum = 0.9;  // nn::Sgd's (Adam has none)
+    c.momentum = MomentumTenths / 10.0;  // nn::Sgd's (Adam has none)
     return c;
   }
   static TrainerConfig config(std::int64_t steps) {
@@ -134,7 +134,10 @@ namespace {
 // Rewrites a training state in the layout of earlier files: the loop's and the replay's counters each in one
 // positional tensor (trainer.counters: steps, episodes, started; replay.counters: oldest, newest, head, slots,
 // envs, point capacity) instead of the named ones
-void write_legacy_layout(const fs::path& from, const fs::path& to) {
+// Copies a training state without the tensors `skip` names, then with those `add` adds (add(st, keep) calls
+// keep(name, T{}, shape, values)); the metadata as it was.
+template <class Skip, class Add>
+void rewrite_state(const fs::path& from, const fs::path& to, Skip&& skip, Add&& add) {
   const auto st = io::SafeTensors::load(from);
   std::deque<std::vector<std::uint8_t>> store;
   std::vector<io::TensorRef> refs;
@@ -145,8 +148,7 @@ void write_legacy_layout(const fs::path& from, const fs::path& to) {
     refs.push_back(io::TensorRef::of<T>(name, std::move(shape), reinterpret_cast<const T*>(bytes.data())));
   };
   for (const auto& name : st.names()) {
-    if (name.rfind("trainer.", 0) == 0 && name != "trainer.debt" && name != "trainer.act_rng") continue;
-    if (name.rfind("replay.counters.", 0) == 0) continue;
+    if (skip(name)) continue;
     const auto& info = st.info(name);
     switch (info.dtype) {
       case io::DType::F64: keep(name, double{}, info.shape, st.get<double>(name)); break;
@@ -157,14 +159,25 @@ void write_legacy_layout(const fs::path& from, const fs::path& to) {
       case io::DType::BOOL: FAIL("a bool tensor in a training state: ", name); break;
     }
   }
-  auto one = [&](const std::string& n) { return st.get<std::int64_t>(n)[0]; };
-  keep("trainer.counters", std::int64_t{}, {3},
-       std::vector<std::int64_t>{one("trainer.env_steps"), one("trainer.episodes"), one("trainer.started")});
-  std::vector<std::int64_t> rc;
-  for (const char* c : {"oldest", "newest", "head", "slots", "envs", "point_capacity"})
-    rc.push_back(one(std::string("replay.counters.") + c));
-  keep("replay.counters", std::int64_t{}, {6}, rc);
+  add(st, keep);
   io::save_safetensors(to, refs, st.metadata());
+}
+void write_legacy_layout(const fs::path& from, const fs::path& to) {
+  rewrite_state(
+      from, to,
+      [](const std::string& name) {
+        return (name.rfind("trainer.", 0) == 0 && name != "trainer.debt" && name != "trainer.act_rng") ||
+               name.rfind("replay.counters.", 0) == 0;
+      },
+      [](const io::SafeTensors& st, auto&& keep) {
+        auto one = [&](const std::string& n) { return st.get<std::int64_t>(n)[0]; };
+        keep("trainer.counters", std::int64_t{}, {3},
+             std::vector<std::int64_t>{one("trainer.env_steps"), one("trainer.episodes"), one("trainer.started")});
+        std::vector<std::int64_t> rc;
+        for (const char* c : {"oldest", "newest", "head", "slots", "envs", "point_capacity"})
+          rc.push_back(one(std::string("replay.counters.") + c));
+        keep("replay.counters", std::int64_t{}, {6}, rc);
+      });
 }
 }  // namespace
 
@@ -188,8 +201,16 @@ TEST_CASE("checkpoint: a file of the earlier layout (positional counters) still 
   a.trainer.run();
   b.trainer.run();
   CHECK(flatten(b.sac) == flatten(a.sac));
+  // a file that says it holds the replay but lacks one of its counters is refused, not loaded without it
+  const auto missing = temp_path("missing_counter.safetensors");
+  rewrite_state(path, missing, [](const std::string& n) { return n == "replay.counters.oldest"; },
+                [](const io::SafeTensors&, auto&&) {});
+  StateRun c(700);
+  CHECK_THROWS_WITH_AS(c.trainer.load_state(missing), doctest::Contains("replay.counters.oldest"), IoError);
+  CHECK(c.trainer.env_steps == 0);
   fs::remove(path);
   fs::remove(legacy);
+  fs::remove(missing);
 }
 
 TEST_CASE("the optimiser is Sac's template parameter: an agent with nn::Sgd (momentum) resumes bit-identically") {
@@ -212,6 +233,19 @@ TEST_CASE("the optimiser is Sac's template parameter: an agent with nn::Sgd (mom
   CHECK(flatten(second.sac) == flatten(whole.sac));
   StateRunOf<SgdSac> fresh(0);
   CHECK(flatten(fresh.sac) != flatten(whole.sac));
+  // without momentum Sgd keeps no buffer, and its checkpoints none: they resume all the same
+  {
+    const auto plain = temp_path("sgd_plain.safetensors");
+    StateRunOf<SgdSac, 0> all(500), first(300), rest(500);
+    all.trainer.run();
+    first.trainer.run();
+    first.trainer.save_state(plain);
+    CHECK_FALSE(io::SafeTensors::load(plain).contains("critic_opt.momentum_buffer.q1.lins.0.weight"));
+    rest.trainer.load_state(plain);
+    rest.trainer.run();
+    CHECK(flatten(rest.sac) == flatten(all.sac));
+    fs::remove(plain);
+  }
   // an Adam agent's file is not an Sgd agent's: refused, nothing changes
   const auto adam_path = temp_path("adam_for_sgd.safetensors");
   {

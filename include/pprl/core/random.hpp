@@ -95,28 +95,28 @@ class Rng {
     std::array<std::uint64_t, packed_size> pack() const {
       return {words[0], words[1], words[2], words[3], std::bit_cast<std::uint64_t>(spare), has_spare ? 1u : 0u};
     }
-    /// The state of six packed numbers; the flag is kept as it is (valid() says whether it is 0 or 1).
+    /// The state of six packed numbers (a flag other than 0 or 1 makes it invalid: see invalid_because).
     static State unpack(const std::array<std::uint64_t, packed_size>& v) {
       State st;
       for (std::size_t i = 0; i < 4; ++i) st.words[i] = v[i];
       st.spare = std::bit_cast<double>(v[4]);
       st.has_spare = v[5] != 0;
-      st.flag_ = v[5];
+      st.bad_flag_ = v[5] > 1;
       return st;
     }
     /// What makes a state one state() cannot give (nullptr: none): xoshiro's four words all zero (a fixed point
     /// that draws only zeros), a flag other than 0 or 1 (from unpack), a cached normal draw that is not finite.
     const char* invalid_because() const {
       if ((words[0] | words[1] | words[2] | words[3]) == 0) return "its four words are all zero (it would draw only zeros)";
-      if (flag_ > 1) return "its cached-draw flag is neither 0 nor 1";
+      if (bad_flag_) return "its cached-draw flag is neither 0 nor 1";
       if (!std::isfinite(spare)) return "its cached normal draw is not finite";
       return nullptr;
     }
     bool valid() const { return invalid_because() == nullptr; }
-    bool operator==(const State& o) const { return pack() == o.pack(); }
+    bool operator==(const State& o) const { return pack() == o.pack() && bad_flag_ == o.bad_flag_; }
 
    private:
-    std::uint64_t flag_ = 0;  // the packed flag as read
+    bool bad_flag_ = false;  // unpacked from a flag other than 0 or 1
   };
   State state() const {
     State st;

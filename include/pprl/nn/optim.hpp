@@ -136,6 +136,8 @@ class Adam {
   /// never negative.
   static constexpr std::array<std::string_view, 2> slot_names{"exp_avg", "exp_avg_sq"};
   static constexpr bool slot_non_negative(std::size_t k) { return k == 1; }
+  /// Whether the slot is kept (filled from the first step on): a checkpoint of a stepped optimiser has it.
+  bool slot_kept(std::size_t) const { return true; }
   std::vector<Mat<T>>& slot(std::size_t k) { return k == 0 ? m_ : v_; }
 
  private:
@@ -185,6 +187,8 @@ class Sgd {
   void set_steps(std::int64_t t) { t_ = t; }
   static constexpr std::array<std::string_view, 1> slot_names{"momentum_buffer"};
   static constexpr bool slot_non_negative(std::size_t) { return false; }
+  /// Without momentum there is no buffer, in the optimiser or in its checkpoints.
+  bool slot_kept(std::size_t) const { return momentum != 0.0; }
   std::vector<Mat<T>>& slot(std::size_t) { return buf_; }
 
  private:
@@ -204,7 +208,8 @@ struct OneParam {  // the smallest module, for the concept below
 
 /// What Sac and the checkpoints need of an optimiser: built from OptimizerSettings, a step over any modules'
 /// accumulated gradients, a step count, and its per-parameter state as named slots (slot k: one matrix per
-/// parameter in visiting order, empty before the first step) that a checkpoint saves and restores.
+/// parameter in visiting order, empty before the first step and in a slot the optimiser does not keep) that a
+/// checkpoint saves and restores.
 template <class O>
 concept Optimizer = std::constructible_from<O, const OptimizerSettings&> && std::copyable<O> &&
     requires(O& o, const O& co, detail::OneParam<typename O::Scalar>& m, std::size_t k) {
@@ -213,6 +218,7 @@ concept Optimizer = std::constructible_from<O, const OptimizerSettings&> && std:
       o.set_steps(std::int64_t{});
       { O::slot_names.size() } -> std::convertible_to<std::size_t>;
       { O::slot_non_negative(k) } -> std::convertible_to<bool>;
+      { co.slot_kept(k) } -> std::convertible_to<bool>;
       { o.slot(k) } -> std::same_as<std::vector<Mat<typename O::Scalar>>&>;
     };
 static_assert(Optimizer<Adam<float>> && Optimizer<Sgd<double>>);

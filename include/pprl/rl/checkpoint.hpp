@@ -238,6 +238,7 @@ void restore_agent(SacT& sac, const io::SafeTensors& st, bool check_only) {
     visit([&](const std::string& pname, auto& p) {
       if (steps == 0) return;
       for (std::size_t k = 0; k < O::slot_names.size(); ++k) {
+        if (!opt.slot_kept(k)) continue;  // (an Sgd without momentum keeps no buffer)
         const std::string name = oname + "." + std::string(O::slot_names[k]) + "." + pname;
         detail::require_tensor(st, name, p.value.size());
         const auto v = st.get<T>(name);

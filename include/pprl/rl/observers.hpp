@@ -10,7 +10,9 @@
 // An observer is told when run() starts, after each SAC update, after each loop step (with the step count
 // before it), after each evaluation and when run() ends. Over ranks every rank calls every observer at the same
 // points (an observer that talks to the other ranks, as ReplicaCheck and the evaluations do, relies on it);
-// the ones that write or print do so on rank 0 only (Trainer::leader()).
+// the ones that write or print do so on rank 0 only (Trainer::leader()), so an error there (a log that cannot be
+// written) is rank 0's alone: end the job then (mpi::abort_job, as examples/dart/train.cpp does), since the other
+// ranks wait in the next collective.
 #include <unistd.h>
 
 #include <chrono>
@@ -36,6 +38,8 @@ class TrainingObserver {
   /// Where the time of this observer's hooks counts in the run's TimeBreakdown (nullptr: "other").
   virtual double TimeBreakdown::*time_slot() const { return nullptr; }
   virtual void on_start(TrainerT&) {}
+  /// After each update, on the learner's thread; with TrainerConfig::overlap_acting the actor thread may be
+  /// stepping the environments meanwhile (read trainer.envs in on_step, not here).
   virtual void on_update(TrainerT&, const UpdateInfo&) {}
   /// After a loop step: the step count went from `before` to trainer.env_steps.
   virtual void on_step(TrainerT&, std::int64_t /*before*/) {}
@@ -104,7 +108,8 @@ class CsvLog : public TrainingObserver<TrainerT> {
  private:
   static void open(std::ofstream& f, const std::string& path, const std::string& header, bool resumed) {
     if (path.empty() || f.is_open()) return;
-    const bool fresh = !resumed || !std::filesystem::exists(path);
+    // (an empty file: a run stopped before the header was written)
+    const bool fresh = !resumed || !std::filesystem::exists(path) || std::filesystem::file_size(path) == 0;
     if (!fresh) {  // rows are appended only to a file of the same columns
       std::ifstream in(path);
       std::string first;

@@ -76,6 +76,7 @@ struct SacConfig {
     require(initial_alpha > 0.0, "SacConfig: initial_alpha must be positive, got ", initial_alpha);
     require(max_grad_norm >= 0.0, "SacConfig: max_grad_norm must be >= 0");
     require(shards >= 1, "SacConfig: shards must be >= 1, got ", shards);
+    require(momentum >= 0.0 && momentum < 1.0, "SacConfig: momentum must be in [0, 1), got ", momentum);
   }
 };
 
@@ -390,7 +391,8 @@ class Sac {
     nn::Mat<T> embedding;
   };
   /// The critic step's gradients for a target y (set, not accumulated): of L_Q into Q1, Q2 and the encoder,
-  /// plus, with PPRL+Aux, of aux_coeff times the reconstruction loss. No parameter moves.
+  /// plus, with PPRL+Aux, of aux_coeff times the reconstruction loss. No parameter moves (the encoder's BatchNorm
+  /// running statistics and generators advance, as in any train-mode pass).
   CriticPass critic_gradients(const Batch& batch, nn::In<T> y) {
     CriticPass out;
     const Eigen::Index B = batch.size();

@@ -201,6 +201,7 @@ class Trainer {
       const UpdateInfo u = agent.update(batch_);
       lap(t0, timing_.updates);
       for (Observer* o : observers_) o->on_update(*this, u);
+      lap(t0, scratch_time_);
       debt_ -= 1.0;
     }
   }
@@ -473,7 +474,11 @@ class Trainer {
                        ", outside [0, 1) (the fraction of an update carried over)");
       act = detail::read_rng(st, "trainer.act_rng");
       restore_agent(agent, agent_st, /*check_only=*/true);
-      with_replay = st.contains("replay.counters.oldest") || st.contains("replay.counters");
+      // the writer says whether it saved the replay (files without the key: whether its counters are there); a
+      // file that says so and lacks a replay tensor is refused below
+      const auto said = st.metadata().find("replay");
+      with_replay = said != st.metadata().end() ? said->second == "yes"
+                                                : st.contains("replay.counters.oldest") || st.contains("replay.counters");
       if (with_replay) {
         saved = read_replay(replay, st);
         require<IoError>(c[2] == 0 || saved.counters.newest >= 0, src, ": tensor 'trainer.started' says the run had "
