@@ -131,9 +131,6 @@ TEST_CASE("checkpoint: N steps, save, load, M steps is bit-identical to N + M st
 }
 
 namespace {
-// Rewrites a training state in the layout of earlier files: the loop's and the replay's counters each in one
-// positional tensor (trainer.counters: steps, episodes, started; replay.counters: oldest, newest, head, slots,
-// envs, point capacity) instead of the named ones
 // Copies a training state without the tensors `skip` names, then with those `add` adds (add(st, keep) calls
 // keep(name, T{}, shape, values)); the metadata as it was.
 template <class Skip, class Add>
@@ -144,7 +141,7 @@ void rewrite_state(const fs::path& from, const fs::path& to, Skip&& skip, Add&& 
   auto keep = [&](const std::string& name, auto tag, std::vector<std::int64_t> shape, const auto& values) {
     using T = decltype(tag);
     auto& bytes = store.emplace_back(values.size() * sizeof(T));
-    std::memcpy(bytes.data(), values.data(), bytes.size());
+    if (!values.empty()) std::memcpy(bytes.data(), values.data(), bytes.size());  // (an empty tensor: no data)
     refs.push_back(io::TensorRef::of<T>(name, std::move(shape), reinterpret_cast<const T*>(bytes.data())));
   };
   for (const auto& name : st.names()) {
@@ -162,6 +159,9 @@ void rewrite_state(const fs::path& from, const fs::path& to, Skip&& skip, Add&& 
   add(st, keep);
   io::save_safetensors(to, refs, st.metadata());
 }
+// Rewrites a training state in the layout of earlier files: the loop's and the replay's counters each in one
+// positional tensor (trainer.counters: steps, episodes, started; replay.counters: oldest, newest, head, slots,
+// envs, point capacity) instead of the named ones
 void write_legacy_layout(const fs::path& from, const fs::path& to) {
   rewrite_state(
       from, to,
