@@ -397,13 +397,13 @@ def mlp_tokenizer1():
 # Optimiser / gradient clipping
 # --------------------------------------------------------------------------- #
 
-def _adam_case(weight_decay):
-    lr, b1, b2, eps = 1e-3, 0.9, 0.999, 1e-8
+def _three_steps(make_optimizer):
+    """Three steps of an optimiser on one parameter of 10 values and random gradients: the tensors
+    param, grad_step1..3, param_step1..3, and the optimiser and parameter (for their state)."""
     p0 = torch.randn(10)
     grads = [torch.randn(10) for _ in range(3)]
     p = p0.clone().requires_grad_(True)
-    opt = torch.optim.Adam([p], lr=lr, betas=(b1, b2), eps=eps, weight_decay=weight_decay,
-                           amsgrad=False, foreach=False)
+    opt = make_optimizer([p])
     t = {"param": p0}
     for i, g in enumerate(grads, start=1):
         t[f"grad_step{i}"] = g.clone()
@@ -411,6 +411,13 @@ def _adam_case(weight_decay):
         p.grad = g.clone()
         opt.step()
         t[f"param_step{i}"] = p.detach().clone()
+    return t, opt, p
+
+
+def _adam_case(weight_decay):
+    lr, b1, b2, eps = 1e-3, 0.9, 0.999, 1e-8
+    t, opt, p = _three_steps(lambda ps: torch.optim.Adam(ps, lr=lr, betas=(b1, b2), eps=eps, weight_decay=weight_decay,
+                                                         amsgrad=False, foreach=False))
     st = opt.state[p]
     t["exp_avg_step3"] = st["exp_avg"].clone()
     t["exp_avg_sq_step3"] = st["exp_avg_sq"].clone()
@@ -433,17 +440,7 @@ def adam_wd():
 def sgd_momentum():
     # torch.optim.SGD with momentum 0.9 and L2 weight decay 0.01 (no dampening, no Nesterov), 3 steps
     lr, momentum, wd = 1e-2, 0.9, 0.01
-    p0 = torch.randn(10)
-    grads = [torch.randn(10) for _ in range(3)]
-    p = p0.clone().requires_grad_(True)
-    opt = torch.optim.SGD([p], lr=lr, momentum=momentum, weight_decay=wd, foreach=False)
-    t = {"param": p0}
-    for i, g in enumerate(grads, start=1):
-        t[f"grad_step{i}"] = g.clone()
-    for i, g in enumerate(grads, start=1):
-        p.grad = g.clone()
-        opt.step()
-        t[f"param_step{i}"] = p.detach().clone()
+    t, opt, p = _three_steps(lambda ps: torch.optim.SGD(ps, lr=lr, momentum=momentum, weight_decay=wd, foreach=False))
     t["momentum_buffer_step3"] = opt.state[p]["momentum_buffer"].clone()
     return t, {"lr": lr, "momentum": momentum, "weight_decay": wd, "steps": 3}
 
