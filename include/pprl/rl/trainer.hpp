@@ -2,9 +2,10 @@
 // The training loop: a VectorEnv acts with warm-up actions (the reference: the policy with a fixed std of
 // 0.75; SB3 and rl-tools: uniform) for warmup_steps environment steps, then with the stochastic policy, and
 // after the warm-up SAC updates run at updates_per_step per environment step (the reference's replay ratio
-// 64 at batch 512 is 64 / 512 = 0.125 updates per step). Periodic evaluation, a one-line progress display on a
-// terminal (plain lines otherwise), CSV logs of the evaluations and of the losses, and checkpoints of the
-// training state (resumable bit-identically) and of the inference policy.
+// 64 at batch 512 is 64 / 512 = 0.125 updates per step). Around this core loop its observers (observers.hpp):
+// periodic evaluation, a one-line progress display on a terminal (plain lines otherwise), CSV logs of the
+// evaluations and of the losses, and checkpoints of the training state (resumable bit-identically) and of the
+// inference policy.
 //
 // Over the ranks of a Collective (the agent's: Sac::set_collective, set before the Trainer is made), every rank
 // runs this loop on its own environments (seeded rank_seed(seed, rank)) and its own replay buffer, in step: the
@@ -14,18 +15,13 @@
 // every rank); rank 0 logs, shows progress and writes the policy; checkpoints hold the agent once (rank 0's
 // file) and every rank's replay buffer, environments and generators (a file per rank), and resume bit-identically
 // at the same number of ranks.
-#include <unistd.h>
-
 #include <algorithm>
 #include <array>
 #include <chrono>
 #include <exception>
-#include <cstdio>
 #include <deque>
 #include <filesystem>
-#include <fstream>
 #include <functional>
-#include <map>
 #include <memory>
 #include <optional>
 #include <span>
