@@ -389,3 +389,85 @@ TEST_CASE("a training step's order (RL forward, aux forward, RL backward, aux ba
   }
   CHECK(touched_by_both > 20);  // the tokenizer and the shared blocks
 }
+
+TEST_CASE("PPRL+Aux in parts (a sharded update): the parts' weighted losses and gradients are the whole batch's") {
+  // random FPS starts and random masks: each part's generators continue where the previous part's stopped, so
+  // that the parts draw what the whole batch draws; no dropout
+  using Enc = PointPatchEncoder<FarthestPointSampler<Ratio<1, 8>, RandomStart>, KnnGrouper<8>, MiniPointNet<6, 12, double>,
+                                Transformer<12, 2, 3, 2, nn::NormalisedResidual, nn::GELU, double>,
+                                nn::SequencePooling<12, double>, 0, ReferencePadding<-1>>;
+  using Model = AuxPointPatchEncoder<Enc, 1>;
+  constexpr int sync = Model::Reconstruction::sync_points;
+  static_assert(sync == 2);
+  Rng init(17);
+  Model whole(init, 4, 0.0);
+  Model a = whole, b = whole;
+  const auto all = make_batch({40, 64, 33, 48, 41}, 11);
+  const auto first = make_batch({40, 64}, 11), second = make_batch({33, 48, 41}, 13);  // the same clouds
+  const double scale = 0.7;
+  Model::Reconstruction::Cache cw, ca, cb;
+  nn::zero_grad(whole);
+  const double lw = whole.aux.forward(whole.encoder, all.view(), Mode::train, cw).total;
+  whole.aux.backward(whole.encoder, cw, scale);
+
+  nn::zero_grad(a);
+  nn::zero_grad(b);
+  const Eigen::Index la = a.aux.prepare_part(a.encoder, first.view(), ca);
+  b.encoder.rng = a.encoder.rng;
+  const Eigen::Index lb = b.aux.prepare_part(b.encoder, second.view(), cb);
+  const Eigen::Index L = std::max(la, lb);
+  REQUIRE(L == cw.length);
+  REQUIRE(la != lb);  // one part is padded beyond its own longest sequence
+  std::array<std::array<nn::ChannelMoments, 2>, sync> parts;
+  std::array<nn::ChannelMoments, sync> batch_stats;
+  double loss_a = 0, loss_b = 0;
+  for (int k = 0; k <= sync; ++k) {
+    const nn::ChannelMoments* in = k > 0 ? &batch_stats[static_cast<std::size_t>(k - 1)] : nullptr;
+    loss_a = a.aux.forward_stage(k, a.encoder, first.view(), ca, in, k < sync ? &parts[k][0] : nullptr, L).total;
+    if (k == sync) b.aux.rng = a.aux.rng;
+    loss_b = b.aux.forward_stage(k, b.encoder, second.view(), cb, in, k < sync ? &parts[k][1] : nullptr, L).total;
+    if (k < sync) {
+      nn::ChannelMoments::combine(parts[k].data(), 2, batch_stats[k]);
+      a.encoder.track_stage(k, batch_stats[k]);
+    }
+  }
+  // the parts' losses, each a mean over its own positions, weighted by their rows
+  CHECK((2 * loss_a + 3 * loss_b) / 5 == doctest::Approx(lw).epsilon(1e-12));
+  CHECK(loss_a != doctest::Approx(loss_b).epsilon(1e-3));
+  std::array<std::array<nn::ChannelGradSums, 2>, sync> gparts;
+  std::array<nn::ChannelGradSums, sync> gbatch;
+  for (int k = 0; k <= sync; ++k) {
+    const nn::ChannelGradSums* in = k > 0 ? &gbatch[static_cast<std::size_t>(k - 1)] : nullptr;
+    a.aux.backward_stage(k, a.encoder, ca, scale * 2 / 5, in, k < sync ? &gparts[k][0] : nullptr);
+    b.aux.backward_stage(k, b.encoder, cb, scale * 3 / 5, in, k < sync ? &gparts[k][1] : nullptr);
+    if (k < sync) nn::ChannelGradSums::combine(gparts[k].data(), 2, gbatch[k]);
+  }
+  std::vector<const Mat<double>*> gw, g1, g2;
+  whole.for_each_param([&](const std::string&, nn::Param<double>& p) { gw.push_back(&p.grad); });
+  a.for_each_param([&](const std::string&, nn::Param<double>& p) { g1.push_back(&p.grad); });
+  b.for_each_param([&](const std::string&, nn::Param<double>& p) { g2.push_back(&p.grad); });
+  REQUIRE(gw.size() == g1.size());
+  int nonzero = 0;
+  for (std::size_t i = 0; i < gw.size(); ++i) {
+    const Mat<double> sum = *g1[i] + *g2[i];
+    const double m = gw[i]->cwiseAbs().maxCoeff();
+    CHECK((*gw[i] - sum).cwiseAbs().maxCoeff() <= 1e-10 * std::max(1e-3, m));
+    nonzero += m > 0;
+  }
+  CHECK(nonzero > 30);  // the tokenizer, the shared blocks, the decoder and the head
+  // the running statistics: the whole batch's
+  std::vector<const Mat<double>*> bw, b1;
+  whole.for_each_buffer([&](const std::string&, nn::Buffer<double>& x) { bw.push_back(&x.value); });
+  a.for_each_buffer([&](const std::string&, nn::Buffer<double>& x) { b1.push_back(&x.value); });
+  REQUIRE(bw.size() == b1.size());
+  for (std::size_t i = 0; i < bw.size(); ++i) CHECK((*bw[i] - *b1[i]).cwiseAbs().maxCoeff() <= 1e-12);
+  // a length shorter than the part's longest sequence is refused
+  Model c = whole;
+  Model::Reconstruction::Cache cc;
+  const Eigen::Index lc = c.aux.prepare_part(c.encoder, first.view(), cc);
+  std::array<nn::ChannelMoments, sync> own;
+  c.aux.forward_stage(0, c.encoder, first.view(), cc, nullptr, &own[0], lc);
+  c.aux.forward_stage(1, c.encoder, first.view(), cc, &own[0], &own[1], lc);
+  CHECK_THROWS_WITH_AS(c.aux.forward_stage(2, c.encoder, first.view(), cc, &own[1], nullptr, lc - 1),
+                       doctest::Contains("shorter than this part's longest"), InvalidArgument);
+}

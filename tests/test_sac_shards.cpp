@@ -1,7 +1,7 @@
 // The sharded SAC update (SacConfig::shards): BatchNorm over a batch cut into parts against BatchNorm over the
 // whole batch (forward, running statistics, backward); a sharded update against the whole-batch update on the
-// same agent and batch (losses, parameter changes, BatchNorm buffers) for a PointPatch encoder and a PointNet
-// encoder, with the update's noise made negligible so that the two draw-order schemes compute the same thing;
+// same agent and batch (losses, parameter changes, BatchNorm buffers) for a PointPatch encoder, PPRL+Aux and a
+// PointNet encoder, with the update's noise made negligible so that the two draw-order schemes compute the same thing;
 // the same bits on 1, 2 and 3 threads (PPRL and PPRL+Aux); and a clear error for an encoder that cannot be cut.
 #include <doctest/doctest.h>
 
@@ -34,6 +34,10 @@ using Head = MlpHead<nn::ELU, 16>;
 using PatchSac = Sac<CloudEncoder<SmallNet<encoder::MaskedPadding, encoder::FixedStart<>>, 6>, 2, Head, Head>;
 using AuxSac = Sac<AuxCloudEncoder<aux::AuxPointPatchEncoder<SmallNet<encoder::ReferencePadding<-1>, encoder::RandomStart>, 1>, 6>,
                    2, Head, Head>;
+// PPRL+Aux with nothing random in its reconstruction pass (a fixed FPS start, no dropout, no random masks; set
+// in quiet_agent), so that a sharded update and a whole-batch update draw the same
+using QuietAuxSac = Sac<AuxCloudEncoder<aux::AuxPointPatchEncoder<SmallNet<encoder::ReferencePadding<-1>, encoder::FixedStart<>>, 1>, 6>,
+                        2, Head, Head>;
 using PointNetSac = Sac<CloudEncoder<encoder::PointNetEncoder<6, 3, nn::NoNorm, 16, 16>, 6>, 2, Head, Head>;
 using BnPointNetSac = Sac<CloudEncoder<encoder::PointNetEncoder<6, 3, nn::WithBatchNorm, 8>, 6>, 2, Head, Head>;
 
@@ -63,7 +67,14 @@ SacT quiet_agent(int shards) {
   cfg.actor_lr = cfg.critic_lr = 1e-2;
   cfg.shards = shards;
   Rng init(5);
-  SacT sac(cfg, typename SacT::Encoder(init, 7), init, 9);
+  auto make_encoder = [&] {
+    if constexpr (SacT::Encoder::has_aux)
+      return typename SacT::Encoder(init, 7, /*dropout=*/0.0);
+    else
+      return typename SacT::Encoder(init, 7);
+  };
+  SacT sac(cfg, make_encoder(), init, 9);
+  if constexpr (SacT::Encoder::has_aux) sac.encoder.net.aux.masking.mask_ratio = 0.0f;
   auto& last = boost::hana::at_c<SacT::Actor::depth - 1>(sac.actor.lins);
   last.weight.value.bottomRows(SacT::A).setZero();
   last.bias.value.rightCols(SacT::A).setConstant(-30.0f);
@@ -83,6 +94,8 @@ void check_against_whole(int shards) {
     CHECK(b.critic_loss == doctest::Approx(a.critic_loss).epsilon(1e-4));
     CHECK(b.q_mean == doctest::Approx(a.q_mean).epsilon(1e-4));
     CHECK(b.actor_loss == doctest::Approx(a.actor_loss).epsilon(1e-4));
+    CHECK(b.aux_loss == doctest::Approx(a.aux_loss).epsilon(1e-4));
+    if constexpr (SacT::Encoder::has_aux) CHECK(a.aux_loss > 0.0);
   }
   const std::vector<float> pw = state_of(whole), pc = state_of(cut);
   REQUIRE(pw.size() == pc.size());
@@ -208,6 +221,10 @@ TEST_CASE("a sharded update computes the whole-batch update (PointPatch encoder 
   SUBCASE("PointPatch, 4 shards") { check_against_whole<PatchSac>(4); }
   SUBCASE("PointPatch, 37 shards of one cloud") { check_against_whole<PatchSac>(37); }
   SUBCASE("PointNet, 3 shards") { check_against_whole<PointNetSac>(3); }
+  // the reconstruction loss in the parts, its sequences padded to the batch's longest (the clouds of make_batch
+  // differ in size, so the parts' longest differ), weighted by the parts' rows
+  SUBCASE("PPRL+Aux, 4 shards") { check_against_whole<QuietAuxSac>(4); }
+  SUBCASE("PPRL+Aux, 37 shards of one cloud") { check_against_whole<QuietAuxSac>(37); }
 }
 
 TEST_CASE("a sharded update gives the same bits on 1, 2 and 3 threads") {

@@ -1,7 +1,8 @@
 // Data-parallel training over MPI ranks, run with mpirun -np 2 and -np 3 (each rank runs every case; every rank
 // builds the same agents and the same global batches, and takes its rows): the collective's sums; moments and
 // synchronised BatchNorm over the ranks against one process over all rows; R ranks with a global batch of 128
-// (or the next multiple of R) against one process on the same batch (20 updates, parameters within 1e-5 relative);
+// (or the next multiple of R) against one process on the same batch (20 updates, parameters within 1e-5 relative;
+// PPRL and PPRL+Aux);
 // PPRL+Aux replicas bit-identical after 50 updates; a diverged replica named; unequal shares refused; the Trainer
 // over ranks resuming bit-identically from its per-rank checkpoint files.
 //
@@ -176,18 +177,22 @@ TEST_CASE("mpi: moments and synchronised BatchNorm over the ranks equal one proc
   CHECK((y_alone - y_all.middleRows(per * r, per)).cwiseAbs().maxCoeff() > 1e-3f);
 }
 
-TEST_CASE("mpi: R ranks with a global batch of 128 compute what one process computes on the whole batch") {
+namespace {
+// R ranks with a global batch of 128 (or the next multiple of R) against one process on the whole batch cut into the
+// same R * shards parts
+template <class SacT>
+void check_ranks_against_one() {
   const int R = world().size(), r = world().rank();
   const Eigen::Index B = (128 + R - 1) / R * R, share = B / R;  // 128 on 2 ranks, 129 on 3
   const int shards = 2;
   // one process, the whole batch, R * shards parts (the parts the ranks run), no collective
-  PatchSac one = make_agent<PatchSac>(R * shards, 5, true), many = make_agent<PatchSac>(shards, 5, true);
+  SacT one = make_agent<SacT>(R * shards, 5, true), many = make_agent<SacT>(shards, 5, true);
   many.set_collective(&world());
   const auto start = tensors_of(one);
   for (int u = 0; u < 20; ++u) {
-    const auto batch = make_batch<PatchSac>(B, 1000 + static_cast<std::uint64_t>(u));
+    const auto batch = make_batch<SacT>(B, 1000 + static_cast<std::uint64_t>(u));
     const UpdateInfo a = one.update(batch);
-    const UpdateInfo b = many.update(rows_of<PatchSac>(batch, share * r, share * (r + 1)));
+    const UpdateInfo b = many.update(rows_of<SacT>(batch, share * r, share * (r + 1)));
     CHECK(b.critic_loss == doctest::Approx(a.critic_loss).epsilon(1e-5));
     CHECK(b.actor_loss == doctest::Approx(a.actor_loss).epsilon(1e-5));
     CHECK(b.log_prob_mean == doctest::Approx(a.log_prob_mean).epsilon(1e-5));
@@ -203,11 +208,19 @@ TEST_CASE("mpi: R ranks with a global batch of 128 compute what one process comp
   world().allgather(replica_hash(many), all);
   for (int k = 1; k < R; ++k) CHECK(all[static_cast<std::size_t>(k)] == all[0]);
   // and one process on rank 0's rows alone is another computation
-  PatchSac alone = make_agent<PatchSac>(shards, 5, true);
-  for (int u = 0; u < 3; ++u) alone.update(rows_of<PatchSac>(make_batch<PatchSac>(B, 1000 + static_cast<std::uint64_t>(u)), 0, share));
-  PatchSac three = make_agent<PatchSac>(R * shards, 5, true);
-  for (int u = 0; u < 3; ++u) three.update(make_batch<PatchSac>(B, 1000 + static_cast<std::uint64_t>(u)));
+  SacT alone = make_agent<SacT>(shards, 5, true);
+  for (int u = 0; u < 3; ++u) alone.update(rows_of<SacT>(make_batch<SacT>(B, 1000 + static_cast<std::uint64_t>(u)), 0, share));
+  SacT three = make_agent<SacT>(R * shards, 5, true);
+  for (int u = 0; u < 3; ++u) three.update(make_batch<SacT>(B, 1000 + static_cast<std::uint64_t>(u)));
   CHECK(relative_gap(three, alone, start).of_change > 1e-3);
+}
+}  // namespace
+
+TEST_CASE("mpi: R ranks with a global batch of 128 compute what one process computes on the whole batch") {
+  SUBCASE("PPRL") { check_ranks_against_one<PatchSac>(); }
+  // the reconstruction loss in the same parts (random FPS starts, masks and dropout from the parts' generators), and
+  // the -1 padding of the embedding to the global batch's longest sequence
+  SUBCASE("PPRL+Aux") { check_ranks_against_one<AuxSac>(); }
 }
 
 TEST_CASE("mpi: PPRL+Aux replicas stay bit-identical over 50 updates, and a diverged replica is named") {

@@ -94,22 +94,14 @@ class MaskedReconstruction {
   template <int W, class S>
   LossValue forward(EncoderT& enc, CloudBatchView<W, S> batch, Mode mode, Cache& c,
                     std::span<const bool> random_mask = {}) {
-    const Index B = batch.size();
-    require(B > 0, "MaskedReconstruction: the batch has no clouds");
     const Rng fps_state = enc.rng;
-    const Eigen::Index G = enc.make_patches(batch, c.centres, c.groups, c.points);
-    c.counts.resize(static_cast<std::size_t>(B));
-    Index L = 0;
-    for (Index b = 0; b < B; ++b) L = std::max(L, c.counts[b] = c.centres.count(b));
-    c.batch = B;
-    c.length = L;
-    c.patches = G;
-    const Eigen::Index N = B * L;
+    const Index L = patch(enc, batch, c);
+    const Eigen::Index N = c.batch * L;
     try {
       if (!random_mask.empty()) {
         if (static_cast<Eigen::Index>(random_mask.size()) != N)
           throw ShapeError(pprl::detail::cat("MaskedReconstruction: the random mask has ", random_mask.size(),
-                                             " values; this batch needs ", B, " x ", L, " = ", N));
+                                             " values; this batch needs ", c.batch, " x ", L, " = ", N));
         c.masks.build_from(c.counts, L, random_mask.data(), masking);
       } else {
         c.masks.build(c.counts, L, rng, masking);
@@ -118,10 +110,94 @@ class MaskedReconstruction {
       enc.rng = fps_state;
       throw;
     }
-    const MatMap<T> pts = c.points.view(G * K, P);
-    MatMap<T> tok = c.tokens.view(G, D);
-    enc.tokenizer.forward(pts, tok, K, mode, &c.tokenizer);
+    enc.tokenizer.forward(c.points.view(c.patches * K, P), c.tokens.view(c.patches, D), K, mode, &c.tokenizer);
+    return reconstruct(enc, batch, mode, c);
+  }
 
+  /// The forward of one part of a batch cut into parts that run apart (a sharded SAC update; training mode),
+  /// whose tokenizer BatchNorms normalise with the whole batch's statistics: first prepare_part(), which patches
+  /// the part and returns its longest sequence (its most patches in one cloud); then sync_points + 1 stages as
+  /// PointPatchEncoder::forward_stage (stage k < sync_points writes the part's moments, stage k > 0 reads the
+  /// batch's), the last of which draws the masks, pads every sequence to `length` (the longest over all the
+  /// parts) and returns the part's loss, the mean over its parts' B_part * length positions. The losses of the
+  /// parts weighted by B_part / B sum to the loss of the whole batch (the same positions, the same padding).
+  /// The running statistics are left to track_stage() on the encoder that keeps them.
+  static constexpr int sync_points = EncoderT::sync_points;
+  template <int W, class S>
+  Eigen::Index prepare_part(EncoderT& enc, CloudBatchView<W, S> batch, Cache& c) {
+    return patch(enc, batch, c);
+  }
+  template <int W, class S>
+  LossValue forward_stage(int stage, EncoderT& enc, CloudBatchView<W, S> batch, Cache& c,
+                          const nn::ChannelMoments* batch_stats, nn::ChannelMoments* part, Eigen::Index length) {
+    enc.tokenizer.forward_stage(stage, c.points.view(c.patches * K, P), c.tokens.view(c.patches, D), K, c.tokenizer,
+                                batch_stats, part);
+    if (stage < sync_points) return {};
+    require(length >= c.length, "MaskedReconstruction::forward_stage: length ", length,
+            " is shorter than this part's longest sequence, ", c.length);
+    c.length = length;
+    c.masks.build(c.counts, length, rng, masking);
+    return reconstruct(enc, batch, Mode::train, c);
+  }
+
+  /// Accumulates scale * d loss / d parameter into this module and the encoder's tokenizer and transformer.
+  void backward(EncoderT& enc, Cache& c, T scale = T(1)) {
+    backward_tokens(enc, c, scale);
+    enc.tokenizer.backward(c.points.view(c.patches * K, P), w_dtok_.view(c.patches, D), c.tokenizer);
+  }
+  /// backward() of one part (see forward_stage): stage 0 starts from the loss (scaled by `scale`: the part's
+  /// weight times the loss's), the tokenizer's BatchNorms take the batch's gradient sums between the stages.
+  void backward_stage(int stage, EncoderT& enc, Cache& c, T scale, const nn::ChannelGradSums* batch_sums,
+                      nn::ChannelGradSums* part) {
+    if (stage == 0) backward_tokens(enc, c, scale);
+    enc.tokenizer.backward_stage(stage, c.points.view(c.patches * K, P), w_dtok_.view(c.patches, D), c.tokenizer,
+                                 batch_sums, part);
+  }
+
+  /// The names this library gives the branch's parameters (modelled on the reference's module names, not checked
+/// against a reference checkpoint): gpt_encoder.norm.*,
+  /// gpt_decoder.transformer_decoder.blocks.i.*, gpt_decoder.transformer_decoder.norm.*, gpt_decoder.norm.*,
+  /// prediction_head.* (weight [K*P, D]).
+  template <class F>
+  void for_each_param(F&& f, const std::string& prefix = "") {
+    encoder_norm.for_each_param(f, prefix + "gpt_encoder.norm.");
+    decoder.for_each_param(f, prefix + "gpt_decoder.transformer_decoder.");
+    decoder_norm.for_each_param(f, prefix + "gpt_decoder.transformer_decoder.norm.");
+    output_norm.for_each_param(f, prefix + "gpt_decoder.norm.");
+    head.for_each_param(f, prefix + "prediction_head.");
+  }
+  template <class F>
+  void for_each_buffer(F&&, const std::string& = "") {}
+  /// Visits the mask generator and the decoder's dropout generators.
+  template <class F>
+  void for_each_rng(F&& f, const std::string& prefix = "") {
+    f(prefix + "gpt_encoder.mask_rng", rng);
+    decoder.for_each_rng(f, prefix + "gpt_decoder.transformer_decoder.");
+  }
+
+ private:
+  // patches the batch with the encoder's sampler and grouper (its FPS generator); returns the longest sequence
+  template <int W, class S>
+  Eigen::Index patch(EncoderT& enc, CloudBatchView<W, S> batch, Cache& c) {
+    const Index B = batch.size();
+    require(B > 0, "MaskedReconstruction: the batch has no clouds");
+    const Eigen::Index G = enc.make_patches(batch, c.centres, c.groups, c.points);
+    c.counts.resize(static_cast<std::size_t>(B));
+    Index L = 0;
+    for (Index b = 0; b < B; ++b) L = std::max(L, c.counts[b] = c.centres.count(b));
+    c.batch = B;
+    c.length = L;
+    c.patches = G;
+    return L;
+  }
+
+  // from the tokens and the masks to the loss: Morton order, the shifted encoder input, the shared blocks, the
+  // decoder, the head, and the loss with its gradient in the prediction
+  template <int W, class S>
+  LossValue reconstruct(EncoderT& enc, CloudBatchView<W, S> batch, Mode mode, Cache& c) {
+    const Index B = c.batch, L = c.length;
+    const Eigen::Index N = B * L, G = c.patches;
+    const MatMap<T> pts = c.points.view(G * K, P), tok = c.tokens.view(G, D);
     // Morton order per cloud; padded centres and targets
     c.slot.assign(static_cast<std::size_t>(N), Index(-1));
     MatMap<T> ctr = c.ctr.view(N, 3), target = c.target.view(N, K * P);
@@ -185,8 +261,9 @@ class MaskedReconstruction {
     return c.value;
   }
 
-  /// Accumulates scale * d loss / d parameter into this module and the encoder's tokenizer and transformer.
-  void backward(EncoderT& enc, Cache& c, T scale = T(1)) {
+
+  // the loss's gradient (times scale) back to the tokens, into w_dtok_ (the tokenizer's backward is the caller's)
+  void backward_tokens(EncoderT& enc, Cache& c, T scale) {
     const Eigen::Index N = c.batch * c.length, G = c.patches;
     MatMap<T> dpred = w_dpred_.view(N, K * P);
     dpred = c.dpred.view(N, K * P) * scale;
@@ -205,31 +282,8 @@ class MaskedReconstruction {
         const Index g = c.slot[b * c.length + t - 1];
         if (g >= 0) dtok.row(g) += d2.row(b * c.length + t);
       }
-    enc.tokenizer.backward(c.points.view(G * K, P), dtok, c.tokenizer);
   }
 
-  /// The names this library gives the branch's parameters (modelled on the reference's module names, not checked
-/// against a reference checkpoint): gpt_encoder.norm.*,
-  /// gpt_decoder.transformer_decoder.blocks.i.*, gpt_decoder.transformer_decoder.norm.*, gpt_decoder.norm.*,
-  /// prediction_head.* (weight [K*P, D]).
-  template <class F>
-  void for_each_param(F&& f, const std::string& prefix = "") {
-    encoder_norm.for_each_param(f, prefix + "gpt_encoder.norm.");
-    decoder.for_each_param(f, prefix + "gpt_decoder.transformer_decoder.");
-    decoder_norm.for_each_param(f, prefix + "gpt_decoder.transformer_decoder.norm.");
-    output_norm.for_each_param(f, prefix + "gpt_decoder.norm.");
-    head.for_each_param(f, prefix + "prediction_head.");
-  }
-  template <class F>
-  void for_each_buffer(F&&, const std::string& = "") {}
-  /// Visits the mask generator and the decoder's dropout generators.
-  template <class F>
-  void for_each_rng(F&& f, const std::string& prefix = "") {
-    f(prefix + "gpt_encoder.mask_rng", rng);
-    decoder.for_each_rng(f, prefix + "gpt_decoder.transformer_decoder.");
-  }
-
- private:
   // torch.nan_to_num: NaN (0/0 for repeated centres and padding) -> 0, +-inf -> the largest finite values
   static T nan_to_num(T v) {
     if (std::isnan(v)) return T(0);

@@ -179,15 +179,32 @@ class PointPatchEncoder {
   /// sync_points + 1 stages: the tokenizer's BatchNorms normalise with the whole batch's statistics, which the
   /// caller combines from the parts' between the stages (stage k < sync_points writes `part`, stage k > 0 reads
   /// `batch`; see MiniPointNet::forward_stage). The last stage writes out. The running statistics are left to
-  /// track_stage() on the module that keeps them.
+  /// track_stage() on the module that keeps them. With padding that is not masked (pads_to_batch), a cloud's
+  /// embedding depends on the batch's longest sequence: after stage 0 the caller takes the longest over the parts
+  /// (longest(c) of each) and passes it as `length` to the last stage, which pads every sequence to it, so that
+  /// the parts compute the whole batch's embeddings. 0: the part's own longest.
   static constexpr int sync_points = Tokenizer::sync_points;
+  static constexpr bool pads_to_batch = !PaddingT::masked;
   template <int W, class S>
   void forward_stage(int stage, CloudBatchView<W, S> batch, In<T> state, Out<T> out, Cache& c,
-                     const nn::ChannelMoments* batch_stats, nn::ChannelMoments* part) {
+                     const nn::ChannelMoments* batch_stats, nn::ChannelMoments* part, Eigen::Index length = 0) {
     if (stage == 0) patch(batch, state, out, c);
     tokenizer.forward_stage(stage, c.points.view(c.patches * K, P), c.tokens.view(c.patches, D), K, c.tokenizer,
                             batch_stats, part);
-    if (stage == sync_points) encode_tokens(batch, state, out, Mode::train, c);
+    if (stage == sync_points) {
+      if (length > 0) {
+        require(length >= c.length, "PointPatchEncoder::forward_stage: length ", length,
+                " is shorter than this part's longest sequence, ", c.length);
+        c.length = length;
+      }
+      encode_tokens(batch, state, out, Mode::train, c);
+    }
+  }
+  /// The longest patch sequence of the batch (or part) that the cache's forward patched.
+  static Eigen::Index longest(const Cache& c) {
+    Eigen::Index L = 0;
+    for (Index b = 0; b < c.batch; ++b) L = std::max<Eigen::Index>(L, c.centres.count(b));
+    return L;
   }
   void track_stage(int stage, const nn::ChannelMoments& batch_stats) { tokenizer.track_stage(stage, batch_stats); }
 

@@ -37,6 +37,14 @@ template <class E>
   requires requires { E::sync_points; }
 inline constexpr int sync_points_v<E> = E::sync_points;
 
+/// Whether a network's embedding of a cloud depends on the longest sequence of its batch (PointPatchEncoder with
+/// padding that is not masked): E::pads_to_batch where it says, else false.
+template <class E>
+inline constexpr bool pads_to_batch_v = false;
+template <class E>
+  requires requires { E::pads_to_batch; }
+inline constexpr bool pads_to_batch_v<E> = E::pads_to_batch;
+
 /// The cache type of an encoder's reconstruction loss (None for encoders without one).
 template <class E>
 struct AuxCacheOf {
@@ -119,9 +127,19 @@ struct CloudEncoder : WrapsNet<Net> {
   /// (nn::ChannelMoments, nn::ChannelGradSums) in a fixed order; track_stage() moves the running statistics
   /// of the module that keeps them. sync_points -1: this network cannot be cut.
   static constexpr int sync_points = Net::sync_points;
+  /// Whether a cloud's embedding depends on the longest sequence of its batch (padding that is not masked): then
+  /// the last stage takes that length (see PointPatchEncoder::forward_stage) and longest() reads a part's.
+  static constexpr bool pads_to_batch = pads_to_batch_v<Net>;
   void forward_stage(int stage, const ObsBatch<CloudWidth, state_dim>& obs, nn::Out<T> out, Cache& cache,
-                     const nn::ChannelMoments* batch, nn::ChannelMoments* part) {
-    net.forward_stage(stage, obs.clouds.view(), obs.state_rows(), out, cache, batch, part);
+                     const nn::ChannelMoments* batch, nn::ChannelMoments* part, Eigen::Index length = 0) {
+    if constexpr (pads_to_batch)
+      net.forward_stage(stage, obs.clouds.view(), obs.state_rows(), out, cache, batch, part, length);
+    else
+      net.forward_stage(stage, obs.clouds.view(), obs.state_rows(), out, cache, batch, part);
+  }
+  static Eigen::Index longest(const Cache& cache) {
+    if constexpr (pads_to_batch) return Net::longest(cache);
+    else return 0;
   }
   void backward_stage(int stage, nn::In<T> dout, Cache& cache, const nn::ChannelGradSums* batch,
                       nn::ChannelGradSums* part) {
@@ -153,11 +171,20 @@ struct AuxCloudEncoder : WrapsNet<AuxNet> {
     net.encoder.forward(obs.clouds.view(), obs.state_rows(), out, mode, cache);
   }
   void backward(nn::In<T> dout, Cache& cache) { net.encoder.backward(dout, cache); }
-  /// The embedding's stages in shards, as CloudEncoder's (the reconstruction loss runs on the whole batch).
+  /// The embedding's stages in shards, as CloudEncoder's; the reconstruction loss's are aux_prepare_part,
+  /// aux_forward_stage and aux_backward_stage.
   static constexpr int sync_points = Net::sync_points;
+  static constexpr bool pads_to_batch = pads_to_batch_v<Net>;  ///< as CloudEncoder's
   void forward_stage(int stage, const ObsBatch<CloudWidth, state_dim>& obs, nn::Out<T> out, Cache& cache,
-                     const nn::ChannelMoments* batch, nn::ChannelMoments* part) {
-    net.encoder.forward_stage(stage, obs.clouds.view(), obs.state_rows(), out, cache, batch, part);
+                     const nn::ChannelMoments* batch, nn::ChannelMoments* part, Eigen::Index length = 0) {
+    if constexpr (pads_to_batch)
+      net.encoder.forward_stage(stage, obs.clouds.view(), obs.state_rows(), out, cache, batch, part, length);
+    else
+      net.encoder.forward_stage(stage, obs.clouds.view(), obs.state_rows(), out, cache, batch, part);
+  }
+  static Eigen::Index longest(const Cache& cache) {
+    if constexpr (pads_to_batch) return Net::longest(cache);
+    else return 0;
   }
   void backward_stage(int stage, nn::In<T> dout, Cache& cache, const nn::ChannelGradSums* batch,
                       nn::ChannelGradSums* part) {
@@ -173,6 +200,21 @@ struct AuxCloudEncoder : WrapsNet<AuxNet> {
     return static_cast<double>(net.aux.forward(net.encoder, obs.clouds.view(), mode, cache).total);
   }
   void aux_backward(AuxCache& cache, T scale = T(1)) { net.aux.backward(net.encoder, cache, scale); }
+  /// The reconstruction loss of one part of a batch cut into parts (MaskedReconstruction::forward_stage): the
+  /// part's patches, whose longest sequence this returns; then the stages, the last padding every sequence to
+  /// `length` (the longest over the parts) and returning the part's loss.
+  Eigen::Index aux_prepare_part(const ObsBatch<CloudWidth, state_dim>& obs, AuxCache& cache) {
+    return net.aux.prepare_part(net.encoder, obs.clouds.view(), cache);
+  }
+  double aux_forward_stage(int stage, const ObsBatch<CloudWidth, state_dim>& obs, AuxCache& cache,
+                           const nn::ChannelMoments* batch, nn::ChannelMoments* part, Eigen::Index length) {
+    return static_cast<double>(
+        net.aux.forward_stage(stage, net.encoder, obs.clouds.view(), cache, batch, part, length).total);
+  }
+  void aux_backward_stage(int stage, AuxCache& cache, T scale, const nn::ChannelGradSums* batch,
+                          nn::ChannelGradSums* part) {
+    net.aux.backward_stage(stage, net.encoder, cache, scale, batch, part);
+  }
 };
 
 }  // namespace pprl::rl

@@ -58,7 +58,8 @@ struct SacConfig {
   double aux_coeff = 1.0;      ///< scales the reconstruction loss (its 0.5 / 0.1 weights are in the loss policy)
   /// Parts the batch of an update is cut into (the last ones a row shorter when it does not divide), each run
   /// whole through the networks on one thread of the default team with the gradients summed over the parts in
-  /// a fixed order (BatchNorm statistics stay over the whole batch). 1: the whole batch at once, with each
+  /// a fixed order (BatchNorm statistics stay over the whole batch; PPRL+Aux's reconstruction loss runs in the
+  /// same parts, its sequences padded to the batch's longest, as on the whole batch). 1: the whole batch at once, with each
   /// product and pass cut among the threads instead. The result depends on the number of parts (the order of
   /// the sums) but not on the number of threads; more parts than rows run as many parts as rows.
   int shards = 1;
@@ -120,7 +121,10 @@ class Sac {
   static_assert(nn::CachedModule<Actor> && nn::CachedModule<Critic>, "Sac: the heads must be modules with a Cache");
   /// The encoder's BatchNorm synchronisation points in a sharded update; shardable: it can run in shards.
   static constexpr int sync_points = sync_points_v<EncoderT>;
-  static constexpr bool shardable = sync_points >= 0;
+  /// Whether the embedding of a cloud depends on its batch's longest sequence (padding not masked): a sharded
+  /// update then pads every part to the global batch's longest, between the first two stages.
+  static constexpr bool pads_to_batch = pads_to_batch_v<EncoderT>;
+  static constexpr bool shardable = sync_points >= 0 && (!pads_to_batch || sync_points > 0);
 
   SacConfig config;
   EncoderT encoder, target_encoder;
@@ -268,31 +272,18 @@ class Sac {
     if (world_) world_->allreduce_sum(sums);
     info.q_mean = 0.5 * sums[0] / rows;
     info.critic_loss = 0.5 * sums[1] / rows;
-    // the critic step's gradients: the reconstruction loss on the whole batch first (PPRL+Aux), then each part's
+    // the critic step's gradients: each part's reconstruction loss first (PPRL+Aux), then each part's critic loss
     nn::zero_grad(encoder);
     nn::zero_grad(q1);
     nn::zero_grad(q2);
-    if constexpr (EncoderT::has_aux) {
-      // over ranks: each rank's loss is the mean over its rows (the tokenizer's BatchNorm synchronised), the
-      // loss of the global batch their mean; the encoder's generators (patch starts, masks, dropout), whose draws
-      // depend on the rank's clouds, run on a rank's stream and are put back as every rank leaves them
-      if (world_) rank_streams_begin();
-      info.aux_loss = encoder.aux_forward(batch.obs, nn::Mode::train, aux_cache_);
-      encoder.aux_backward(aux_cache_, static_cast<T>(config.aux_coeff / R));
-      if (world_) rank_streams_end();
-      if (world_) {
-        std::array<double, 1> a{info.aux_loss};
-        world_->allreduce_sum(a);
-        info.aux_loss = a[0] / R;
-      }
-    }
+    if constexpr (EncoderT::has_aux) info.aux_loss = sharded_aux(rows);
     for (int k = 0; k <= sync_points; ++k) {
       nn::parallel_shards(S, [&](std::int64_t s) {
         Shard& sh = *shards_.v[static_cast<std::size_t>(s)];
         const Eigen::Index n = sh.rows;
         nn::MatMap<T> demb = sh.ws.critic.demb.view(n, E);
         if (k == 0) {
-          nn::zero_grad(sh.encoder);
+          if constexpr (!EncoderT::has_aux) nn::zero_grad(sh.encoder);  // else zeroed before the reconstruction's
           nn::zero_grad(sh.q1);
           nn::zero_grad(sh.q2);
           nn::MatMap<T> d1 = sh.ws.critic.d1.view(n, 1), d2 = sh.ws.critic.d2.view(n, 1);
@@ -650,6 +641,9 @@ class Sac {
     double q_sum = 0, loss_sum = 0;
     typename EncoderT::Cache enc_cache;
     Scratch ws;
+    [[no_unique_address]] typename AuxCacheOf<EncoderT>::type aux_cache{};  // PPRL+Aux: the reconstruction's
+    Eigen::Index aux_longest = 0;  // the part's longest patch sequence
+    double aux_sum = 0;            // the part's reconstruction loss times its rows
     // where each encoder pass writes its embedding
     nn::MatMap<T> out_of(EncoderT Shard::*which, bool next) {
       if (which == &Shard::target_encoder) return ws.target.temb_next.view(rows, E);
@@ -733,26 +727,6 @@ class Sac {
     world_->allreduce_sum(std::span<T>(flat_.data(), n));
     each([](T* g, std::size_t m, const T* from) { std::copy(from, from + m, g); });
   }
-  // over ranks: each of the encoder's generators draws one value per rank (the same on every rank), keeps its state
-  // after them, and restarts from this rank's value; rank_streams_end() puts the kept states back
-  void rank_streams_begin() {
-    stream_rngs_.clear();
-    encoder.for_each_rng([&](const std::string&, Rng& g) { stream_rngs_.push_back(&g); });
-    stream_states_.resize(stream_rngs_.size());
-    const int R = world_->size(), me = world_->rank();
-    for (std::size_t i = 0; i < stream_rngs_.size(); ++i) {
-      std::uint64_t mine = 0;
-      for (int k = 0; k < R; ++k) {
-        const std::uint64_t v = (*stream_rngs_[i])();
-        if (k == me) mine = v;
-      }
-      stream_states_[i] = stream_rngs_[i]->state();
-      stream_rngs_[i]->reseed(mine);
-    }
-  }
-  void rank_streams_end() {
-    for (std::size_t i = 0; i < stream_rngs_.size(); ++i) stream_rngs_[i]->set_state(stream_states_[i]);
-  }
   // over ranks: every rank must bring the same number of rows (its generators' draws depend on it)
   void check_shares(Eigen::Index B) {
     shares_.resize(static_cast<std::size_t>(world_->size()));
@@ -821,12 +795,18 @@ class Sac {
   template <class After>
   void staged_forward(EncoderT Shard::*which, EncoderT& master, bool next, After&& after) {
     const int S = static_cast<int>(shards_.v.size());
+    Eigen::Index length = 0;  // with pads_to_batch: the global batch's longest sequence, known after stage 0
     for (int k = 0; k <= sync_points; ++k) {
       nn::parallel_shards(S, [&](std::int64_t s) {
         Shard& sh = *shards_.v[static_cast<std::size_t>(s)];
-        ((sh).*which).forward_stage(k, next ? sh.batch.next_obs : sh.batch.obs, sh.out_of(which, next), sh.enc_cache,
-                                    k > 0 ? &moment_batch_[stage_slot(k - 1)] : nullptr,
-                                    k < sync_points ? &moment_parts_[stage_slot(k)][static_cast<std::size_t>(s)] : nullptr);
+        const nn::ChannelMoments* in = k > 0 ? &moment_batch_[stage_slot(k - 1)] : nullptr;
+        nn::ChannelMoments* out = k < sync_points ? &moment_parts_[stage_slot(k)][static_cast<std::size_t>(s)] : nullptr;
+        if constexpr (pads_to_batch)
+          ((sh).*which).forward_stage(k, next ? sh.batch.next_obs : sh.batch.obs, sh.out_of(which, next), sh.enc_cache,
+                                      in, out, length);
+        else
+          ((sh).*which).forward_stage(k, next ? sh.batch.next_obs : sh.batch.obs, sh.out_of(which, next), sh.enc_cache,
+                                      in, out);
         if (k == sync_points) after(sh);
       });
       if (k < sync_points) {
@@ -834,8 +814,70 @@ class Sac {
                                     moment_batch_[stage_slot(k)]);
         if (world_) moment_batch_[stage_slot(k)].allreduce(*world_);
         master.track_stage(k, moment_batch_[stage_slot(k)]);
+        if constexpr (pads_to_batch)
+          if (k == 0) length = global_longest([](Shard& sh) { return EncoderT::longest(sh.enc_cache); });
       }
     }
+  }
+  // the largest of longest(shard) over the shards and the ranks
+  template <class F>
+  Eigen::Index global_longest(F&& longest) {
+    std::uint64_t L = 0;
+    for (auto& sh : shards_.v) L = std::max(L, static_cast<std::uint64_t>(longest(*sh)));
+    if (world_) {
+      shares_.resize(static_cast<std::size_t>(world_->size()));
+      world_->allgather(L, shares_);
+      for (const std::uint64_t v : shares_) L = std::max(L, v);
+    }
+    return static_cast<Eigen::Index>(L);
+  }
+
+  // PPRL+Aux in a sharded update: each part's reconstruction loss in its tokenizer's stages, the BatchNorm
+  // statistics and gradient sums combined between them as in the embedding's passes (and tracked on the agent's
+  // encoder), every sequence padded to the longest of the global batch, each part's loss weighted by its share of
+  // the global rows, so that the parts compute the whole batch's loss up to the order of the sums (and the
+  // generators' draws). The gradients, times aux_coeff, go into each shard's encoder, which this zeroes first.
+  // Returns the loss of the global batch.
+  double sharded_aux(double rows) {
+    const int S = static_cast<int>(shards_.v.size());
+    nn::parallel_shards(S, [&](std::int64_t s) {
+      Shard& sh = *shards_.v[static_cast<std::size_t>(s)];
+      sh.aux_longest = sh.encoder.aux_prepare_part(sh.batch.obs, sh.aux_cache);
+    });
+    const Eigen::Index L = global_longest([](Shard& sh) { return sh.aux_longest; });
+    for (int k = 0; k <= sync_points; ++k) {
+      nn::parallel_shards(S, [&](std::int64_t s) {
+        Shard& sh = *shards_.v[static_cast<std::size_t>(s)];
+        const double l = sh.encoder.aux_forward_stage(
+            k, sh.batch.obs, sh.aux_cache, k > 0 ? &moment_batch_[stage_slot(k - 1)] : nullptr,
+            k < sync_points ? &moment_parts_[stage_slot(k)][static_cast<std::size_t>(s)] : nullptr, L);
+        if (k == sync_points) sh.aux_sum = l * static_cast<double>(sh.rows);
+      });
+      if (k < sync_points) {
+        nn::ChannelMoments::combine(moment_parts_[stage_slot(k)].data(), static_cast<std::size_t>(S),
+                                    moment_batch_[stage_slot(k)]);
+        if (world_) moment_batch_[stage_slot(k)].allreduce(*world_);
+        encoder.track_stage(k, moment_batch_[stage_slot(k)]);
+      }
+    }
+    std::array<double, 1> sum{};
+    for (auto& sh : shards_.v) sum[0] += sh->aux_sum;
+    if (world_) world_->allreduce_sum(sum);
+    for (int k = 0; k <= sync_points; ++k) {
+      nn::parallel_shards(S, [&](std::int64_t s) {
+        Shard& sh = *shards_.v[static_cast<std::size_t>(s)];
+        if (k == 0) nn::zero_grad(sh.encoder);
+        sh.encoder.aux_backward_stage(k, sh.aux_cache, static_cast<T>(config.aux_coeff * static_cast<double>(sh.rows) / rows),
+                                      k > 0 ? &grad_batch_[stage_slot(k - 1)] : nullptr,
+                                      k < sync_points ? &grad_parts_[stage_slot(k)][static_cast<std::size_t>(s)] : nullptr);
+      });
+      if (k < sync_points) {
+        nn::ChannelGradSums::combine(grad_parts_[stage_slot(k)].data(), static_cast<std::size_t>(S),
+                                     grad_batch_[stage_slot(k)]);
+        if (world_) grad_batch_[stage_slot(k)].allreduce(*world_);
+      }
+    }
+    return sum[0] / rows;
   }
 
   // the shards (a copy of the agent starts without them: they are made again on its first sharded update)
@@ -864,8 +906,6 @@ class Sac {
   Collective* world_ = nullptr;
   std::vector<T> flat_;                 // the gradients of an all-reduce
   std::vector<std::uint64_t> shares_;   // every rank's rows
-  std::vector<Rng*> stream_rngs_;       // the encoder's generators, and their states, in the reconstruction pass
-  std::vector<Rng::State> stream_states_;
 
   template <class M>
   void clip(M& m) {
