@@ -7,7 +7,8 @@
 //   train [--task reach|push|open_drawer|reach_wam|...] [--encoder pprl|aux|pointnet] [--steps N] [--seed S] [--out DIR]
 //         [--resume] [--envs N] [--camera PIXELS] [--max-points N] [--frame world|base|camera] [--warmup N]
 //         [--eval-episodes N] [--eval-every N] [--checkpoint-every N] [--threads N] [--shards N] [--quiet]
-//         [--batch N] [--overlap]
+//         [--batch N] [--overlap] [--precision fp32|bf16] [--lr X] [--alpha-lr X] [--tau X] [--initial-alpha X]
+//         [--updates-per-step X]
 // Prints, at the end, where the time went (acting, environment, replay, updates, evaluation, checkpoints) and
 // writes it to OUT/timing.txt.
 //
@@ -52,6 +53,8 @@ struct Args {
   bool resume = false, quiet = false, overlap = false;
   int envs = 1, eval_episodes = 20, threads = 0, shards = -1;
   std::int64_t warmup = -1, batch = -1;
+  // SAC's settings (0 or below: the task's, examples/dart/agents.hpp)
+  double lr = 0, alpha_lr = 0, tau = 0, initial_alpha = 0, updates_per_step = 0;
 };
 
 // The job's ranks (null without MPI or on one rank) and this process's rank.
@@ -87,6 +90,16 @@ void add_options(CLI::App& app, Args& a) {
   app.add_option("--batch", a.batch, "rows of each update's batch, over every rank (default: the task's)")
       ->check(CLI::Range(1, 1 << 24));
   cli::add_precision(app, a.precision);
+  app.add_option("--lr", a.lr, "learning rate of the actor and of the critics with the encoder (default: the task's)")
+      ->check(CLI::PositiveNumber);
+  app.add_option("--alpha-lr", a.alpha_lr, "learning rate of the entropy coefficient (default: the task's)")
+      ->check(CLI::PositiveNumber);
+  app.add_option("--tau", a.tau, "Polyak rate of the target networks, in (0, 1] (default: the task's)")
+      ->check(CLI::Range(1e-9, 1.0));
+  app.add_option("--initial-alpha", a.initial_alpha, "the entropy coefficient at the start (default: the task's)")
+      ->check(CLI::PositiveNumber);
+  app.add_option("--updates-per-step", a.updates_per_step, "updates per environment step (default: the task's)")
+      ->check(CLI::PositiveNumber);
 }
 
 // What the options set beyond the Args themselves: the matmul precision, the threads, the default run folder.
@@ -113,6 +126,7 @@ int run(const Args& a, const EnvOptions& opt, MakeEnc&& make_encoder) {
   if (a.eval_every >= 0) tc.eval_every = a.eval_every;
   if (a.warmup >= 0) tc.warmup_steps = a.warmup;
   if (a.batch > 0) tc.batch_size = a.batch;
+  if (a.updates_per_step > 0) tc.updates_per_step = a.updates_per_step;
   tc.overlap_acting = a.overlap;
   tc.policy_metadata = cli::RunSettings::of(opt, a.encoder, a.seed).metadata();  // what evaluate reads back
   const int rank = world_rank(g_world), ranks = world_size(g_world);
@@ -126,6 +140,10 @@ int run(const Args& a, const EnvOptions& opt, MakeEnc&& make_encoder) {
   Rng init(a.seed * 7919 + 1);
   SacConfig sc = sac_config(opt.task);
   if (a.shards > 0) sc.shards = a.shards;
+  if (a.lr > 0) sc.actor_lr = sc.critic_lr = a.lr;
+  if (a.alpha_lr > 0) sc.alpha_lr = a.alpha_lr;
+  if (a.tau > 0) sc.tau = a.tau;
+  if (a.initial_alpha > 0) sc.initial_alpha = a.initial_alpha;
   Agent<Enc> sac(sc, make_encoder(init, a.seed + 1), init, a.seed);
   sac.set_collective(g_world);  // before the trainer: it seeds this rank's acting from it
   Trainer<Agent<Enc>, DartEnv, Replay> trainer(tc, sac, venv, replay, make_env);
@@ -139,11 +157,12 @@ int run(const Args& a, const EnvOptions& opt, MakeEnc&& make_encoder) {
   }
   if (leader()) {
     std::printf("task %s, encoder %s, seed %llu: %lld steps, camera %dx%d, at most %d scene points, %d threads, %d "
-                "shards, batch %lld, %d rank%s -> %s\n",
+                "shards, batch %lld, lr %g, alpha lr %g, tau %g, alpha %g at the start, %g updates per step, %d rank%s "
+                "-> %s\n",
                 task_name(opt.task), a.encoder.c_str(), static_cast<unsigned long long>(a.seed),
                 static_cast<long long>(tc.total_steps), opt.camera_width, opt.camera_height, opt.max_points,
-                pprl::default_threads(), sc.shards, static_cast<long long>(tc.batch_size), ranks,
-                ranks > 1 ? "s" : "", a.out.c_str());
+                pprl::default_threads(), sc.shards, static_cast<long long>(tc.batch_size), sc.critic_lr, sc.alpha_lr,
+                sc.tau, sc.initial_alpha, tc.updates_per_step, ranks, ranks > 1 ? "s" : "", a.out.c_str());
     std::fflush(stdout);
   }
   const auto t0 = std::chrono::steady_clock::now();
