@@ -239,6 +239,16 @@ TEST_CASE("SAC: the TD target on a hand-made batch") {
   CHECK(y(0, 0) == doctest::Approx(1.0 + 0.9 * (3.0 - 0.5 * lp_next(0, 0))));
   CHECK(y(1, 0) == doctest::Approx(-2.0));  // terminal: the reward alone
   CHECK(y(2, 0) == doctest::Approx(0.5 + 0.9 * (3.0 - 0.5 * lp_next(2, 0))));
+  // a reward scale multiplies the rewards alone (the same draws: the generator put back)
+  sac.rng = Rng(0);
+  const Mat<double> y1 = sac.td_target(b);
+  sac.config.reward_scale = 4.0;
+  sac.rng = Rng(0);
+  const Mat<double> y4 = sac.td_target(b);
+  for (Eigen::Index i = 0; i < 3; ++i) CHECK(y4(i, 0) - y1(i, 0) == doctest::Approx(3.0 * b.rewards(i, 0)));
+  SacConfig bad = test_config();
+  bad.reward_scale = 0.0;
+  CHECK_THROWS_WITH_AS(bad.validate(), doctest::Contains("reward_scale must be positive"), InvalidArgument);
 }
 
 TEST_CASE("SAC: critic and actor gradients by finite differences; the actor step freezes the critics") {

@@ -196,6 +196,8 @@ void check_ranks_against_one() {
     CHECK(b.critic_loss == doctest::Approx(a.critic_loss).epsilon(1e-5));
     CHECK(b.actor_loss == doctest::Approx(a.actor_loss).epsilon(1e-5));
     CHECK(b.log_prob_mean == doctest::Approx(a.log_prob_mean).epsilon(1e-5));
+    CHECK(b.aux_loss == doctest::Approx(a.aux_loss).epsilon(1e-5));
+    if constexpr (SacT::Encoder::has_aux) CHECK(a.aux_loss > 0.0);
   }
   const Gap gap = relative_gap(one, many, start);
   MESSAGE("rank ", r, " of ", R, ": |one - ranks| / |one| ", gap.of_values, ", / |change| ", gap.of_change,

@@ -130,11 +130,12 @@ class MaskedReconstruction {
   template <int W, class S>
   LossValue forward_stage(int stage, EncoderT& enc, CloudBatchView<W, S> batch, Cache& c,
                           const nn::ChannelMoments* batch_stats, nn::ChannelMoments* part, Eigen::Index length) {
+    if (stage == sync_points)
+      require(length >= c.length, "MaskedReconstruction::forward_stage: length ", length,
+              " is shorter than this part's longest sequence, ", c.length);
     enc.tokenizer.forward_stage(stage, c.points.view(c.patches * K, P), c.tokens.view(c.patches, D), K, c.tokenizer,
                                 batch_stats, part);
     if (stage < sync_points) return {};
-    require(length >= c.length, "MaskedReconstruction::forward_stage: length ", length,
-            " is shorter than this part's longest sequence, ", c.length);
     c.length = length;
     c.masks.build(c.counts, length, rng, masking);
     return reconstruct(enc, batch, Mode::train, c);

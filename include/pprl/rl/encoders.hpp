@@ -191,7 +191,9 @@ struct AuxCloudEncoder : WrapsNet<AuxNet> {
     net.encoder.backward_stage(stage, dout, cache, batch, part);
   }
   void track_stage(int stage, const nn::ChannelMoments& batch) { net.encoder.track_stage(stage, batch); }
-  /// Synchronised BatchNorm over the ranks of `world` in training-mode passes, the reconstruction's included.
+  /// Synchronised BatchNorm over the ranks of `world` in training-mode whole-batch passes (forward(), aux_forward()
+  /// and their backwards, called by every rank together); the sharded passes of an update over ranks combine
+  /// their statistics between the stages instead.
   void set_batch_sync(Collective* world) {
     if constexpr (requires { net.encoder.set_batch_sync(world); }) net.encoder.set_batch_sync(world);
   }

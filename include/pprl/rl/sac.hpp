@@ -56,6 +56,10 @@ struct SacConfig {
   double max_grad_norm = 1e8;  ///< per module; 0 or infinity: no clipping
   double momentum = 0.0;       ///< for optimisers with momentum (nn::Sgd); Adam has its betas
   double aux_coeff = 1.0;      ///< scales the reconstruction loss (its 0.5 / 0.1 weights are in the loss policy)
+  /// Multiplies the rewards in the TD target (SAC's reward scale): the critics learn the values of scale * r, the
+  /// entropy temperature is tuned against them. Tasks with large returns learn faster with Adam's fixed step size
+  /// when it brings the values to a few units. Logged returns stay the environment's.
+  double reward_scale = 1.0;
   /// Parts the batch of an update is cut into (the last ones a row shorter when it does not divide), each run
   /// whole through the networks on one thread of the default team with the gradients summed over the parts in
   /// a fixed order (BatchNorm statistics stay over the whole batch; PPRL+Aux's reconstruction loss runs in the
@@ -78,6 +82,8 @@ struct SacConfig {
     require(max_grad_norm >= 0.0, "SacConfig: max_grad_norm must be >= 0");
     require(shards >= 1, "SacConfig: shards must be >= 1, got ", shards);
     require(momentum >= 0.0 && momentum < 1.0, "SacConfig: momentum must be in [0, 1), got ", momentum);
+    require(reward_scale > 0.0 && std::isfinite(reward_scale), "SacConfig: reward_scale must be positive and finite, got ",
+            reward_scale);
   }
 };
 
@@ -125,6 +131,9 @@ class Sac {
   /// update then pads every part to the global batch's longest, between the first two stages.
   static constexpr bool pads_to_batch = pads_to_batch_v<EncoderT>;
   static constexpr bool shardable = sync_points >= 0 && (!pads_to_batch || sync_points > 0);
+  static constexpr const char* not_shardable_because =
+      sync_points < 0 ? "its normalisation needs the whole batch between layers"
+                      : "its padding needs the batch's longest sequence, which a part learns only between stages";
 
   SacConfig config;
   EncoderT encoder, target_encoder;
@@ -162,8 +171,7 @@ class Sac {
   /// agent's updates; it is not saved in checkpoints.
   void set_collective(Collective* world) {
     if (world_size(world) > 1)
-      require(shardable, "Sac: this encoder cannot train over ", world->size(), " ranks: its normalisation needs the "
-              "whole batch between layers");
+      require(shardable, "Sac: this encoder cannot train over ", world->size(), " ranks: ", not_shardable_because);
     world_ = world_size(world) > 1 ? world : nullptr;
     if constexpr (requires { encoder.set_batch_sync(world_); }) encoder.set_batch_sync(world_);
   }
@@ -199,7 +207,7 @@ class Sac {
         return update_sharded(batch);
       else
         throw InvalidArgument(detail::cat("Sac: this encoder cannot run in shards (SacConfig::shards ", config.shards,
-                                          "): its normalisation needs the whole batch between layers"));
+                                          "): ", not_shardable_because));
     }
     UpdateInfo info;
     info.alpha = alpha();
@@ -250,7 +258,8 @@ class Sac {
       xt.rightCols(A) = sh.ws.target.a_next.view(n, A);
       sh.q1_target.forward(xt, t1, nn::Mode::train);
       sh.q2_target.forward(xt, t2, nn::Mode::train);
-      soft_target(sh.batch, t1, t2, sh.ws.target.lp_next.view(n, 1), alpha_now, gamma, sh.ws.target.y.view(n, 1));
+      soft_target(sh.batch, t1, t2, sh.ws.target.lp_next.view(n, 1), alpha_now, gamma, static_cast<T>(config.reward_scale),
+                  sh.ws.target.y.view(n, 1));
     });
     // the critic pass on s, its loss and the gradient of the loss in the critics' outputs
     staged_forward(&Shard::encoder, encoder, false, [&](Shard& sh) {
@@ -482,7 +491,7 @@ class Sac {
     nn::MatMap<T> t1 = w.t1.view(B, 1), t2 = w.t2.view(B, 1);
     q1_target.forward(xt, t1, nn::Mode::train);
     q2_target.forward(xt, t2, nn::Mode::train);
-    soft_target(batch, t1, t2, lp_next, alpha_now, static_cast<T>(config.gamma), y);
+    soft_target(batch, t1, t2, lp_next, alpha_now, static_cast<T>(config.gamma), static_cast<T>(config.reward_scale), y);
   }
   // the critic pass: e = enc(s) in train mode, Q1 and Q2 on [e ; a]; q_mean receives mean (Q1 + Q2) / 2
   void critic_forward(const Batch& batch, CriticScratch& w, double* q_mean = nullptr) {
@@ -598,10 +607,10 @@ class Sac {
   // y = r + gamma (1 - terminated) (min(t1, t2) - alpha lp_next)
   template <class BatchT, class Y>
   static void soft_target(const BatchT& b, const nn::MatMap<T>& t1, const nn::MatMap<T>& t2, const nn::MatMap<T>& lp_next,
-                          T alpha_now, T gamma, Y&& y) {
+                          T alpha_now, T gamma, T reward_scale, Y&& y) {
     for (Eigen::Index i = 0; i < y.rows(); ++i) {
       const T soft = std::min(t1(i, 0), t2(i, 0)) - alpha_now * lp_next(i, 0);
-      y(i, 0) = static_cast<T>(b.rewards(i, 0)) + gamma * (T(1) - static_cast<T>(b.terminated(i, 0))) * soft;
+      y(i, 0) = reward_scale * static_cast<T>(b.rewards(i, 0)) + gamma * (T(1) - static_cast<T>(b.terminated(i, 0))) * soft;
     }
   }
   // sum over rows of (Q1 - y)^2 + (Q2 - y)^2
