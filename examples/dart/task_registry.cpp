@@ -9,7 +9,8 @@
   X(reach)                 \
   X(push)                  \
   X(open_drawer)           \
-  X(reach_wam)
+  X(reach_wam)             \
+  X(push_behind)
 
 namespace pprl::dart_env {
 

@@ -1124,3 +1124,38 @@ TEST_CASE("reach_wam: the WAM's joints 1, 2, 4 and 6 take the actions, and the c
     CHECK(r.observation.state[static_cast<std::size_t>(k)] == doctest::Approx(q1[static_cast<std::size_t>(k)] / M_PI));
   }
 }
+
+TEST_CASE("push_behind: push's scenes, physics and success, the fingertip's reward term measured behind the box") {
+  // the scripted solver plays the same episode on both (the reward does not act on the physics): the box's progress
+  // is the same at every step, and the fingertip term -(r + progress / 0.1) / 5 = |tip - aim| is near zero on
+  // push_behind when the solver stands behind the box to push, while on push the tip never reaches the box's centre
+  const Task behind = parse_task("push_behind");
+  EnvOptions a = small(Task::push), b = small(behind);
+  b.task = behind;
+  CHECK(task_spec(behind).time_limit == task_spec(Task::push).time_limit);
+  DartEnv push(a), pb(b);
+  int successes = 0;
+  for (std::uint64_t seed : {11u, 12u, 13u}) {
+    push.reset(seed);
+    pb.reset(seed);
+    double nearest_push = 1e9, nearest_behind = 1e9;
+    for (;;) {
+      const auto act = push.scripted_action();
+      const auto act_b = pb.scripted_action();
+      REQUIRE(act == act_b);
+      const auto r1 = push.step(act), r2 = pb.step(act_b);
+      REQUIRE(push.progress() == pb.progress());
+      CHECK(r1.success == r2.success);
+      nearest_push = std::min(nearest_push, -(r1.reward + push.progress() / 0.1) * 0.2);
+      nearest_behind = std::min(nearest_behind, -(r2.reward + pb.progress() / 0.1) * 0.2);
+      if (r1.terminated || r1.truncated) {
+        successes += r1.success ? 1 : 0;
+        break;
+      }
+    }
+    INFO("seed " << seed << ": nearest the aim, push " << nearest_push << " m, push_behind " << nearest_behind << " m");
+    CHECK(nearest_behind < 0.02);  // the solver's push point is the shaping's aim
+    CHECK(nearest_push > 0.035);   // the box's centre is a half-width and the fingertip's radius away at least
+  }
+  CHECK(successes >= 2);
+}

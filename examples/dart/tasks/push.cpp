@@ -1,6 +1,9 @@
 // Push: push a box (size, mass and colour vary per variation) into a goal region on the floor: success with the
 // box's centre within 5 cm of the goal (horizontal distance); the goal is shown as a disc of target points.
 // Reward -0.5 |tip - box| / 0.1 - |box - goal|_xy / 0.1; 100 steps; discount 0.97.
+// push_behind: the same task with the fingertip's term measured to the point behind the box on the line from the
+// goal through it (where the solver pushes from), -0.5 |tip - behind| / 0.1 - |box - goal|_xy / 0.1, so that the
+// shaping leads the hand round to the far side instead of onto the box from wherever it comes.
 // Solver: lift, go behind the box on the line from the goal through the box, come down to the box's mid-height
 // with the hand pointing down, then push along that line, steering back onto it; when the box has slid off the
 // line (or the fingertip got in front of it) start again from the lift.
@@ -28,7 +31,8 @@ struct PushGeometry {
 };
 }  // namespace
 
-struct PushTask {
+template <bool TipBehind>
+struct PushTaskT {
   static constexpr TaskSpec kSpec{100, 0.97, 0.05};  // 100 steps, discount 0.97, success within 5 cm
   dart::dynamics::BodyNode* body = nullptr;
   Eigen::Vector3d size = Eigen::Vector3d::Zero();
@@ -36,7 +40,11 @@ struct PushTask {
   enum class Phase { lift, above, down, push } phase = Phase::lift;
 
   static TaskInfo info() {
-    return {"push", {}, kSpec, 128, "push a box into a goal region on the floor"};
+    if constexpr (TipBehind)
+      return {"push_behind", {}, kSpec, 128,
+              "push, the fingertip's reward term measured to the point behind the box (the push's start)"};
+    else
+      return {"push", {}, kSpec, 128, "push a box into a goal region on the floor"};
   }
   static std::uint64_t variation(Geometry set, std::uint64_t pick) { return disjoint_variation(set, pick); }
 
@@ -67,7 +75,17 @@ struct PushTask {
   }
   bool success(const Stage& s) const { return progress(s) <= kSpec.success_threshold; }
   double reward(const Stage& s) const {
-    return -0.5 * (s.arm.tip() - box_centre()).norm() / 0.1 - progress(s) / 0.1;
+    const Eigen::Vector3d aim = TipBehind ? behind_point() : box_centre();
+    return -0.5 * (s.arm.tip() - aim).norm() / 0.1 - progress(s) / 0.1;
+  }
+  // where a push toward the goal starts: behind the box on the line from the goal through its centre, clear of its
+  // footprint by the fingertip's radius and 1.5 cm, at the box's mid-height (the solver's push point)
+  Eigen::Vector3d behind_point() const {
+    const Eigen::Vector3d b = box_centre();
+    Eigen::Vector2d d(goal.x() - b.x(), goal.y() - b.y());
+    d = d.norm() > 1e-9 ? Eigen::Vector2d(d.normalized()) : Eigen::Vector2d(1, 0);
+    const double standoff = 0.5 * std::hypot(size.x(), size.y()) + kTipRadius + 0.015;
+    return {b.x() - standoff * d.x(), b.y() - standoff * d.y(), std::max(kTipRadius + 0.004, 0.5 * size.z())};
   }
   void target_points(const Stage&, std::vector<Eigen::Vector3d>& out, int n) const {
     disc_points(out, {goal.x(), goal.y(), 0.005}, 0.05, n);
@@ -115,8 +133,11 @@ struct PushTask {
   void set_target(const Eigen::Vector3d& p) { goal = p; }
   dart::dynamics::BodyNode* box() const { return body; }
 };
-static_assert(DartTask<PushTask>);
+using PushTask = PushTaskT<false>;
+using PushBehindTask = PushTaskT<true>;
+static_assert(DartTask<PushTask> && DartTask<PushBehindTask>);
 
 PPRL_DART_TASK(push, PushTask)
+PPRL_DART_TASK(push_behind, PushBehindTask)
 
 }  // namespace pprl::dart_env
