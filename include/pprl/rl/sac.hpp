@@ -604,7 +604,7 @@ class Sac {
   }
 
  private:
-  // y = r + gamma (1 - terminated) (min(t1, t2) - alpha lp_next)
+  // y = reward_scale r + gamma (1 - terminated) (min(t1, t2) - alpha lp_next)
   template <class BatchT, class Y>
   static void soft_target(const BatchT& b, const nn::MatMap<T>& t1, const nn::MatMap<T>& t2, const nn::MatMap<T>& lp_next,
                           T alpha_now, T gamma, T reward_scale, Y&& y) {
