@@ -14,6 +14,8 @@
 using namespace pprl;
 using namespace pprl::nn;
 
+#if defined(__AVX512F__)  // the kernels are built for AVX-512 only (elsewhere the module runs on Eigen's path)
+
 namespace {
 
 std::vector<float> random_vec(std::size_t n, Rng& rng) {
@@ -23,8 +25,6 @@ std::vector<float> random_vec(std::size_t n, Rng& rng) {
 }
 
 }  // namespace
-
-#if defined(__AVX512F__)
 
 TEST_CASE("small_gemm matches the plain loop on every tile edge and operand layout") {
   Rng rng(1);

@@ -3,7 +3,7 @@
 // parameters with the same closed-form values. The fixture records the random masks it drew; the C++ side replays
 // them. Checked: the patches, the Morton order, the tokens, the encoder output (after gpt_encoder.norm), the
 // head's prediction, the loss and its parts, the BatchNorm statistics, and the gradient of every parameter on the
-// reconstruction path. Tolerances as in test_encoder_torch.cpp (1e-4 relative; 5e-3 for the tokenizer, whose
+// reconstruction path. Tolerances as in test_encoder_torch.cpp (1e-4 relative; 5e-3, 1e-2 without AVX-512, for the tokenizer, whose
 // BatchNorm-cancelled gradients float32 cannot pin down tighter).
 #include <doctest/doctest.h>
 
@@ -12,6 +12,14 @@
 
 #include "pprl/aux/reconstruction.hpp"
 #include "torch_fixture.hpp"
+
+// tokenizer gradients against float32 PyTorch (see the header): 5e-3 with the AVX-512 kernel, 1e-2 where the
+// products go to Eigen (another summation order; 5.5e-3 measured on an AVX2-only CPU)
+#if defined(__AVX512F__)
+constexpr double kTokenizerGradTol = 5e-3;
+#else
+constexpr double kTokenizerGradTol = 1e-2;
+#endif
 
 using namespace pprl;
 using namespace pprl::encoder;
@@ -75,7 +83,7 @@ void check_case(const std::string& name) {
   });
 
   aux.backward(enc, c);
-  auto tol = [](const std::string& n) { return n.starts_with("tokenizer.") ? 5e-3 : 1e-4; };
+  auto tol = [](const std::string& n) { return n.starts_with("tokenizer.") ? kTokenizerGradTol : 1e-4; };
   auto off_path = [](const std::string& n) { return n.starts_with("pooling.") || n.starts_with("state_embedder."); };
   const int checked = pprl::test::check_gradients(st, enc, tol, off_path) + pprl::test::check_gradients(st, aux, tol);
   CHECK(checked == 12 + 3 * 12 + 2 + 3 * 12 + 2 + 2 + 2);  // tokenizer, shared blocks, aux

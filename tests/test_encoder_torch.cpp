@@ -6,11 +6,12 @@
 // ones; a strided sample of 512 entries plus the Frobenius norm for large ones).
 //
 // Tolerances (relative to each tensor's largest value): 1e-4 for embeddings, tokens, statistics and the
-// transformer, pooling and state gradients; 5e-3 for tokenizer gradients, which float32 cannot pin down
+// transformer, pooling and state gradients; 5e-3 (1e-2 without AVX-512) for tokenizer gradients, which float32 cannot pin down
 // tighter: they are sums over all ~4k points of terms that a train-mode BatchNorm makes cancel (the weight
 // columns of mlp_2.lins.0 that see the patch max sum dz3 over each patch, and sum_g dz3 is 0 in exact
 // arithmetic), so both float32 sides carry rounding noise of a few 1e-3 of the largest entry; the script
-// measured up to 6e-4 between float32 and float64 PyTorch, and we see 3e-3 against float32 PyTorch. Gradients that are zero in exact arithmetic (biases before BatchNorm or softmax) are checked to be
+// measured up to 6e-4 between float32 and float64 PyTorch, and we see 3e-3 against float32 PyTorch with the
+// AVX-512 kernel, 5.5e-3 on an AVX2-only CPU (Eigen's products, another summation order). Gradients that are zero in exact arithmetic (biases before BatchNorm or softmax) are checked to be
 // below 2e-4 in absolute value on both sides.
 #include <doctest/doctest.h>
 
@@ -20,6 +21,14 @@
 #include "torch_fixture.hpp"
 #include "temp_path.hpp"
 #include "pprl/encoder/encoder.hpp"
+
+// tokenizer gradients against float32 PyTorch (see the header): 5e-3 with the AVX-512 kernel, 1e-2 where the
+// products go to Eigen (another summation order; 5.5e-3 measured on an AVX2-only CPU)
+#if defined(__AVX512F__)
+constexpr double kTokenizerGradTol = 5e-3;
+#else
+constexpr double kTokenizerGradTol = 1e-2;
+#endif
 
 using namespace pprl;
 using namespace pprl::encoder;
@@ -67,7 +76,7 @@ void check_case(const std::string& name) {
   nn::zero_grad(enc);
   enc.backward(pprl::test::tensor(st, "grad_output", B, Enc::output_width), cache);
   const int checked = pprl::test::check_gradients(
-      st, enc, [](const std::string& n) { return n.starts_with("tokenizer.") ? 5e-3 : 1e-4; });
+      st, enc, [](const std::string& n) { return n.starts_with("tokenizer.") ? kTokenizerGradTol : 1e-4; });
   CHECK(checked > 40);
 
   Mat<float> out_eval(B, Enc::output_width);

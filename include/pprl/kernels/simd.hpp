@@ -71,19 +71,20 @@ inline xsimd::batch<T, A> squared_distance(const xsimd::batch<T, A>& dx, const x
 /// Bit l set when lane l of the mask is true.
 template <class T, class A>
 inline std::uint64_t bitmask(const xsimd::batch_bool<T, A>& m) {
-  using R = typename xsimd::batch_bool<T, A>::register_type;
-  if constexpr (std::is_integral_v<R>) {
+  // (dispatched on the architecture, not on the register type: naming __m256 as a template argument makes GCC
+  // warn that its attributes are ignored)
+  if constexpr (std::is_base_of_v<xsimd::avx512f, A>) {  // the mask is an integer of one bit per lane
     return static_cast<std::uint64_t>(m.data);
 #if defined(__AVX__)
-  } else if constexpr (std::is_same_v<R, __m256>) {
+  } else if constexpr (std::is_base_of_v<xsimd::avx, A> && std::is_same_v<T, float>) {
     return static_cast<std::uint64_t>(_mm256_movemask_ps(m.data));
-  } else if constexpr (std::is_same_v<R, __m256d>) {
+  } else if constexpr (std::is_base_of_v<xsimd::avx, A> && std::is_same_v<T, double>) {
     return static_cast<std::uint64_t>(_mm256_movemask_pd(m.data));
 #endif
 #if defined(__SSE2__)
-  } else if constexpr (std::is_same_v<R, __m128>) {
+  } else if constexpr (std::is_base_of_v<xsimd::sse2, A> && std::is_same_v<T, float>) {
     return static_cast<std::uint64_t>(_mm_movemask_ps(m.data));
-  } else if constexpr (std::is_same_v<R, __m128d>) {
+  } else if constexpr (std::is_base_of_v<xsimd::sse2, A> && std::is_same_v<T, double>) {
     return static_cast<std::uint64_t>(_mm_movemask_pd(m.data));
 #endif
   } else {

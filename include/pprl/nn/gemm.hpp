@@ -848,6 +848,87 @@ inline detail::PackedWeight& InferencePack::packed() const {
 
 namespace pprl::nn {
 
+namespace detail {
+// Eigen's blocking for one product with packing buffers the calling thread keeps and only grows: Eigen's own
+// (gemm_blocking_space) takes them from the heap on every call once they pass EIGEN_STACK_ALLOCATION_LIMIT
+// (128 KB), so that without the built-in kernel every large product allocated. The block sizes are the ones
+// Eigen would choose (computeProductBlockingSizes, KcFactor 1, one thread), so the products give the same bits.
+template <class T>
+class ReusedEigenBlocking : public Eigen::internal::level3_blocking<T, T> {
+ public:
+  // for the column-major product of rows x depth by depth x cols
+  void prepare(Eigen::Index rows, Eigen::Index cols, Eigen::Index depth) {
+    this->m_mc = rows;
+    this->m_nc = cols;
+    this->m_kc = depth;
+    Eigen::internal::computeProductBlockingSizes<T, T, 1>(this->m_kc, this->m_mc, this->m_nc, Eigen::Index(1));
+    grow(a_, this->m_mc * this->m_kc, largest(0));
+    grow(b_, this->m_kc * this->m_nc, largest(1));
+    this->m_blockA = a_.data();
+    this->m_blockB = b_.data();
+  }
+  // grows this thread's buffers to the largest any thread has needed (reserve_gemm_scratch)
+  void reserve_largest() {
+    grow(a_, largest(0).load(std::memory_order_relaxed), largest(0));
+    grow(b_, largest(1).load(std::memory_order_relaxed), largest(1));
+  }
+
+ private:
+  // the largest A (0) and B (1) block any thread has needed
+  static std::atomic<Eigen::Index>& largest(int which) {
+    static std::atomic<Eigen::Index> sizes[2]{0, 0};
+    return sizes[which];
+  }
+  using Buffer = std::vector<T, Eigen::aligned_allocator<T>>;  // aligned as Eigen's own blocks
+  static void grow(Buffer& v, Eigen::Index n, std::atomic<Eigen::Index>& most) {
+    Eigen::Index seen = most.load(std::memory_order_relaxed);
+    while (n > seen && !most.compare_exchange_weak(seen, n, std::memory_order_relaxed)) {
+    }
+    if (v.size() < static_cast<std::size_t>(n)) v.resize(static_cast<std::size_t>(n));
+  }
+  Buffer a_, b_;
+};
+template <class T>
+ReusedEigenBlocking<T>& reused_eigen_blocking() {
+  thread_local ReusedEigenBlocking<T> b;
+  return b;
+}
+// C (row-major, stride ldc) (+)= A B through Eigen's blocked GEMM with the thread's reused buffers, for plain or
+// transposed operands, where Eigen's product would take its GEMM path (rows and columns > 1, rows + columns +
+// depth >= EIGEN_GEMM_TO_COEFFBASED_THRESHOLD): what c.noalias() (+)= a * b computes, without its allocations.
+// Returns false for the shapes and layouts it leaves to that expression.
+template <class T>
+bool eigen_gemm_reused(Eigen::Index M, Eigen::Index N, Eigen::Index K, Operand<T> A, Operand<T> B, T* C,
+                       Eigen::Index ldc, bool accumulate) {
+  if (M <= 1 || N <= 1 || K <= 0 || M + N + K < EIGEN_GEMM_TO_COEFFBASED_THRESHOLD) return false;
+  if (Eigen::nbThreads() > 1) return false;  // a program that fixed Eigen's threads gets Eigen's parallel GEMM
+  const bool a_rows = A.col_stride == 1, b_rows = B.col_stride == 1;
+  if ((!a_rows && A.row_stride != 1) || (!b_rows && B.row_stride != 1)) return false;
+  if (!accumulate)
+    for (Eigen::Index i = 0; i < M; ++i) std::fill_n(C + i * ldc, N, T(0));
+  auto& blocking = reused_eigen_blocking<T>();
+  blocking.prepare(N, M, K);  // a row-major result is computed as the column-major product B^T A^T
+  const Eigen::Index lda = a_rows ? A.row_stride : A.col_stride, ldb = b_rows ? B.row_stride : B.col_stride;
+  auto run = [&](auto a_order, auto b_order) {
+    Eigen::internal::general_matrix_matrix_product<Eigen::Index, T, decltype(a_order)::value, false, T,
+                                                   decltype(b_order)::value, false, Eigen::RowMajor,
+                                                   1>::run(M, N, K, A.data, lda, B.data, ldb, C, 1, ldc, T(1),
+                                                           blocking, nullptr);
+  };
+  using R = std::integral_constant<int, Eigen::RowMajor>;
+  using Cm = std::integral_constant<int, Eigen::ColMajor>;
+  if (a_rows && b_rows)
+    run(R{}, R{});
+  else if (a_rows)
+    run(R{}, Cm{});
+  else if (b_rows)
+    run(Cm{}, R{});
+  else
+    run(Cm{}, Cm{});
+  return true;
+}
+}  // namespace detail
+
 /// C[M,N] (row-major with row stride ldc) = A B, or C += A B when accumulate; then, when bias (N values) is
 /// given, C += bias on every row (fused into the built-in kernel's last store: the same bits as a separate pass).
 template <class T>
@@ -890,6 +971,10 @@ void gemm(Eigen::Index M, Eigen::Index N, Eigen::Index K, Operand<T> A, Operand<
     }
   } serial_eigen;
 #endif
+  if (detail::eigen_gemm_reused(M, N, K, A, B, C, ldc, accumulate)) {
+    if (bias) detail::add_bias_rows(M, N, C, ldc, bias);
+    return;
+  }
   using OS = Eigen::OuterStride<>;
   using RMat = Eigen::Matrix<T, Eigen::Dynamic, Eigen::Dynamic, Eigen::RowMajor>;
   using CMat = Eigen::Matrix<T, Eigen::Dynamic, Eigen::Dynamic, Eigen::ColMajor>;
@@ -927,6 +1012,9 @@ inline void reserve_gemm_scratch() {
   detail::pack_buffer(0).reserve(static_cast<std::size_t>(blk.mc * blk.kc));
   detail::pack_buffer(1).reserve(static_cast<std::size_t>(blk.kc * blk.nc));
 #endif
+  // the products that go to Eigen: its blocks as large as any thread has needed so far
+  detail::reused_eigen_blocking<float>().reserve_largest();
+  detail::reused_eigen_blocking<double>().reserve_largest();
 }
 
 /// f(s) for s in [0, n) on the default team (pprl::parallel_for), each item's work serial on its thread, after
@@ -935,6 +1023,9 @@ template <class F>
 void parallel_shards(std::int64_t n, F&& f) {
   on_every_thread([] { reserve_gemm_scratch(); });
   parallel_for(n, 0, std::forward<F>(f));
+  // and after them, to what the largest item needed (products that go to Eigen grow with the shapes, and which
+  // thread ran the largest one must not decide whether the next region allocates)
+  on_every_thread([] { reserve_gemm_scratch(); });
 }
 
 /// y (=|+=) x W^T (+ bias, N values, when given) for row-major x [M, K], W [N, K] (any Eigen expression with

@@ -8,13 +8,17 @@
 //   per-thread buffers, and oneDNN's matmul primitive multiplies them into float C (a sum post-op when
 //   accumulating). Its brgemm implementation uses AMX tiles where the CPU has them and Linux granted the
 //   permission (requested once through pprl::cpu::request_amx; without it oneDNN falls back to AVX512-BF16 or
-//   its reference code). Primitives are created once per shape and kept per thread.
+//   its reference code). Primitives are created once per shape and kept per thread. Where oneDNN has no bf16
+//   matmul for the CPU (oneDNN 2.6 needs AVX-512 for one: on an AVX2-only CPU it reports "unimplemented"), the
+//   operands are rounded to bfloat16 into float buffers and multiplied by dnnl_sgemm: the same rounding of the
+//   operands and float accumulation, without the speed-up.
 //
 // Operands with neither stride 1 (not a plain or transposed matrix) are left to the built-in code (the function
 // returns false).
 #include <oneapi/dnnl/dnnl.hpp>
 
 #include <map>
+#include <set>
 #include <stdexcept>
 #include <string>
 #include <tuple>
@@ -69,11 +73,38 @@ struct OnednnBf16 {
   dnnl::stream stream{engine};
   std::map<Key, dnnl::matmul> primitives;
   std::vector<std::uint16_t> a, b;
+  std::set<Key> no_bf16_matmul;  // shapes oneDNN has no bf16 matmul for (on this CPU): round, then dnnl_sgemm
+  std::vector<float> af, bf;
 };
+
+// Rounds a rows x cols float operand to bfloat16 precision into a dense float matrix of the same orientation.
+inline void round_bf16_dense(const float* src, Eigen::Index rows, Eigen::Index cols, char trans, Eigen::Index ld,
+                             float* dst) {
+  const Eigen::Index runs = trans == 'N' ? rows : cols, len = trans == 'N' ? cols : rows;
+  for (Eigen::Index r = 0; r < runs; ++r)
+    for (Eigen::Index i = 0; i < len; ++i) dst[r * len + i] = round_to_bf16(src[r * ld + i]);
+}
 
 inline OnednnBf16& onednn_bf16_state() {
   thread_local OnednnBf16 state;
   return state;
+}
+
+// dnnl_sgemm for C (+)= A B. Without AVX-512, oneDNN 2.6's sgemm splits the reduction among its threads by
+// their number (the bits change with the thread count), so there each call runs on one thread, as a product
+// inside a parallel region does anyway; with AVX-512 it cuts only rows and columns and keeps its threads.
+inline dnnl_status_t onednn_sgemm(char ta, char tb, Eigen::Index M, Eigen::Index N, Eigen::Index K, const float* A,
+                                  Eigen::Index lda, const float* B, Eigen::Index ldb, float beta, float* C,
+                                  Eigen::Index ldc) {
+#if !defined(__AVX512F__) && defined(PPRL_HAVE_OPENMP) && defined(_OPENMP)
+  const int saved = omp_get_max_threads();
+  if (saved != 1) omp_set_num_threads(1);
+  const dnnl_status_t st = dnnl_sgemm(ta, tb, M, N, K, 1.0f, A, lda, B, ldb, beta, C, ldc);
+  if (saved != 1) omp_set_num_threads(saved);
+  return st;
+#else
+  return dnnl_sgemm(ta, tb, M, N, K, 1.0f, A, lda, B, ldb, beta, C, ldc);
+#endif
 }
 
 template <class T>
@@ -89,12 +120,22 @@ bool onednn_gemm(Eigen::Index M, Eigen::Index N, Eigen::Index K, Operand<T> A, O
       return false;
     if (!bf16) {
       const dnnl_status_t st =
-          dnnl_sgemm(ta, tb, M, N, K, 1.0f, A.data, lda, B.data, ldb, accumulate ? 1.0f : 0.0f, C, ldc);
+          onednn_sgemm(ta, tb, M, N, K, A.data, lda, B.data, ldb, accumulate ? 1.0f : 0.0f, C, ldc);
       if (st != dnnl_success) throw onednn_error("dnnl_sgemm", st);
       return true;
     }
     (void)cpu::request_amx();
     OnednnBf16& s = onednn_bf16_state();
+    auto rounded_sgemm = [&] {
+      s.af.resize(static_cast<std::size_t>(M * K));
+      s.bf.resize(static_cast<std::size_t>(K * N));
+      round_bf16_dense(A.data, M, K, ta, lda, s.af.data());
+      round_bf16_dense(B.data, K, N, tb, ldb, s.bf.data());
+      const dnnl_status_t st = onednn_sgemm(ta, tb, M, N, K, s.af.data(), ta == 'N' ? K : M, s.bf.data(),
+                                            tb == 'N' ? N : K, accumulate ? 1.0f : 0.0f, C, ldc);
+      if (st != dnnl_success) throw onednn_error("dnnl_sgemm (bf16-rounded operands)", st);
+      return true;
+    };
     s.a.resize(static_cast<std::size_t>(M * K));
     s.b.resize(static_cast<std::size_t>(K * N));
     to_bf16_dense(A.data, M, K, ta, lda, s.a.data());
@@ -107,6 +148,7 @@ bool onednn_gemm(Eigen::Index M, Eigen::Index N, Eigen::Index K, Operand<T> A, O
     const memory::desc b_md({K, N}, memory::data_type::bf16, strides(tb, K, N));
     const memory::desc c_md({M, N}, memory::data_type::f32, memory::dims{ldc, 1});
     const OnednnBf16::Key key{M, N, K, ta, tb, ldc, accumulate};
+    if (s.no_bf16_matmul.count(key)) return rounded_sgemm();
     auto it = s.primitives.find(key);
     if (it == s.primitives.end()) {
       try {
@@ -119,7 +161,9 @@ bool onednn_gemm(Eigen::Index M, Eigen::Index N, Eigen::Index K, Operand<T> A, O
         const dnnl::matmul::primitive_desc pd(dnnl::matmul::desc(a_md, b_md, c_md), attr, s.engine);
         it = s.primitives.emplace(key, dnnl::matmul(pd)).first;
       } catch (const dnnl::error& e) {
-        throw onednn_error("creating the bf16 matmul primitive", e.status);
+        if (e.status != dnnl_unimplemented) throw onednn_error("creating the bf16 matmul primitive", e.status);
+        s.no_bf16_matmul.insert(key);
+        return rounded_sgemm();
       }
     }
     memory am(a_md, s.engine, s.a.data()), bm(b_md, s.engine, s.b.data()), cm(c_md, s.engine, C);
