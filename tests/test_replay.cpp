@@ -302,7 +302,21 @@ TEST_CASE("point-cloud pendulum: ragged clouds on the rod and bob, jittered per 
   const auto r2 = env.step(std::span<const float>(&a, 1));
   CHECK(r1.reward == r2.reward);
   CHECK(r1.observation.cloud.values() == r2.observation.cloud.values());
-  CHECK_THROWS_AS(env.load_state(std::span<const double>(s.data(), 3)), IoError);
+  // a state it cannot take is refused, and the environment goes on as it was
+  auto bad = s;
+  bad.camera_rotation[2] = std::nan("");
+  CHECK_THROWS_WITH_AS(env.load_state(bad), doctest::Contains("camera's rotation is not finite"), IoError);
+  bad = s;
+  bad.dynamics.steps = -1;
+  CHECK_THROWS_WITH_AS(env.load_state(bad), doctest::Contains("step count -1"), IoError);
+  bad = s;
+  bad.rng = Rng::State{};
+  CHECK_THROWS_WITH_AS(env.load_state(bad), doctest::Contains("generator state is not valid"), IoError);
+  const auto r3 = env.step(std::span<const float>(&a, 1));
+  env.load_state(s);
+  const auto r4 = env.step(std::span<const float>(&a, 1));
+  CHECK(r3.reward != r1.reward);  // it had gone on from r2's state, not from a refused one
+  CHECK(r4.reward == r1.reward);
 }
 
 namespace {

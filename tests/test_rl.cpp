@@ -508,26 +508,29 @@ TEST_CASE("a damaged pendulum state is refused before anything changes") {
   Pendulum p;
   p.reset(3);
   const auto good = p.save_state();
-  auto damaged = [&](std::size_t i, double v) {
+  auto steps = [&](std::int64_t n) {
     auto s = good;
-    s[i] = v;
+    s.dynamics.steps = n;
     return s;
   };
-  CHECK_THROWS_AS(p.load_state(damaged(2, 1e300)), IoError);  // a step count no int holds
-  CHECK_THROWS_AS(p.load_state(damaged(2, 2.5)), IoError);
-  CHECK_THROWS_AS(p.load_state(damaged(2, -1)), IoError);
-  CHECK_THROWS_AS(p.load_state(damaged(0, std::nan(""))), IoError);
-  auto zero_rng = good;
-  for (std::size_t i = 3; i < 9; ++i) zero_rng[i] = 0.0;  // the all-zero xoshiro state (stuck at zero)
-  CHECK_THROWS_AS(p.load_state(zero_rng), IoError);
+  CHECK_THROWS_WITH_AS(p.load_state(steps(std::int64_t(1) << 40)), doctest::Contains("step count"), IoError);
+  CHECK_THROWS_AS(p.load_state(steps(-1)), IoError);
+  auto bad = good;
+  bad.dynamics.theta = std::nan("");
+  CHECK_THROWS_WITH_AS(p.load_state(bad), doctest::Contains("angle or angular velocity is not finite"), IoError);
+  bad = good;
+  bad.rng = Rng::State{};  // the all-zero xoshiro state (stuck at zero)
+  CHECK_THROWS_WITH_AS(p.load_state(bad), doctest::Contains("generator state is not valid"), IoError);
   CHECK(p.save_state() == good);  // unchanged by the refusals
   p.load_state(good);
   CHECK(p.save_state() == good);
   PointCloudPendulum c;
   c.reset(4);
   auto cs = c.save_state();
-  cs[5] = std::numeric_limits<double>::infinity();  // the camera pose
+  const auto before = cs;
+  cs.camera_offset[1] = std::numeric_limits<double>::infinity();
   CHECK_THROWS_AS(c.load_state(cs), IoError);
+  CHECK(c.save_state() == before);
 }
 
 namespace {

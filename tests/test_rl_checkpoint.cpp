@@ -213,6 +213,126 @@ TEST_CASE("checkpoint: a file of the earlier layout (positional counters) still 
   fs::remove(missing);
 }
 
+TEST_CASE("checkpoint: environments saved as named fields; the earlier positional tensor is not read") {
+  const auto path = temp_path("named_envs.safetensors"), legacy = temp_path("legacy_envs.safetensors"),
+             none = temp_path("no_envs.safetensors");
+  {
+    StateRun first(400);
+    first.trainer.run();
+    first.trainer.save_state(path);
+  }
+  const auto st = io::SafeTensors::load(path);
+  // one tensor per field: the vector's, and each environment's own under envs.<i>.
+  for (const char* n : {"envs.count", "envs.next_seed", "envs.returns", "envs.lengths", "envs.0.theta",
+                        "envs.0.theta_dot", "envs.0.steps", "envs.0.rng", "envs.1.theta", "envs.1.rng"})
+    CHECK_MESSAGE(st.contains(n), n);
+  CHECK(st.get<std::int64_t>("envs.count")[0] == 2);
+  CHECK_FALSE(st.contains("envs.state"));
+  // a file with the earlier layout's envs.state (and no named fields) resumes as a file without environments
+  auto is_env = [](const std::string& n) { return n.rfind("envs.", 0) == 0; };
+  rewrite_state(path, legacy, is_env, [](const io::SafeTensors&, auto&& keep) {
+    keep("envs.state", double{}, std::vector<std::int64_t>{3}, std::vector<double>{2.0, 0.0, 1.0});
+  });
+  rewrite_state(path, none, is_env, [](auto&, auto&&) {});
+  StateRun exact(700), from_legacy(700), from_none(700);
+  exact.trainer.load_state(path);
+  from_legacy.trainer.load_state(legacy);
+  from_none.trainer.load_state(none);
+  exact.trainer.run();
+  from_legacy.trainer.run();
+  from_none.trainer.run();
+  CHECK(flatten(from_legacy.sac) == flatten(from_none.sac));
+  CHECK(flatten(from_legacy.sac) != flatten(exact.sac));  // the environments restarted their episodes
+  for (const auto& p : {path, legacy, none}) fs::remove(p);
+}
+
+namespace {
+// A pendulum whose load_state refuses an angle beyond 100 rad, which its State::read accepts (any finite angle):
+// a file that passes every check as it is read and is refused by an environment when it is applied.
+struct PickyPendulum : Pendulum {
+  void load_state(const State& s) {
+    require<IoError>(std::abs(s.dynamics.theta) <= 100.0, "PickyPendulum::load_state: angle ", s.dynamics.theta,
+                     " beyond 100 rad");
+    Pendulum::load_state(s);
+  }
+};
+static_assert(CheckpointableEnvironment<PickyPendulum>);
+struct PickyRun {
+  Rng init{3};
+  StateSac sac{StateRun::sac_config(), StateEncoder<3>{}, init, 5};
+  VectorEnv<PickyPendulum> envs{std::vector<PickyPendulum>(2)};
+  StateReplay replay{4000, 2, std::size_t(1) << 24, 9};
+  Trainer<StateSac, PickyPendulum, StateReplay> trainer;
+  explicit PickyRun(std::int64_t steps)
+      : trainer(StateRun::config(steps), sac, envs, replay, [] { return PickyPendulum(); }) {}
+};
+}  // namespace
+
+TEST_CASE("checkpoint: an environment that refuses its state as it is applied: the replay is put back, nothing changes") {
+  const auto good = temp_path("picky_good.safetensors"), bad = temp_path("picky_bad.safetensors");
+  {
+    PickyRun source(300);
+    source.trainer.run();
+    source.trainer.save_state(good);
+  }
+  rewrite_state(good, bad, [](const std::string& n) { return n == "envs.1.theta"; },
+                [](const io::SafeTensors&, auto&& keep) {
+                  keep("envs.1.theta", double{}, std::vector<std::int64_t>{1}, std::vector<double>{1000.0});
+                });
+  PickyRun target(200), twin(200);
+  target.trainer.run();
+  twin.trainer.run();
+  const auto stored = target.replay.size();
+  CHECK_THROWS_WITH_AS(target.trainer.load_state(bad), doctest::Contains("beyond 100 rad"), IoError);
+  CHECK(target.replay.size() == stored);
+  CHECK(target.trainer.env_steps == 200);
+  // the refused file changed nothing: the target trains on exactly as its twin
+  target.trainer.config.total_steps = twin.trainer.config.total_steps = 260;
+  target.trainer.run();
+  twin.trainer.run();
+  CHECK(flatten(target.sac) == flatten(twin.sac));
+  // and the good file loads
+  CHECK_NOTHROW(target.trainer.load_state(good));
+  CHECK(target.trainer.env_steps == 300);
+  fs::remove(good);
+  fs::remove(bad);
+}
+
+// StateWriter and StateReader: every field type round-trips, 64-bit patterns exactly; a reader names the tensor
+TEST_CASE("StateWriter / StateReader: named fields round-trip and are checked as they are read") {
+  const auto path = temp_path("fields.safetensors");
+  TensorArchive ar;
+  const StateWriter w(ar, "part.");
+  w.real("x", -2.5);
+  w.reals("v", std::vector<double>{1.0, 2.0, 3.0});
+  w.integer("n", 42);
+  w.bits("seed", 0xFEDCBA9876543210ull);
+  Rng g(77);
+  (void)g.normal();
+  w.sub("inner").rng("rng", g.state());
+  w.reals("bad", std::vector<double>{0.0, std::nan("")});
+  const double grid[3] = {1.0, 2.0, 3.0};
+  ar.add<double>("part.grid", {1, 3}, grid);  // three values, but not as a field is written
+  ar.save(path, {});
+  const auto st = io::SafeTensors::load(path);
+  const StateReader r(st, "part.");
+  CHECK(r.real("x") == -2.5);
+  CHECK(r.reals("v", 3) == std::vector<double>{1.0, 2.0, 3.0});
+  CHECK(r.reals("v", -1).size() == 3);
+  CHECK(r.integer("n", 0, 100) == 42);
+  CHECK(r.bits("seed") == 0xFEDCBA9876543210ull);
+  CHECK(r.sub("inner").rng("rng") == g.state());
+  CHECK(st.contains("part.inner.rng"));
+  CHECK_THROWS_WITH_AS(r.integer("n", 0, 10), doctest::Contains("tensor 'part.n' is 42, outside [0, 10]"), IoError);
+  CHECK_THROWS_WITH_AS(r.reals("v", 2), doctest::Contains("tensor 'part.v' has 3 values, expected 2"), IoError);
+  CHECK_THROWS_WITH_AS(r.reals("bad", 2), doctest::Contains("tensor 'part.bad' entry 1 is not finite"), IoError);
+  CHECK_THROWS_WITH_AS(r.real("n"), doctest::Contains("'part.n' has dtype"), IoError);
+  CHECK_THROWS_WITH_AS(r.real("missing"), doctest::Contains("has no tensor 'part.missing'"), IoError);
+  CHECK_FALSE(r.has("missing"));
+  CHECK_THROWS_WITH_AS(r.reals("grid", 3), doctest::Contains("'part.grid' has 2 dimensions, expected 1"), IoError);
+  fs::remove(path);
+}
+
 TEST_CASE("the optimiser is Sac's template parameter: an agent with nn::Sgd (momentum) resumes bit-identically") {
   using SgdSac = Sac<StateEncoder<3>, 1, MlpHead<nn::ReLU, 32, 32>, MlpHead<nn::ReLU, 32, 32>, nn::Sgd<float>>;
   const auto path = temp_path("sgd.safetensors");
@@ -622,27 +742,40 @@ TEST_CASE("checkpoint: a damaged training state is refused naming the tensor, an
   refuse("a near-overflow update count", "'agent.updates'", [&](const fs::path& p) {
     poke<std::int64_t>(p, "agent.updates", 0, std::numeric_limits<std::int64_t>::max());
   });
-  // the environments' saved layout: [n, seed bits, per environment: return, length, size, state...]
-  refuse("another number of environments", "'envs.state'", [&](const fs::path& p) { poke<double>(p, "envs.state", 0, nan); });
-  refuse("a negative episode length", "'envs.state' entry 3", [&](const fs::path& p) {
-    poke<double>(p, "envs.state", 3, -1.0);
+  // the environments' named states: the vector's fields, then each environment's own (envs.<i>.<field>)
+  refuse("another number of environments", "'envs.count' is 3 environments, this vector has 2",
+         [&](const fs::path& p) { poke<std::int64_t>(p, "envs.count", 0, 3); });
+  refuse("a negative episode length", "'envs.lengths' entry 1 is -1", [&](const fs::path& p) {
+    poke<std::int64_t>(p, "envs.lengths", 1, -1);
   });
-  refuse("a state size past the end", "'envs.state' entry 4", [&](const fs::path& p) {
-    poke<double>(p, "envs.state", 4, 1e300);
+  refuse("a non-finite running return", "'envs.returns' entry 0 is not finite", [&](const fs::path& p) {
+    poke<double>(p, "envs.returns", 0, nan);
   });
-  // a layout that holds but an environment that refuses its state: the replay buffer, swapped in already, is
-  // put back
-  refuse("an environment state of the wrong size", "PointCloudPendulum::load_state", [&](const fs::path& p) {
-    poke<double>(p, "envs.state", 4, 22.0);
-    poke<double>(p, "envs.state", 2 + 3 + 22 + 2, 20.0);
+  refuse("a non-finite angle", "'envs.1.theta' is not finite", [&](const fs::path& p) {
+    poke<double>(p, "envs.1.theta", 0, nan);
   });
-  CHECK(refused == 29);
-  // an environment whose own generator state is degenerate refuses it too (Rng::set_state refuses the zero
-  // state, whatever the environment checks itself), and nothing changes
-  fs::copy_file(good, bad, fs::copy_options::overwrite_existing);
-  for (std::size_t k = 0; k < 4; ++k) poke<double>(bad, "envs.state", 2 + 3 + 15 + k, 0.0);
-  CHECK_THROWS_AS(target.trainer.load_state(bad), pprl::Error);
-  CHECK(snapshot(target, snap) == before);
+  refuse("a negative step count", "'envs.0.steps' is -5", [&](const fs::path& p) {
+    poke<std::int64_t>(p, "envs.0.steps", 0, -5);
+  });
+  refuse("a non-finite camera rotation", "'envs.1.camera_rotation' entry 4 is not finite", [&](const fs::path& p) {
+    poke<double>(p, "envs.1.camera_rotation", 4, nan);
+  });
+  // an environment's degenerate generator is refused when it is read, before anything changes
+  refuse("a zero generator state of an environment", "'envs.0.rng' holds the all-zero generator state",
+         [&](const fs::path& p) {
+           for (std::size_t k = 0; k < 4; ++k) poke<std::int64_t>(p, "envs.0.rng", k, 0);
+         });
+  // a field missing, or of another size
+  refuse("an environment's field missing", "has no tensor 'envs.1.camera_offset'", [&](const fs::path& p) {
+    rewrite_state(p, p, [](const std::string& n) { return n == "envs.1.camera_offset"; }, [](auto&, auto&&) {});
+  });
+  refuse("a camera offset of 4 values", "'envs.0.camera_offset' has 4 values, expected 3", [&](const fs::path& p) {
+    rewrite_state(p, p, [](const std::string& n) { return n == "envs.0.camera_offset"; },
+                  [](const io::SafeTensors&, auto&& keep) {
+                    keep("envs.0.camera_offset", double{}, std::vector<std::int64_t>{4}, std::vector<double>(4, 0.0));
+                  });
+  });
+  CHECK(refused == 34);
 
   // the refused files changed nothing: the target trains on exactly as its twin
   target.trainer.config.total_steps = twin.trainer.config.total_steps = 140;

@@ -14,7 +14,8 @@
 //
 // (a valid state of the run below, one saved before training started, and damaged variants: the 16
 // flipped bytes in the observations' offsets, a zero generator state, counters that disagree with the arrays,
-// a non-finite state). Regenerate them whenever the run's configuration or the checkpoint format changes.
+// a non-finite state, a non-finite environment field). Regenerate them whenever the run's configuration or the
+// checkpoint format changes.
 #include <unistd.h>
 
 #include <cmath>
@@ -177,6 +178,10 @@ int main(int argc, char** argv) {
   variant("nan_state.safetensors", "replay.states", [](std::uint8_t* p, std::size_t) {
     const float nan = std::nanf("");
     std::memcpy(p + 4, &nan, 4);
+  });
+  variant("nan_env_rotation.safetensors", "envs.1.camera_rotation", [](std::uint8_t* p, std::size_t) {
+    const double nan = std::nan("");
+    std::memcpy(p + 8 * 4, &nan, 8);
   });
   for (const auto& e : fs::directory_iterator(dir))
     std::printf("%s: %llu bytes\n", e.path().filename().c_str(), static_cast<unsigned long long>(fs::file_size(e.path())));

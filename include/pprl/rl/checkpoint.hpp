@@ -8,7 +8,7 @@
 //                         environments, so that training resumes bit-identically.
 // Loading checks every name, size and value before anything is changed: the counters and generators, the agent's
 // values (finite, Adam's second moments >= 0), the replay buffer's invariants (ReplayBuffer::check) and the
-// environments' saved layout; a damaged file is an IoError naming the tensor, and the objects stay as they were.
+// environments' named states; a damaged file is an IoError naming the tensor, and the objects stay as they were.
 #include <cmath>
 #include <cstring>
 #include <deque>
@@ -21,108 +21,9 @@
 #include "pprl/io/safetensors.hpp"
 #include "pprl/io/state_dict.hpp"
 #include "pprl/rl/sac.hpp"
+#include "pprl/rl/state_io.hpp"
 
 namespace pprl::rl {
-
-/// Collects tensors to write: pointers to live data, or owned copies of computed values.
-class TensorArchive {
- public:
-  template <class T>
-  void add(const std::string& name, std::vector<std::int64_t> shape, const T* data) {
-    refs_.push_back(io::TensorRef::of<T>(name, std::move(shape), data));
-  }
-  template <class T>
-  void add_copy(const std::string& name, std::vector<T> values) {
-    auto& buf = owned_.emplace_back(values.size() * sizeof(T));
-    if (!values.empty()) std::memcpy(buf.data(), values.data(), buf.size());
-    refs_.push_back(io::TensorRef::of<T>(name, {static_cast<std::int64_t>(values.size())},
-                                         reinterpret_cast<const T*>(buf.data())));
-  }
-  void add_rng(const std::string& name, const Rng& rng) {
-    std::vector<std::int64_t> v;
-    for (auto w : rng.state().pack()) v.push_back(static_cast<std::int64_t>(w));
-    add_copy(name, std::move(v));
-  }
-  /// Writes the file atomically.
-  void save(const std::filesystem::path& path, const std::map<std::string, std::string>& metadata) const {
-    io::save_safetensors(path, refs_, metadata);
-  }
-
- private:
-  std::vector<io::TensorRef> refs_;
-  std::deque<std::vector<std::uint8_t>> owned_;
-};
-
-namespace detail {
-/// The largest step and update count a training state may hold (counts far below overflow).
-inline constexpr std::int64_t max_count = std::int64_t(1) << 62;
-
-inline void require_tensor(const io::SafeTensors& st, const std::string& name, std::int64_t numel) {
-  if (!st.contains(name))
-    throw IoError(pprl::detail::cat(st.source(), ": the checkpoint has no tensor '", name, "'"));
-  if (numel >= 0 && st.info(name).numel() != numel)
-    throw IoError(pprl::detail::cat(st.source(), ": tensor '", name, "' has ", st.info(name).numel(),
-                                    " values, expected ", numel));
-}
-/// require_tensor, and the tensor's dtype is the one T is written as (no conversion on reading).
-template <class T>
-void require_tensor_of(const io::SafeTensors& st, const std::string& name, std::int64_t numel) {
-  require_tensor(st, name, numel);
-  if (st.info(name).dtype != io::dtype_of<T>())
-    throw IoError(pprl::detail::cat(st.source(), ": tensor '", name, "' has dtype ", io::dtype_name(st.info(name).dtype),
-                                    ", expected ", io::dtype_name(io::dtype_of<T>())));
-}
-/// A count saved as a one-value tensor, in [0, max_count].
-inline std::int64_t read_count(const io::SafeTensors& st, const std::string& name) {
-  require_tensor_of<std::int64_t>(st, name, 1);
-  const std::int64_t v = st.get<std::int64_t>(name)[0];
-  if (v < 0 || v > max_count)
-    throw IoError(pprl::detail::cat(st.source(), ": tensor '", name, "' is ", v, ", outside [0, 2^62]"));
-  return v;
-}
-inline Rng read_rng(const io::SafeTensors& st, const std::string& name) {
-  constexpr std::size_t n = Rng::State::packed_size;
-  require_tensor_of<std::int64_t>(st, name, static_cast<std::int64_t>(n));
-  const auto v = st.get<std::int64_t>(name);
-  std::array<std::uint64_t, n> s{};
-  for (std::size_t i = 0; i < n; ++i) s[i] = static_cast<std::uint64_t>(v[i]);
-  const Rng::State state = Rng::State::unpack(s);
-  if ((s[0] | s[1] | s[2] | s[3]) == 0)
-    throw IoError(pprl::detail::cat(st.source(), ": tensor '", name,
-                                    "' holds the all-zero generator state (degenerate: it draws only zeros)"));
-  if (s[5] > 1)
-    throw IoError(pprl::detail::cat(st.source(), ": tensor '", name, "' entry 5 (the cached-draw flag) is ", v[5],
-                                    ", expected 0 or 1"));
-  if (!state.valid())
-    throw IoError(pprl::detail::cat(st.source(), ": tensor '", name, "' entry 4 (the cached normal draw) is not finite"));
-  Rng r;
-  r.set_state(state);
-  return r;
-}
-/// Checks the layout VectorEnv::save_state writes for n environments: [n, the seed counter's bits, then per
-/// environment its running return, episode length, state size and state], every number in range, nothing after.
-inline void check_vector_env_state(std::span<const double> s, std::size_t n, const std::string& source) {
-  auto fail = [&](const auto&... parts) {
-    throw IoError(pprl::detail::cat(source, ": tensor 'envs.state' ", parts...));
-  };
-  if (s.size() < 2 || !(s[0] == static_cast<double>(n)))
-    fail("is for ", s.empty() ? 0.0 : s[0], " environments, this vector has ", n);
-  std::size_t p = 2;
-  for (std::size_t i = 0; i < n; ++i) {
-    if (s.size() - p < 3) fail("is truncated at environment ", i);
-    if (!std::isfinite(s[p])) fail("entry ", p, " (the running return of environment ", i, ") is not finite");
-    const double length = s[p + 1], size = s[p + 2];
-    if (!(length >= 0.0 && length <= 0x1p53 && std::floor(length) == length))
-      fail("entry ", p + 1, " (the episode length of environment ", i, ") is ", length,
-           ", not a count");
-    if (!(size >= 0.0 && size <= static_cast<double>(s.size() - p - 3) && std::floor(size) == size))
-      fail("entry ", p + 2, " (the state size of environment ", i, ") is ", size, ", with ", s.size() - p - 3,
-           " values left");
-    p += 3 + static_cast<std::size_t>(size);
-  }
-  if (p != s.size()) fail("has ", s.size() - p, " values after the last environment's state");
-}
-}  // namespace detail
 
 /// Saves the inference policy (encoder + actor) of an agent, with `extra` metadata beside pprl's own (a program's
 /// settings of the run, for example, so that the file says how to rebuild what it was trained for).

@@ -4,17 +4,19 @@
 // 0), the Environment concept, batches of observations for the networks, and a vector of environments of one
 // type that step together (optionally on threads) with automatic reset.
 #include <array>
-#include <bit>
+#include <cmath>
 #include <concepts>
 #include <cstdint>
 #include <span>
 #include <string>
+#include <variant>
 #include <vector>
 
 #include "pprl/cloud/batch.hpp"
 #include "pprl/core/error.hpp"
 #include "pprl/core/parallel.hpp"
 #include "pprl/nn/tensor.hpp"
+#include "pprl/rl/state_io.hpp"
 
 namespace pprl::rl {
 
@@ -56,12 +58,62 @@ concept Environment = requires(E e, std::uint64_t seed, std::span<const float> a
   { e.step(action) } -> std::same_as<StepResult<typename E::Obs>>;
 };
 
-/// An environment whose complete dynamic state can be saved and restored (so that training resumes exactly).
+/// An environment whose complete dynamic state can be saved and restored (so that training resumes exactly). Its
+/// State is a value with named fields; State::write saves them through a StateWriter (one tensor per field, under
+/// the writer's prefix) and State::read restores and checks them (an IoError naming the tensor when one is missing,
+/// of another size or out of range). load_state(State) refuses a state it cannot take before changing anything.
 template <class E>
-concept CheckpointableEnvironment = Environment<E> && requires(E e, const E ce, std::span<const double> s) {
-  { ce.save_state() } -> std::same_as<std::vector<double>>;
-  e.load_state(s);
+concept CheckpointableEnvironment =
+    Environment<E> && requires(E e, const E ce, const typename E::State s, const StateWriter& w, const StateReader& r) {
+      { ce.save_state() } -> std::same_as<typename E::State>;
+      e.load_state(s);
+      s.write(w);
+      { E::State::read(r) } -> std::same_as<typename E::State>;
+    };
+
+/// The saved state of a VectorEnv of n environments: the seed counter, each environment's running return, episode
+/// length and own State. Written as <prefix>count, next_seed, returns, lengths and <prefix><i>.<field> per
+/// environment.
+template <CheckpointableEnvironment E>
+struct VectorEnvState {
+  std::uint64_t next_seed = 0;
+  std::vector<double> returns;
+  std::vector<std::int64_t> lengths;
+  std::vector<typename E::State> envs;
+
+  void write(const StateWriter& w) const {
+    w.integer("count", static_cast<std::int64_t>(envs.size()));
+    w.bits("next_seed", next_seed);
+    w.reals("returns", returns);
+    w.integers("lengths", lengths);
+    for (std::size_t i = 0; i < envs.size(); ++i) envs[i].write(w.sub(std::to_string(i)));
+  }
+  /// Reads and checks the state of n environments (another count saved is an IoError).
+  static VectorEnvState read(const StateReader& r, std::size_t n) {
+    const auto count = r.integer("count", 0, std::int64_t(1) << 40);
+    if (count != static_cast<std::int64_t>(n))
+      r.fail("count", " is ", count, " environments, this vector has ", n);
+    VectorEnvState s;
+    s.next_seed = r.bits("next_seed");
+    s.returns = r.reals("returns", count);
+    s.lengths = r.integers("lengths", count, 0, std::int64_t(1) << 53);
+    s.envs.reserve(n);
+    for (std::size_t i = 0; i < n; ++i) s.envs.push_back(E::State::read(r.sub(std::to_string(i))));
+    return s;
+  }
 };
+
+namespace detail {
+/// The saved state of a VectorEnv<E>: VectorEnvState<E>, or an empty stand-in when E cannot be saved.
+template <class E>
+struct vector_env_state {
+  using type = std::monostate;
+};
+template <CheckpointableEnvironment E>
+struct vector_env_state<E> {
+  using type = VectorEnvState<E>;
+};
+}  // namespace detail
 
 /// A batch of B observations for the networks: the clouds as one ragged CSR batch, the states as [B, StateDim].
 template <int CloudWidth, int StateDim>
@@ -197,43 +249,36 @@ class VectorEnv {
 
   /// Saves the state of every environment, the running returns and the seed counter (needs
   /// CheckpointableEnvironment); the current observations are saved by the caller (the replay holds them).
-  std::vector<double> save_state() const
+  typename detail::vector_env_state<E>::type save_state() const
     requires CheckpointableEnvironment<E>
   {
-    // the seed counter as its bit pattern: a 64-bit seed does not fit a double's 53-bit mantissa
-    std::vector<double> out{static_cast<double>(envs_.size()), std::bit_cast<double>(next_seed_)};
-    for (std::size_t i = 0; i < envs_.size(); ++i) {
-      const auto s = envs_[i].save_state();
-      out.push_back(returns_[i]);
-      out.push_back(static_cast<double>(lengths_[i]));
-      out.push_back(static_cast<double>(s.size()));
-      out.insert(out.end(), s.begin(), s.end());
-    }
-    return out;
+    VectorEnvState<E> s{next_seed_, returns_, lengths_, {}};
+    s.envs.reserve(envs_.size());
+    for (const auto& e : envs_) s.envs.push_back(e.save_state());
+    return s;
   }
-  /// Restores what save_state saved and sets the current observations.
-  void load_state(std::span<const double> s, std::vector<Obs> observations)
+  /// Restores what save_state saved and sets the current observations. The counts are checked first; an
+  /// environment that refuses its state throws after the ones before it took theirs (the Trainer restores on a
+  /// copy, or puts the vector's own saved state back).
+  void load_state(const typename detail::vector_env_state<E>::type& s, std::vector<Obs> observations)
     requires CheckpointableEnvironment<E>
   {
-    require<IoError>(s.size() >= 2 && static_cast<std::size_t>(s[0]) == envs_.size(),
-                     "VectorEnv::load_state: the saved state is for ", s.empty() ? 0.0 : s[0],
-                     " environments, this vector has ", envs_.size());
-    require<IoError>(observations.size() == envs_.size(), "VectorEnv::load_state: ", observations.size(),
-                     " observations for ", envs_.size(), " environments");
-    next_seed_ = std::bit_cast<std::uint64_t>(s[1]);
-    std::size_t p = 2;
-    for (std::size_t i = 0; i < envs_.size(); ++i) {
-      require<IoError>(p + 3 <= s.size(), "VectorEnv::load_state: the saved state is truncated at environment ", i);
-      returns_[i] = s[p];
-      lengths_[i] = static_cast<std::int64_t>(s[p + 1]);
-      const auto n = static_cast<std::size_t>(s[p + 2]);
-      p += 3;
-      require<IoError>(p + n <= s.size(), "VectorEnv::load_state: the saved state is truncated at environment ", i);
-      envs_[i].load_state(s.subspan(p, n));
-      p += n;
+    const auto n = envs_.size();
+    require<IoError>(s.envs.size() == n && s.returns.size() == n && s.lengths.size() == n,
+                     "VectorEnv::load_state: the saved state is for ", s.envs.size(), " environments (",
+                     s.returns.size(), " returns, ", s.lengths.size(), " lengths), this vector has ", n);
+    require<IoError>(observations.size() == n, "VectorEnv::load_state: ", observations.size(),
+                     " observations for ", n, " environments");
+    for (std::size_t i = 0; i < n; ++i)
+      require<IoError>(std::isfinite(s.returns[i]) && s.lengths[i] >= 0, "VectorEnv::load_state: environment ", i,
+                       "'s running return ", s.returns[i], " or episode length ", s.lengths[i], " is not valid");
+    for (std::size_t i = 0; i < n; ++i) envs_[i].load_state(s.envs[i]);
+    next_seed_ = s.next_seed;
+    returns_ = s.returns;
+    lengths_ = s.lengths;
+    for (std::size_t i = 0; i < n; ++i)
       results_[i] = StepResult<Obs>{std::move(observations[i]), 0.0, false, false, false};
-    }
-    done_.assign(envs_.size(), 0);
+    done_.assign(n, 0);
   }
 
  private:

@@ -206,7 +206,7 @@ class Sac {
       if constexpr (shardable)
         return update_sharded(batch);
       else
-        throw InvalidArgument(detail::cat("Sac: this encoder cannot run in shards (SacConfig::shards ", config.shards,
+        throw InvalidArgument(pprl::detail::cat("Sac: this encoder cannot run in shards (SacConfig::shards ", config.shards,
                                           "): ", not_shardable_because));
     }
     UpdateInfo info;

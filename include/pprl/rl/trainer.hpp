@@ -49,6 +49,7 @@ class Trainer {
   using Agent = SacT;
   using Observer = TrainingObserver<Trainer>;
   using Obs = typename Env::Obs;
+  using EnvState = typename detail::vector_env_state<Env>::type;  ///< what save_state keeps of the environments
   static_assert(SacT::A == Env::action_dim, "Trainer: the agent's action dimension differs from the environment's");
   static_assert(SacT::cloud_width == Obs::cloud_width && SacT::state_dim == Obs::state_dim,
                 "Trainer: the agent's encoder expects other observations than the environment gives");
@@ -362,7 +363,7 @@ class Trainer {
     const bool with_replay = config.checkpoint_replay;
     if (with_replay) archive_replay(replay, ar);
     if constexpr (CheckpointableEnvironment<Env>)
-      if (with_replay && started_) ar.add_copy<double>("envs.state", envs.save_state());
+      if (with_replay && started_) envs.save_state().write(StateWriter(ar, "envs."));
     ar.add_copy<std::int64_t>("trainer.env_steps", {env_steps});
     ar.add_copy<std::int64_t>("trainer.episodes", {episodes_});
     ar.add_copy<std::int64_t>("trainer.started", {started_ ? 1 : 0});
@@ -389,7 +390,7 @@ class Trainer {
  public:
 
   /// Restores a training state. Everything is checked before anything changes (the counters, the generators, the
-  /// agent's values, the replay buffer's invariants and the environments' saved layout): a damaged or foreign file
+  /// agent's values, the replay buffer's invariants and the environments' named states): a damaged or foreign file
   /// is an IoError naming the tensor, and the trainer, the agent, the buffer and the environments stay as they
   /// were. Without a saved replay buffer, or without saved environments, the environments restart their episodes.
   /// Over ranks, every rank calls it with rank 0's path (rank_path finds its own file); the files must be of one
@@ -460,7 +461,7 @@ class Trainer {
     bool with_replay = false;
     typename ReplayT::Saved saved;
     [[maybe_unused]] bool restore_envs = false;
-    std::vector<double> env_state;
+    EnvState env_state{};
     std::string failed;
     try {  // check (over ranks, every rank's checks end in agree() before anything changes)
       c = read_counters(st);
@@ -481,10 +482,10 @@ class Trainer {
                          "started, but the saved replay buffer has not");
       }
       if constexpr (CheckpointableEnvironment<Env>) {
-        if (with_replay && c[2] != 0 && st.contains("envs.state")) {
-          detail::require_tensor_of<double>(st, "envs.state", -1);
-          env_state = st.get<double>("envs.state");
-          detail::check_vector_env_state(env_state, envs.size(), src);
+        // (files of pprl before the environments' named states held them in one positional tensor,
+        // envs.state, which is not read: such a run resumes with its environments restarting their episodes)
+        if (with_replay && c[2] != 0 && st.contains("envs.count")) {
+          env_state = VectorEnvState<Env>::read(StateReader(st, "envs."), envs.size());
           restore_envs = true;
         }
       }
@@ -523,7 +524,7 @@ class Trainer {
 
   // Restores the environments' saved states with the given current observations; when an environment refuses its
   // state, the vector stays as it was (loaded on a copy, or put back from its own saved state).
-  void load_envs(std::span<const double> s, std::vector<Obs> observations)
+  void load_envs(const EnvState& s, std::vector<Obs> observations)
     requires CheckpointableEnvironment<Env>
   {
     if constexpr (std::is_copy_constructible_v<VectorEnv<Env>> && std::is_move_assignable_v<VectorEnv<Env>>) {

@@ -6,7 +6,6 @@
 // angular velocity as the only state. The action is in [-1, 1] and scaled to the torque range.
 #include <algorithm>
 #include <array>
-#include <bit>
 #include <cmath>
 #include <numbers>
 #include <span>
@@ -47,22 +46,39 @@ struct PendulumDynamics {
     return -cost;
   }
   bool truncated() const { return steps >= max_steps; }
-  /// Checks a saved (theta, theta_dot, steps) and the saved generator words before anything changes (IoError).
-  static void check_saved(std::span<const double> s, std::span<const double> rng_words, const char* who) {
-    require<IoError>(std::isfinite(s[0]) && std::isfinite(s[1]), who, ": the saved angle or angular velocity is not finite");
-    require<IoError>(s[2] >= 0.0 && s[2] <= 1e9 && std::floor(s[2]) == s[2], who, ": the saved step count ", s[2],
-                     " is not a count in [0, 1e9]");
-    const char* why = rng_state(rng_words).invalid_because();
-    require<IoError>(why == nullptr, who, ": the saved generator state is not valid: ", why ? why : "");
+
+  /// The saved dynamics: angle, angular velocity and the step count within the episode.
+  static constexpr std::int64_t max_saved_steps = 1000000000;
+  struct State {
+    double theta = 0.0, theta_dot = 0.0;
+    std::int64_t steps = 0;
+    void write(const StateWriter& w) const {
+      w.real("theta", theta);
+      w.real("theta_dot", theta_dot);
+      w.integer("steps", steps);
+    }
+    bool operator==(const State&) const = default;
+    static State read(const StateReader& r) {
+      return {r.real("theta"), r.real("theta_dot"), r.integer("steps", 0, max_saved_steps)};
+    }
+    /// Refuses (IoError, naming `who`) a state that read() would have refused.
+    void check(const char* who) const {
+      require<IoError>(std::isfinite(theta) && std::isfinite(theta_dot), who,
+                       ": the angle or angular velocity is not finite");
+      require<IoError>(steps >= 0 && steps <= max_saved_steps, who, ": the step count ", steps, " is outside [0, ",
+                       max_saved_steps, "]");
+    }
+  };
+  State save() const { return {theta, theta_dot, steps}; }
+  void load(const State& s) {
+    theta = s.theta;
+    theta_dot = s.theta_dot;
+    steps = static_cast<int>(s.steps);
   }
-  /// A generator's state as doubles (the bits of Rng::State's packed numbers), appended to s; and back.
-  static void append_rng(std::vector<double>& s, const Rng& rng) {
-    for (auto w : rng.state().pack()) s.push_back(std::bit_cast<double>(w));
-  }
-  static Rng::State rng_state(std::span<const double> words) {
-    std::array<std::uint64_t, Rng::State::packed_size> v{};
-    for (std::size_t i = 0; i < v.size(); ++i) v[i] = std::bit_cast<std::uint64_t>(words[i]);
-    return Rng::State::unpack(v);
+  /// Refuses a generator state Rng::set_state would refuse, as an IoError naming `who`.
+  static void check_rng(const Rng::State& rng, const char* who) {
+    const char* why = rng.invalid_because();
+    require<IoError>(why == nullptr, who, ": the generator state is not valid: ", why ? why : "");
   }
 };
 
@@ -85,18 +101,23 @@ class Pendulum {
   const PendulumDynamics& dynamics() const { return dyn_; }
   PendulumDynamics& dynamics() { return dyn_; }
 
-  std::vector<double> save_state() const {
-    std::vector<double> s{dyn_.theta, dyn_.theta_dot, static_cast<double>(dyn_.steps)};
-    PendulumDynamics::append_rng(s, rng_);
-    return s;
-  }
-  void load_state(std::span<const double> s) {
-    require<IoError>(s.size() == 9, "Pendulum::load_state: expected 9 values, got ", s.size());
-    PendulumDynamics::check_saved(s, s.subspan(3, 6), "Pendulum::load_state");
-    dyn_.theta = s[0];
-    dyn_.theta_dot = s[1];
-    dyn_.steps = static_cast<int>(s[2]);
-    rng_.set_state(PendulumDynamics::rng_state(s.subspan(3, Rng::State::packed_size)));
+  /// The saved episode: the dynamics and the generator.
+  struct State {
+    PendulumDynamics::State dynamics;
+    Rng::State rng;
+    void write(const StateWriter& w) const {
+      dynamics.write(w);
+      w.rng("rng", rng);
+    }
+    static State read(const StateReader& r) { return {PendulumDynamics::State::read(r), r.rng("rng")}; }
+    bool operator==(const State&) const = default;
+  };
+  State save_state() const { return {dyn_.save(), rng_.state()}; }
+  void load_state(const State& s) {
+    s.dynamics.check("Pendulum::load_state");
+    PendulumDynamics::check_rng(s.rng, "Pendulum::load_state");
+    dyn_.load(s.dynamics);
+    rng_.set_state(s.rng);
   }
 
  private:
@@ -148,24 +169,39 @@ class PointCloudPendulum {
   }
   const PendulumDynamics& dynamics() const { return dyn_; }
 
-  std::vector<double> save_state() const {
-    std::vector<double> s{dyn_.theta, dyn_.theta_dot, static_cast<double>(dyn_.steps)};
-    s.insert(s.end(), offset_.begin(), offset_.end());
-    s.insert(s.end(), rot_.begin(), rot_.end());
-    PendulumDynamics::append_rng(s, rng_);
-    return s;
-  }
-  void load_state(std::span<const double> s) {
-    require<IoError>(s.size() == 3 + 3 + 9 + 6, "PointCloudPendulum::load_state: expected 21 values, got ", s.size());
-    PendulumDynamics::check_saved(s, s.subspan(15, 6), "PointCloudPendulum::load_state");
-    for (std::size_t i = 3; i < 15; ++i)
-      require<IoError>(std::isfinite(s[i]), "PointCloudPendulum::load_state: the saved camera pose is not finite");
-    dyn_.theta = s[0];
-    dyn_.theta_dot = s[1];
-    dyn_.steps = static_cast<int>(s[2]);
-    std::copy(s.begin() + 3, s.begin() + 6, offset_.begin());
-    std::copy(s.begin() + 6, s.begin() + 15, rot_.begin());
-    rng_.set_state(PendulumDynamics::rng_state(s.subspan(15, Rng::State::packed_size)));
+  /// The saved episode: the dynamics, the camera's pose (offset, row-major rotation) and the generator.
+  struct State {
+    PendulumDynamics::State dynamics;
+    std::array<double, 3> camera_offset{};
+    std::array<double, 9> camera_rotation{};
+    Rng::State rng;
+    void write(const StateWriter& w) const {
+      dynamics.write(w);
+      w.reals("camera_offset", camera_offset);
+      w.reals("camera_rotation", camera_rotation);
+      w.rng("rng", rng);
+    }
+    static State read(const StateReader& r) {
+      State s{PendulumDynamics::State::read(r), {}, {}, r.rng("rng")};
+      const auto t = r.reals("camera_offset", 3), q = r.reals("camera_rotation", 9);
+      std::copy(t.begin(), t.end(), s.camera_offset.begin());
+      std::copy(q.begin(), q.end(), s.camera_rotation.begin());
+      return s;
+    }
+    bool operator==(const State&) const = default;
+  };
+  State save_state() const { return {dyn_.save(), offset_, rot_, rng_.state()}; }
+  void load_state(const State& s) {
+    s.dynamics.check("PointCloudPendulum::load_state");
+    PendulumDynamics::check_rng(s.rng, "PointCloudPendulum::load_state");
+    for (double v : s.camera_offset)
+      require<IoError>(std::isfinite(v), "PointCloudPendulum::load_state: the camera's offset is not finite");
+    for (double v : s.camera_rotation)
+      require<IoError>(std::isfinite(v), "PointCloudPendulum::load_state: the camera's rotation is not finite");
+    dyn_.load(s.dynamics);
+    offset_ = s.camera_offset;
+    rot_ = s.camera_rotation;
+    rng_.set_state(s.rng);
   }
 
  private:
