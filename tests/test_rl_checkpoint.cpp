@@ -55,14 +55,14 @@ std::vector<double> flatten(S& sac) {
 using StateSac = Sac<StateEncoder<3>, 1, MlpHead<nn::ReLU, 32, 32>, MlpHead<nn::ReLU, 32, 32>>;
 using StateReplay = ReplayBuffer<0, 3, 1>;
 
-template <class S = StateSac, int MomentumTenths = 9>
+template <class S = StateSac, int MomentumTenths = 9, class Env = Pendulum>
 struct StateRunOf {
   Rng init{3};
   S sac{sac_config(), StateEncoder<3>{}, init, 5};
-  VectorEnv<Pendulum> envs{std::vector<Pendulum>(2)};
+  VectorEnv<Env> envs{std::vector<Env>(2)};
   StateReplay replay{4000, 2, std::size_t(1) << 24, 9};
-  Trainer<S, Pendulum, StateReplay> trainer;
-  explicit StateRunOf(std::int64_t steps) : trainer(config(steps), sac, envs, replay, [] { return Pendulum(); }) {}
+  Trainer<S, Env, StateReplay> trainer;
+  explicit StateRunOf(std::int64_t steps) : trainer(config(steps), sac, envs, replay, [] { return Env(); }) {}
   static SacConfig sac_config() {
     SacConfig c;
     c.momentum = MomentumTenths / 10.0;  // nn::Sgd's (Adam has none)
@@ -257,15 +257,7 @@ struct PickyPendulum : Pendulum {
   }
 };
 static_assert(CheckpointableEnvironment<PickyPendulum>);
-struct PickyRun {
-  Rng init{3};
-  StateSac sac{StateRun::sac_config(), StateEncoder<3>{}, init, 5};
-  VectorEnv<PickyPendulum> envs{std::vector<PickyPendulum>(2)};
-  StateReplay replay{4000, 2, std::size_t(1) << 24, 9};
-  Trainer<StateSac, PickyPendulum, StateReplay> trainer;
-  explicit PickyRun(std::int64_t steps)
-      : trainer(StateRun::config(steps), sac, envs, replay, [] { return PickyPendulum(); }) {}
-};
+using PickyRun = StateRunOf<StateSac, 9, PickyPendulum>;
 }  // namespace
 
 TEST_CASE("checkpoint: an environment that refuses its state as it is applied: the replay is put back, nothing changes") {

@@ -136,6 +136,8 @@ bool onednn_gemm(Eigen::Index M, Eigen::Index N, Eigen::Index K, Operand<T> A, O
       if (st != dnnl_success) throw onednn_error("dnnl_sgemm (bf16-rounded operands)", st);
       return true;
     };
+    const OnednnBf16::Key key{M, N, K, ta, tb, ldc, accumulate};
+    if (s.no_bf16_matmul.count(key)) return rounded_sgemm();
     s.a.resize(static_cast<std::size_t>(M * K));
     s.b.resize(static_cast<std::size_t>(K * N));
     to_bf16_dense(A.data, M, K, ta, lda, s.a.data());
@@ -147,8 +149,6 @@ bool onednn_gemm(Eigen::Index M, Eigen::Index N, Eigen::Index K, Operand<T> A, O
     const memory::desc a_md({M, K}, memory::data_type::bf16, strides(ta, M, K));
     const memory::desc b_md({K, N}, memory::data_type::bf16, strides(tb, K, N));
     const memory::desc c_md({M, N}, memory::data_type::f32, memory::dims{ldc, 1});
-    const OnednnBf16::Key key{M, N, K, ta, tb, ldc, accumulate};
-    if (s.no_bf16_matmul.count(key)) return rounded_sgemm();
     auto it = s.primitives.find(key);
     if (it == s.primitives.end()) {
       try {
