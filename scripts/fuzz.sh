@@ -18,10 +18,24 @@ flags=(-std=c++20 -O1 -g -fno-omit-frame-pointer -fsanitize=fuzzer,address,undef
        -Wall -Wextra -Iinclude -isystem /usr/include/eigen3)
 mkdir -p "$out"
 
+# the targets compile side by side, PPRL_JOBS at a time (default 2)
+jobs=${PPRL_JOBS:-2}
+pids=()
+build_failed=0
 for t in $targets; do
   echo "== fuzz: building $t"
-  "$cxx" "${flags[@]}" "tests/fuzz/$t.cpp" -o "$out/$t"
+  "$cxx" "${flags[@]}" "tests/fuzz/$t.cpp" -o "$out/$t" &
+  pids+=($!)
+  if [ "${#pids[@]}" -ge "$jobs" ]; then
+    wait "${pids[0]}" || build_failed=1
+    pids=("${pids[@]:1}")
+  fi
 done
+for p in "${pids[@]}"; do wait "$p" || build_failed=1; done
+if [ "$build_failed" != 0 ]; then
+  echo "== fuzz: a target did not compile (see above)"
+  exit 1
+fi
 
 failed=()
 for t in $targets; do

@@ -1,7 +1,7 @@
 #!/usr/bin/env bash
 # Builds and runs the whole test suite: the Release build (tests, benchmarks and examples compile, the DART
 # examples included; CTest runs the tests, the camera and task tests among them), a smoke run of each DART
-# task, the same tests under AddressSanitizer + UndefinedBehaviorSanitizer, a downstream project built against
+# task, the tests of the hand-indexed code under AddressSanitizer + UndefinedBehaviorSanitizer, a downstream project built against
 # the installed package, and the libFuzzer targets for a bounded time (scripts/fuzz.sh). Run
 # scripts/setup.sh --with-dart first.
 set -euo pipefail
@@ -17,10 +17,21 @@ echo "== DART examples: a short smoke run of each task, resume, evaluate, look"
 bash scripts/smoke_dart.sh build/release
 
 echo "== AddressSanitizer + UndefinedBehaviorSanitizer"
-# -g1: line tables only (a sanitizer report still names file and line): a third less compile time and 40 % less
-# compiler memory than -g on the heaviest tests (test_encoder.cpp: 131 against 196 s, 2.6 against 4.4 GB)
-cmake -S . -B build/asan -DCMAKE_BUILD_TYPE=RelWithDebInfo -DCMAKE_CXX_FLAGS_RELWITHDEBINFO="-O2 -g1 -DNDEBUG" \
-  -DPPRL_SANITIZE="address;undefined" -DPPRL_BUILD_BENCHMARKS=OFF -DPPRL_BUILD_EXAMPLES=OFF -DPPRL_OPENMP=OFF
+# The tests of the code that indexes memory by hand: the kernels (FPS, kNN, attention, the aux kernels, GEMM and
+# its packing), clouds and batches, preprocessing, safetensors and checkpoints' tensors (io), the replay buffer,
+# evaluation, and the whole PPRL and PPRL+Aux encoders forward and backward over ragged batches (encoder, aux).
+# Left to the Release run above: the PyTorch-fixture tests and the bf16 and finite-difference layer tests (the same
+# passes as encoder and aux, compared by value), test_alloc (it counts nothing under the sanitizer), and the SAC
+# and trainer tests (their files' parsing is fuzzed below under the same sanitizers). Sanitizing every test takes
+# 40 minutes on 2 cores here; these take 8: PPRL_SANITIZE_TESTS=all sanitizes every one.
+# -O1 -g1: the sanitizers' usual level (a third less compile time than -O2) and line tables (a report still names
+# file and line). The finite-difference checks look at 2 entries per parameter there (tests/nn_testing.hpp).
+sanitize_tests="test_core;test_batch;test_fps;test_knn;test_aux_kernels;test_attention_kernels;test_gemm;test_preprocess"
+sanitize_tests+=";test_io;test_replay;test_evaluation;test_encoder;test_aux"
+if [ "${PPRL_SANITIZE_TESTS:-}" = all ]; then sanitize_tests=""; fi
+cmake -S . -B build/asan -DCMAKE_BUILD_TYPE=RelWithDebInfo -DCMAKE_CXX_FLAGS_RELWITHDEBINFO="-O1 -g1 -DNDEBUG" \
+  -DPPRL_SANITIZE="address;undefined" -DPPRL_BUILD_BENCHMARKS=OFF -DPPRL_BUILD_EXAMPLES=OFF -DPPRL_OPENMP=OFF \
+  -DPPRL_TESTS="$sanitize_tests"
 cmake --build build/asan -j"$jobs"
 ASAN_OPTIONS=detect_leaks=1 UBSAN_OPTIONS=print_stacktrace=1 ctest --test-dir build/asan --output-on-failure -j"$jobs"
 

@@ -14,15 +14,32 @@ endfunction()
 
 file(GLOB PPRL_TEST_SOURCES CONFIGURE_DEPENDS ${CMAKE_CURRENT_SOURCE_DIR}/test_*.cpp)
 list(REMOVE_ITEM PPRL_TEST_SOURCES ${CMAKE_CURRENT_SOURCE_DIR}/test_main.cpp)
+set(_pprl_known_tests test_mpi)  # mpi/test_mpi.cpp, with PPRL_WITH_MPI
 foreach(src IN LISTS PPRL_TEST_SOURCES)
   get_filename_component(name ${src} NAME_WE)
-  pprl_add_test(${name} ${src})
+  list(APPEND _pprl_known_tests ${name})
+endforeach()
+# PPRL_TESTS: build only these test executables (e.g. the sanitizer build of scripts/test.sh); empty: all of them.
+set(PPRL_TESTS "" CACHE STRING "Test executables to build (test_core;test_io;...); empty builds every one")
+foreach(name IN LISTS PPRL_TESTS)
+  if(NOT name IN_LIST _pprl_known_tests)
+    message(FATAL_ERROR "PPRL_TESTS names '${name}', which is not a test (known: ${_pprl_known_tests})")
+  endif()
+endforeach()
+foreach(src IN LISTS PPRL_TEST_SOURCES)
+  get_filename_component(name ${src} NAME_WE)
+  if(NOT PPRL_TESTS OR name IN_LIST PPRL_TESTS)
+    pprl_add_test(${name} ${src})
+  endif()
 endforeach()
 
 # With the oneDNN backend compiled in, the float-product tests run a second time on it (the backend is chosen
 # at run time from PPRL_GEMM_BACKEND): the same assertions and PyTorch fixtures hold for both.
 if(PPRL_WITH_ONEDNN)
   foreach(name IN ITEMS test_gemm test_bf16 test_nn_torch test_encoder test_encoder_torch test_aux test_aux_torch)
+    if(NOT TARGET ${name})
+      continue()
+    endif()
     add_test(NAME ${name}_onednn COMMAND ${name})
     set_tests_properties(${name}_onednn PROPERTIES ENVIRONMENT "PPRL_GEMM_BACKEND=onednn")
   endforeach()
@@ -30,7 +47,7 @@ endif()
 
 # Data-parallel training over MPI ranks (PPRL_WITH_MPI): the same test binary on 2 and on 3 ranks over loopback,
 # one thread each, and a rank killed in the middle of a run (tests/mpi/kill_rank.sh).
-if(PPRL_WITH_MPI)
+if(PPRL_WITH_MPI AND (NOT PPRL_TESTS OR test_mpi IN_LIST PPRL_TESTS))
   add_executable(test_mpi mpi/test_mpi.cpp)
   target_include_directories(test_mpi PRIVATE ${CMAKE_CURRENT_SOURCE_DIR})
   target_link_libraries(test_mpi PRIVATE pprl::mpi doctest::doctest pprl_build_flags)

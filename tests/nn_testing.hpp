@@ -3,6 +3,7 @@
 // finite-difference gradient checks in double precision.
 #include <doctest/doctest.h>
 
+#include <algorithm>
 #include <cmath>
 #include <functional>
 #include <string>
@@ -54,6 +55,21 @@ double rel_error(const A& a, const B& b) {
     CHECK(pprl_err_ <= (tol));                        \
   } while (0)
 
+/// Under AddressSanitizer (the sanitizer stage of scripts/test.sh) a finite-difference check looks at 2 entries
+/// per parameter at most: the sanitizer is there to watch the forward and backward passes' memory, which a few
+/// evaluations exercise as well as hundreds; the Release build checks every sampled entry's value.
+#if defined(__SANITIZE_ADDRESS__)
+inline constexpr Eigen::Index kFdSampleCap = 2;
+#elif defined(__has_feature)
+#if __has_feature(address_sanitizer)
+inline constexpr Eigen::Index kFdSampleCap = 2;
+#else
+inline constexpr Eigen::Index kFdSampleCap = 0;
+#endif
+#else
+inline constexpr Eigen::Index kFdSampleCap = 0;
+#endif
+
 /// Compares an analytic gradient with central differences of loss() with respect to every entry of value
 /// (or `samples` entries spread over it). Returns the largest error relative to max(|numeric|, |analytic|, 1e-2) (the floor absorbs the ~1e-9 round-off of
 /// the difference quotient where a gradient is zero in exact arithmetic, such as the attention key bias).
@@ -61,6 +77,7 @@ inline double fd_error(Mat<double>& value, const Mat<double>& analytic, const st
                        Eigen::Index samples = 40, double h = 1e-6) {
   REQUIRE(value.size() == analytic.size());
   const Eigen::Index n = value.size();
+  if (kFdSampleCap > 0) samples = std::min(samples, kFdSampleCap);
   const Eigen::Index step = std::max<Eigen::Index>(1, n / samples);
   double worst = 0.0;
   for (Eigen::Index i = 0; i < n; i += step) {
