@@ -14,10 +14,10 @@
 // default team and teams of 4 and 8, and the counted passes are repeated; and the positive controls show that
 // allocations on the OpenMP workers are counted, not only the main thread's.
 //
-// Under AddressSanitizer (scripts/test.sh builds the tests with -fsanitize=address,undefined) the sanitizer owns
-// malloc and operator new: nothing is replaced there and the counting checks are skipped. The passes still run,
-// once each (reps), for the sanitizer to see them, and without the spinning load, which only serves the counts
-// (it took 330 of the sanitizer stage's 400 s from the tests beside it).
+// Under AddressSanitizer (scripts/test.sh's sanitizer stage leaves this test out; PPRL_SANITIZE_TESTS=all puts it
+// in) the sanitizer owns malloc and operator new: nothing is replaced there and the counting checks are skipped.
+// The passes still run, once each (reps), for the sanitizer to see them, and without the spinning load, which only
+// serves the counts (it took 330 of the sanitizer stage's 400 s from the tests beside it).
 #include <doctest/doctest.h>
 
 #include <atomic>
