@@ -22,8 +22,9 @@ echo "== AddressSanitizer + UndefinedBehaviorSanitizer"
 # evaluation, and the whole PPRL and PPRL+Aux encoders forward and backward over ragged batches (encoder, aux).
 # Left to the Release run above: the PyTorch-fixture tests and the bf16 and finite-difference layer tests (the same
 # passes as encoder and aux, compared by value), test_alloc (it counts nothing under the sanitizer), and the SAC
-# and trainer tests (their files' parsing is fuzzed below under the same sanitizers). Sanitizing every test takes
-# 40 minutes on 2 cores here; these take 8: PPRL_SANITIZE_TESTS=all sanitizes every one.
+# and trainer tests (their files' parsing is fuzzed below under the same sanitizers). Sanitizing every test would take
+# about 40 minutes on 2 cores of an AVX2 EPYC (from its objects' times), these take 7.5: PPRL_SANITIZE_TESTS=all
+# sanitizes every one.
 # -O1 -g1: the sanitizers' usual level (a third less compile time than -O2) and line tables (a report still names
 # file and line). The finite-difference checks look at 2 entries per parameter there (tests/nn_testing.hpp).
 sanitize_tests="test_core;test_batch;test_fps;test_knn;test_aux_kernels;test_attention_kernels;test_gemm;test_preprocess"
