@@ -11,6 +11,7 @@
 
 #include "pprl/io/safetensors.hpp"
 #include "pprl/nn/tensor.hpp"
+#include "sanitizer.hpp"
 
 namespace pprl::test {
 
@@ -58,14 +59,8 @@ double rel_error(const A& a, const B& b) {
 /// Under AddressSanitizer (the sanitizer stage of scripts/test.sh) a finite-difference check looks at 2 entries
 /// per parameter at most: the sanitizer is there to watch the forward and backward passes' memory, which a few
 /// evaluations exercise as well as hundreds; the Release build checks every sampled entry's value.
-#if defined(__SANITIZE_ADDRESS__)
+#if defined(PPRL_TEST_ASAN)
 inline constexpr Eigen::Index kFdSampleCap = 2;
-#elif defined(__has_feature)
-#if __has_feature(address_sanitizer)
-inline constexpr Eigen::Index kFdSampleCap = 2;
-#else
-inline constexpr Eigen::Index kFdSampleCap = 0;
-#endif
 #else
 inline constexpr Eigen::Index kFdSampleCap = 0;
 #endif

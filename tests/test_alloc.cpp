@@ -38,14 +38,7 @@
 #include "pprl/encoder/encoder.hpp"
 #include "pprl/nn/frozen.hpp"
 #include "pprl/rl/encoders.hpp"
-
-#if defined(__SANITIZE_ADDRESS__)
-#define PPRL_TEST_ASAN 1
-#elif defined(__has_feature)
-#if __has_feature(address_sanitizer)
-#define PPRL_TEST_ASAN 1
-#endif
-#endif
+#include "sanitizer.hpp"
 
 #if defined(PPRL_HAVE_OPENMP) && defined(_OPENMP)
 #include <omp.h>
