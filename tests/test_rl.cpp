@@ -348,6 +348,83 @@ TEST_CASE("SAC: the temperature moves toward the target entropy") {
   }
 }
 
+TEST_CASE("learning-rate schedule: constant, then linear to the final factor; bad settings are refused") {
+  const LrSchedule constant;
+  CHECK(constant.constant());
+  for (const std::int64_t u : {0, 1, 1000000}) CHECK(constant.factor(u) == 1.0);
+  const auto s = LrSchedule::linear_decay(100, 0.5, 0.1);
+  CHECK(s.begin == 50);
+  CHECK(s.end == 100);
+  CHECK_FALSE(s.constant());
+  CHECK(s.factor(0) == 1.0);
+  CHECK(s.factor(50) == 1.0);
+  CHECK(s.factor(75) == doctest::Approx(0.55).epsilon(1e-15));
+  CHECK(s.factor(99) == doctest::Approx(1.0 - 0.9 * 49.0 / 50.0).epsilon(1e-15));
+  CHECK(s.factor(100) == doctest::Approx(0.1).epsilon(1e-15));
+  CHECK(s.factor(5000) == doctest::Approx(0.1).epsilon(1e-15));
+  // begin == end: a step to the final factor there
+  const LrSchedule step{3, 3, 0.25};
+  CHECK(step.factor(2) == 1.0);
+  CHECK(step.factor(3) == 0.25);
+  CHECK_THROWS_WITH_AS((LrSchedule{5, 4, 0.5}.validate()), doctest::Contains("begin 5, end 4"), InvalidArgument);
+  CHECK_THROWS_WITH_AS((LrSchedule{0, 4, -0.5}.validate()), doctest::Contains("final_factor"), InvalidArgument);
+  CHECK_THROWS_WITH_AS(LrSchedule::linear_decay(10, 1.5, 0.1), doctest::Contains("start_fraction"), InvalidArgument);
+  CHECK_THROWS_WITH_AS(LrSchedule::linear_decay(-1, 0.5, 0.1), doctest::Contains("total_updates"), InvalidArgument);
+  SacConfig bad = test_config();
+  bad.lr_schedule.final_factor = std::numeric_limits<double>::infinity();
+  CHECK_THROWS_AS(bad.validate(), InvalidArgument);
+  // the length of a run's schedule: the updates after the warm-up
+  TrainerConfig tc;
+  tc.total_steps = 10000;
+  tc.warmup_steps = 1000;
+  tc.updates_per_step = 0.5;
+  CHECK(tc.planned_updates() == 4500);
+  tc.warmup_steps = 20000;
+  CHECK(tc.planned_updates() == 0);
+}
+
+TEST_CASE("SAC: every optimiser steps at its rate times the schedule's factor; at factor 0 nothing learns") {
+  Rng data(21);
+  const auto b = state_batch(data, 16);
+  for (const int shards : {1, 2}) {
+    CAPTURE(shards);
+    SacConfig cfg = test_config();
+    cfg.shards = shards;
+    cfg.critic_lr = 2e-2;
+    cfg.alpha_lr = 3e-2;
+    cfg.lr_schedule = LrSchedule::linear_decay(4, 0.0, 0.5);  // factors 1, 0.875, 0.75, 0.625, then 0.5
+    Rng init(5);
+    DSac sac(cfg, StateEncoder<2, double>{}, init, 3);
+    for (int u = 0; u < 3; ++u) sac.update(b);
+    CHECK(sac.actor_opt.lr == doctest::Approx(1e-2 * 0.75).epsilon(1e-15));  // the rate of the third update
+    CHECK(sac.critic_opt.lr == doctest::Approx(2e-2 * 0.75).epsilon(1e-15));
+    CHECK(sac.alpha_opt.lr == doctest::Approx(3e-2 * 0.75).epsilon(1e-15));
+    for (int u = 0; u < 3; ++u) sac.update(b);
+    CHECK(sac.actor_opt.lr == doctest::Approx(1e-2 * 0.5).epsilon(1e-15));
+    // a step to 0 after two updates: the online networks and the temperature move twice, then stay
+    cfg.lr_schedule = LrSchedule{2, 2, 0.0};
+    Rng init2(5);
+    DSac frozen(cfg, StateEncoder<2, double>{}, init2, 3);
+    auto online = [](DSac& a) {
+      std::vector<double> v;
+      auto add = [&](const std::string&, auto& p) { v.insert(v.end(), p.value.data(), p.value.data() + p.value.size()); };
+      a.actor.for_each_param(add);
+      a.q1.for_each_param(add);
+      a.q2.for_each_param(add);
+      a.log_alpha.for_each_param(add);
+      return v;
+    };
+    const auto start = online(frozen);
+    frozen.update(b);
+    frozen.update(b);
+    const auto moved = online(frozen);
+    CHECK(moved != start);
+    for (int u = 0; u < 3; ++u) frozen.update(b);
+    CHECK(online(frozen) == moved);
+    CHECK(frozen.updates == 5);
+  }
+}
+
 TEST_CASE("SAC: Polyak averaging of the target encoder's parameters and BatchNorm buffers, and the critics'") {
   Rng init(13);
   using S = Sac<DPointNet, 1, MlpHead<nn::ELU, 8>, MlpHead<nn::ELU, 8>>;

@@ -130,6 +130,33 @@ TEST_CASE("checkpoint: N steps, save, load, M steps is bit-identical to N + M st
   fs::remove(path);
 }
 
+TEST_CASE("checkpoint: a run whose learning rates fall on a schedule resumes bit-identically in the middle of it") {
+  const auto path = temp_path("schedule.safetensors");
+  // the schedule of the 700-step run (450 updates): constant for 90, then down to 0.1; the cut at 400 steps (225
+  // updates) is in the fall
+  const auto schedule = LrSchedule::linear_decay(StateRun::config(700).planned_updates(), 0.2, 0.1);
+  REQUIRE(schedule.end == 450);
+  StateRun whole(700), constant(700);
+  whole.sac.config.lr_schedule = schedule;
+  whole.trainer.run();
+  constant.trainer.run();
+  {
+    StateRun first(400);
+    first.sac.config.lr_schedule = schedule;
+    first.trainer.run();
+    CHECK(first.sac.updates > schedule.begin);
+    first.trainer.save_state(path);
+  }
+  StateRun second(700);
+  second.sac.config.lr_schedule = schedule;
+  second.trainer.load_state(path);
+  second.trainer.run();
+  CHECK(second.sac.updates == whole.sac.updates);
+  CHECK(flatten(second.sac) == flatten(whole.sac));
+  CHECK(flatten(constant.sac) != flatten(whole.sac));  // the schedule changed the run
+  fs::remove(path);
+}
+
 namespace {
 // Copies a training state without the tensors `skip` names, then with those `add` adds (add(st, keep) calls
 // keep(name, T{}, shape, values)); the metadata as it was.

@@ -60,6 +60,23 @@ inline rl::SacConfig sac_config(Task t) {
   return sc;
 }
 
+/// The learning-rate schedule of the tasks' runs (train --lr-final, --lr-decay-start): the rates hold for the
+/// first half of the run's updates, then fall linearly to a tenth at the last update. With constant rates the
+/// policy still moves at the end of a short run: on Reach at 10,000 steps one seed in three lost 1-3 % of its
+/// episodes between 9,000 and 10,000 steps; with the fall every seed ends at 100 %. kLrFinal 1: constant.
+inline constexpr double kLrFinal = 0.1, kLrDecayStart = 0.5;
+
+/// SacConfig::lr_schedule over the updates of a run of tc (TrainerConfig::planned_updates).
+inline rl::LrSchedule lr_schedule(const rl::TrainerConfig& tc, double decay_start, double final_factor) {
+  return rl::LrSchedule::linear_decay(tc.planned_updates(), decay_start, final_factor);
+}
+
+/// How train prints a schedule: nothing for constant rates.
+inline std::string schedule_text(const rl::LrSchedule& s) {
+  if (s.constant()) return "";
+  return pprl::detail::cat(", rates x", s.final_factor, " linearly from update ", s.begin, " to ", s.end);
+}
+
 /// The loop's settings: 15,000 steps; 1,000 uniform warm-up steps, batch 128, 0.5 updates per step, 20 deterministic evaluation
 /// episodes every 5,000 steps.
 inline rl::TrainerConfig trainer_config(Task) {  // the same loop for every task

@@ -8,7 +8,7 @@
 //         [--resume] [--envs N] [--camera PIXELS] [--max-points N] [--frame world|base|camera] [--warmup N]
 //         [--eval-episodes N] [--eval-every N] [--checkpoint-every N] [--threads N] [--shards N] [--quiet]
 //         [--batch N] [--overlap] [--precision fp32|bf16] [--lr X] [--alpha-lr X] [--tau X] [--initial-alpha X]
-//         [--updates-per-step X] [--reward-scale X]
+//         [--updates-per-step X] [--reward-scale X] [--lr-final F] [--lr-decay-start F]
 // Prints, at the end, where the time went (acting, environment, replay, updates, evaluation, checkpoints) and
 // writes it to OUT/timing.txt.
 //
@@ -55,6 +55,7 @@ struct Args {
   std::int64_t warmup = -1, batch = -1;
   // SAC's settings (0 or below: the task's, examples/dart/agents.hpp)
   double lr = 0, alpha_lr = 0, tau = 0, initial_alpha = 0, updates_per_step = 0, reward_scale = 0;
+  double lr_final = -1, lr_decay_start = -1;  // below 0: the task's
 };
 
 // The job's ranks (null without MPI or on one rank) and this process's rank.
@@ -100,6 +101,14 @@ void add_options(CLI::App& app, Args& a) {
       ->check(CLI::PositiveNumber);
   app.add_option("--updates-per-step", a.updates_per_step, "updates per environment step (default: the task's)")
       ->check(CLI::PositiveNumber);
+  app.add_option("--lr-final", a.lr_final,
+                 "the learning rates' factor at the run's last update, reached linearly (1: constant rates; default: "
+                 "the task's; SacConfig::lr_schedule)")
+      ->check(CLI::Range(0.0, 1e6));
+  app.add_option("--lr-decay-start", a.lr_decay_start,
+                 "the share of the run's updates before the rates start to fall toward --lr-final (default: the "
+                 "task's)")
+      ->check(CLI::Range(0.0, 1.0));
   app.add_option("--reward-scale", a.reward_scale,
                  "multiplies the rewards in the TD target (SacConfig::reward_scale; default: the task's)")
       ->check(CLI::PositiveNumber);
@@ -148,6 +157,9 @@ int run(const Args& a, const EnvOptions& opt, MakeEnc&& make_encoder) {
   if (a.tau > 0) sc.tau = a.tau;
   if (a.initial_alpha > 0) sc.initial_alpha = a.initial_alpha;
   if (a.reward_scale > 0) sc.reward_scale = a.reward_scale;
+  // the schedule spans this run's budget of updates (from step 0: resuming with more --steps stretches it)
+  sc.lr_schedule = lr_schedule(tc, a.lr_decay_start >= 0 ? a.lr_decay_start : kLrDecayStart,
+                               a.lr_final >= 0 ? a.lr_final : kLrFinal);
   Agent<Enc> sac(sc, make_encoder(init, a.seed + 1), init, a.seed);
   sac.set_collective(g_world);  // before the trainer: it seeds this rank's acting from it
   Trainer<Agent<Enc>, DartEnv, Replay> trainer(tc, sac, venv, replay, make_env);
@@ -161,12 +173,12 @@ int run(const Args& a, const EnvOptions& opt, MakeEnc&& make_encoder) {
   }
   if (leader()) {
     std::printf("task %s, encoder %s, seed %llu: %lld steps, camera %dx%d, at most %d scene points, %d threads, %d "
-                "shards, batch %lld, lr %g, alpha lr %g, tau %g, alpha %g at the start, reward scale %g, %g updates per step, %d rank%s "
-                "-> %s\n",
+                "shards, batch %lld, lr %g, alpha lr %g%s, tau %g, alpha %g at the start, reward scale %g, %g updates per step, "
+                "%d rank%s -> %s\n",
                 task_name(opt.task), a.encoder.c_str(), static_cast<unsigned long long>(a.seed),
                 static_cast<long long>(tc.total_steps), opt.camera_width, opt.camera_height, opt.max_points,
                 pprl::default_threads(), sc.shards, static_cast<long long>(tc.batch_size), sc.critic_lr, sc.alpha_lr,
-                sc.tau, sc.initial_alpha, sc.reward_scale, tc.updates_per_step, ranks, ranks > 1 ? "s" : "", a.out.c_str());
+                schedule_text(sc.lr_schedule).c_str(), sc.tau, sc.initial_alpha, sc.reward_scale, tc.updates_per_step, ranks, ranks > 1 ? "s" : "", a.out.c_str());
     std::fflush(stdout);
   }
   const auto t0 = std::chrono::steady_clock::now();

@@ -207,7 +207,8 @@ struct OneParam {  // the smallest module, for the concept below
 }  // namespace detail
 
 /// What Sac and the checkpoints need of an optimiser: built from OptimizerSettings, a step over any modules'
-/// accumulated gradients, a step count, and its per-parameter state as named slots (slot k: one matrix per
+/// accumulated gradients, a step count, a learning rate `lr` that may change between steps (a schedule sets it,
+/// as PyTorch's schedulers set a param group's lr), and its per-parameter state as named slots (slot k: one matrix per
 /// parameter in visiting order, empty before the first step and in a slot the optimiser does not keep) that a
 /// checkpoint saves and restores.
 template <class O>
@@ -216,6 +217,8 @@ concept Optimizer = std::constructible_from<O, const OptimizerSettings&> && std:
       o.step(m);
       { co.steps() } -> std::convertible_to<std::int64_t>;
       o.set_steps(std::int64_t{});
+      o.lr = 1.0;
+      { co.lr } -> std::convertible_to<double>;
       { O::slot_names.size() } -> std::convertible_to<std::size_t>;
       { O::slot_non_negative(k) } -> std::convertible_to<bool>;
       { co.slot_kept(k) } -> std::convertible_to<bool>;

@@ -43,6 +43,41 @@ struct MlpHead {
 /// The paper's heads: three hidden layers of 1024 with ELU.
 using PaperHead = MlpHead<nn::ELU, 1024, 1024, 1024>;
 
+/// A learning-rate schedule over the updates: every optimiser of Sac steps with its configured rate times
+/// factor(u) at update u (counted from 0, before the update): 1 up to update `begin`, then linear to
+/// `final_factor` at update `end`, and final_factor from there on (PyTorch's LinearLR after a constant stretch;
+/// Stable-Baselines3's linear schedules). The default, final_factor 1, keeps the rates constant. The factor
+/// depends only on the update count, which checkpoints keep, so a resumed run follows the same schedule.
+struct LrSchedule {
+  std::int64_t begin = 0, end = 0;
+  double final_factor = 1.0;
+
+  /// Constant for the first start_fraction of total_updates, then linear to final_factor at the last update.
+  static LrSchedule linear_decay(std::int64_t total_updates, double start_fraction, double final_factor) {
+    require(total_updates >= 0, "LrSchedule::linear_decay: total_updates must be >= 0, got ", total_updates);
+    require(start_fraction >= 0.0 && start_fraction <= 1.0,
+            "LrSchedule::linear_decay: start_fraction must be in [0, 1], got ", start_fraction);
+    LrSchedule s;
+    s.begin = static_cast<std::int64_t>(std::llround(start_fraction * static_cast<double>(total_updates)));
+    s.end = total_updates;
+    s.final_factor = final_factor;
+    s.validate();
+    return s;
+  }
+  double factor(std::int64_t u) const {
+    if (u < begin) return 1.0;
+    if (u >= end) return final_factor;  // with end == begin: a step to final_factor at begin
+    const double t = static_cast<double>(u - begin) / static_cast<double>(end - begin);
+    return 1.0 + t * (final_factor - 1.0);
+  }
+  bool constant() const { return final_factor == 1.0; }
+  void validate() const {
+    require(begin >= 0 && end >= begin, "LrSchedule: need 0 <= begin <= end, got begin ", begin, ", end ", end);
+    require(final_factor >= 0.0 && std::isfinite(final_factor),
+            "LrSchedule: final_factor must be finite and >= 0, got ", final_factor);
+  }
+};
+
 /// The SAC hyperparameters; the defaults are the reference's (docs/reference.md section 6).
 struct SacConfig {
   double gamma = 0.99;
@@ -67,6 +102,8 @@ struct SacConfig {
   /// product and pass cut among the threads instead. The result depends on the number of parts (the order of
   /// the sums) but not on the number of threads; more parts than rows run as many parts as rows.
   int shards = 1;
+  /// Scales the three learning rates over the updates (constant by default; LrSchedule).
+  LrSchedule lr_schedule;
 
   /// The settings of an optimiser with this learning rate.
   nn::OptimizerSettings optimizer(double lr) const {
@@ -81,6 +118,7 @@ struct SacConfig {
     require(initial_alpha > 0.0, "SacConfig: initial_alpha must be positive, got ", initial_alpha);
     require(max_grad_norm >= 0.0, "SacConfig: max_grad_norm must be >= 0");
     require(shards >= 1, "SacConfig: shards must be >= 1, got ", shards);
+    lr_schedule.validate();
     require(momentum >= 0.0 && momentum < 1.0, "SacConfig: momentum must be in [0, 1), got ", momentum);
     require(reward_scale > 0.0 && std::isfinite(reward_scale), "SacConfig: reward_scale must be positive and finite, got ",
             reward_scale);
@@ -202,6 +240,7 @@ class Sac {
   UpdateInfo update(const Batch& batch) {
     const Eigen::Index B = batch.size();
     require(B > 0, "Sac::update: empty batch");
+    schedule_rates();
     if (config.shards > 1 || world_) {
       if constexpr (shardable)
         return update_sharded(batch);
@@ -235,6 +274,7 @@ class Sac {
   /// in a fixed order, and the optimiser steps once, on the agent's networks.
   UpdateInfo update_sharded(const Batch& batch) {
     const Eigen::Index B = batch.size();
+    schedule_rates();
     const int R = world_size(world_);
     if (world_) check_shares(B);
     const int S = static_cast<int>(std::min<Eigen::Index>(config.shards, B));
@@ -543,6 +583,13 @@ class Sac {
       alpha_opt.step(log_alpha);
     }
     return loss;
+  }
+  // the optimisers' rates for this update (config.lr_schedule at the updates done so far)
+  void schedule_rates() {
+    const double f = config.lr_schedule.factor(updates);
+    critic_opt.lr = config.critic_lr * f;
+    actor_opt.lr = config.actor_lr * f;
+    alpha_opt.lr = config.alpha_lr * f;
   }
   // counts the update and blends the targets every target_update_interval updates
   void update_targets() {

@@ -1,5 +1,7 @@
 #pragma once
 // The training loop's settings (TrainerConfig) and where its time went (TimeBreakdown).
+#include <algorithm>
+#include <cmath>
 #include <cstdint>
 #include <cstdio>
 #include <map>
@@ -47,6 +49,14 @@ struct TrainerConfig {
   std::int64_t actor_refresh_every = 1;
   int actor_threads = 1;
   std::uint64_t seed = 0;              ///< environment episodes are seeded from it; acting noise too
+
+  /// The updates a run makes from 0 to total_steps environment steps: updates_per_step per step after the
+  /// warm-up, (total_steps - warmup_steps) * updates_per_step rounded down (the length of a learning-rate
+  /// schedule over the run, SacConfig::lr_schedule).
+  std::int64_t planned_updates() const {
+    const double steps = static_cast<double>(std::max<std::int64_t>(0, total_steps - warmup_steps));
+    return static_cast<std::int64_t>(std::floor(steps * updates_per_step + 1e-9));
+  }
 
   void validate() const {
     require(total_steps >= 0 && warmup_steps >= 0, "TrainerConfig: step counts must be >= 0");
