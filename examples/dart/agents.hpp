@@ -66,11 +66,6 @@ inline rl::SacConfig sac_config(Task t) {
 /// episodes between 9,000 and 10,000 steps; with the fall every seed ends at 100 %. kLrFinal 1: constant.
 inline constexpr double kLrFinal = 0.1, kLrDecayStart = 0.5;
 
-/// SacConfig::lr_schedule over the updates of a run of tc (TrainerConfig::planned_updates).
-inline rl::LrSchedule lr_schedule(const rl::TrainerConfig& tc, double decay_start, double final_factor) {
-  return rl::LrSchedule::linear_decay(tc.planned_updates(), decay_start, final_factor);
-}
-
 /// How train prints a schedule: nothing for constant rates.
 inline std::string schedule_text(const rl::LrSchedule& s) {
   if (s.constant()) return "";

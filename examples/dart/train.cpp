@@ -158,8 +158,8 @@ int run(const Args& a, const EnvOptions& opt, MakeEnc&& make_encoder) {
   if (a.initial_alpha > 0) sc.initial_alpha = a.initial_alpha;
   if (a.reward_scale > 0) sc.reward_scale = a.reward_scale;
   // the schedule spans this run's budget of updates (from step 0: resuming with more --steps stretches it)
-  sc.lr_schedule = lr_schedule(tc, a.lr_decay_start >= 0 ? a.lr_decay_start : kLrDecayStart,
-                               a.lr_final >= 0 ? a.lr_final : kLrFinal);
+  sc.lr_schedule = LrSchedule::linear_decay(tc.planned_updates(), a.lr_decay_start >= 0 ? a.lr_decay_start : kLrDecayStart,
+                                            a.lr_final >= 0 ? a.lr_final : kLrFinal);
   Agent<Enc> sac(sc, make_encoder(init, a.seed + 1), init, a.seed);
   sac.set_collective(g_world);  // before the trainer: it seeds this rank's acting from it
   Trainer<Agent<Enc>, DartEnv, Replay> trainer(tc, sac, venv, replay, make_env);

@@ -242,7 +242,6 @@ class Sac {
   UpdateInfo update(const Batch& batch) {
     const Eigen::Index B = batch.size();
     require(B > 0, "Sac::update: empty batch");
-    schedule_rates();
     if (config.shards > 1 || world_) {
       if constexpr (shardable)
         return update_sharded(batch);
@@ -250,6 +249,7 @@ class Sac {
         throw InvalidArgument(pprl::detail::cat("Sac: this encoder cannot run in shards (SacConfig::shards ", config.shards,
                                           "): ", not_shardable_because));
     }
+    schedule_rates();
     UpdateInfo info;
     info.alpha = alpha();
     Scratch& w = ws_;
