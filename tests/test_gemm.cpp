@@ -2,6 +2,7 @@
 // shapes (partial micro-tiles, partial cache blocks), all operand layouts, and overwrite/accumulate.
 #include <doctest/doctest.h>
 
+#include "pprl/core/parallel.hpp"
 #include "pprl/core/random.hpp"
 #include "pprl/nn/gemm.hpp"
 
@@ -16,6 +17,7 @@
 #include <string>
 #include <tuple>
 #include <utility>
+#include <vector>
 
 using namespace pprl;
 using namespace pprl::nn;
@@ -320,6 +322,73 @@ TEST_CASE("gemm's bias: the same bits as adding it to every row after the produc
           matmul_nt<float>(x, w, acc, true, bias.data());
           REQUIRE(acc == acc_ref);
         }
+      }
+    }
+  }
+  set_threads(saved_threads);
+}
+
+// Products big enough to be cut among the threads give the same bits on any thread count, on every backend and
+// layout, and the same inside a parallel region (where they run serially): for the built-in kernel and for
+// Eigen's GEMM, which the products go to without AVX-512 (cut by bands of rows or of columns, at its register
+// tiles), in float and double. Shapes: cuts by rows (M >= N) and by columns, partial register tiles at every cut
+// and at the edges, K over several of Eigen's depth passes, few rows or columns.
+TEST_CASE_TEMPLATE("gemm cut among threads: the same bits on any thread count and inside a parallel region", T,
+                   float, double) {
+  SettingsGuard guard;
+  const int saved_threads = threads_now();
+  Rng rng(13);
+  const std::tuple<Eigen::Index, Eigen::Index, Eigen::Index> shapes[] = {
+      {337, 97, 601}, {29, 700, 300}, {1001, 33, 130}, {66, 61, 2500}, {9, 4000, 60}, {3000, 2, 400}, {130, 131, 1203}};
+  std::vector<GemmBackend> backends{GemmBackend::builtin};
+#if defined(PPRL_HAVE_ONEDNN)
+  if constexpr (std::is_same_v<T, float>) backends.push_back(GemmBackend::onednn);
+#endif
+  for (const GemmBackend backend : backends) {
+    set_gemm_backend(backend);
+    const std::string backend_name = to_string(backend);
+    CAPTURE(backend_name);
+    for (const auto& [M, N, K] : shapes) {
+      CAPTURE(M);
+      CAPTURE(N);
+      CAPTURE(K);
+      Mat<T> a(M, K), b(K, N);
+      fill_normal(a, rng);
+      fill_normal(b, rng);
+      const Mat<T> at = a.transpose(), bt = b.transpose();
+      const Eigen::Index ldc = N + 3;
+      Mat<T> start(M, ldc);
+      fill_normal(start, rng);
+      Mat<T> ref = start;
+      gemm_reference<T>(M, N, K, {a.data(), K, 1}, {b.data(), N, 1}, ref.data(), ldc, true);
+      const double eps = std::is_same_v<T, float> ? 2e-6 : 1e-14;
+      const double tol = eps * std::sqrt(static_cast<double>(K)) * 4 * (1 + ref.cwiseAbs().maxCoeff());
+      for (int layout = 0; layout < 8; ++layout) {
+        CAPTURE(layout);
+        const Operand<T> A = layout & 1 ? Operand<T>{at.data(), 1, M} : Operand<T>{a.data(), K, 1};
+        const Operand<T> B = layout & 2 ? Operand<T>{bt.data(), 1, K} : Operand<T>{b.data(), N, 1};
+        const bool accumulate = layout & 4;
+        auto product = [&] {
+          Mat<T> c = accumulate ? start : Mat<T>::Constant(M, ldc, T(7));
+          gemm<T>(M, N, K, A, B, c.data(), ldc, accumulate);
+          return c;
+        };
+        set_threads(1);
+        const Mat<T> one = product();
+        const Mat<T> expected = accumulate ? ref : Mat<T>(ref - start);
+        REQUIRE((one.leftCols(N) - expected.leftCols(N)).cwiseAbs().maxCoeff() <= tol);
+        const Mat<T> past_n = accumulate ? Mat<T>(start.rightCols(3)) : Mat<T>(Mat<T>::Constant(M, 3, T(7)));
+        REQUIRE(one.rightCols(3) == past_n);
+        for (const int threads : {2, 3, 4}) {
+          CAPTURE(threads);
+          set_threads(threads);
+          REQUIRE(product() == one);
+        }
+        set_threads(2);
+        std::vector<Mat<T>> inside(2);
+        parallel_for(2, 0, [&](std::int64_t i) { inside[static_cast<std::size_t>(i)] = product(); });
+        REQUIRE(inside[0] == one);
+        REQUIRE(inside[1] == one);
       }
     }
   }

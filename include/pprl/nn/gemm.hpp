@@ -7,7 +7,9 @@
 //   packed into cache blocks (KC x MC of A in panels of MR = 14 rows, KC x NC of B in panels of NR = 32
 //   columns) and a 14 x 32 register-blocked micro-kernel (28 accumulators, one broadcast and two loads per k)
 //   does the FMAs. C is cut into one region per thread (rows or columns, whichever keeps the regions squarer),
-//   each region computed independently. Thin products and everything else go through Eigen. `onednn` (only when
+//   each region computed independently. Thin products and everything else (every product, without AVX-512) go
+//   through Eigen's blocked GEMM, C cut by bands of rows or columns among the threads at Eigen's register tiles
+//   (the same bits as on one thread), or through its matrix-vector kernels. `onednn` (only when
 //   compiled with PPRL_HAVE_ONEDNN, CMake option PPRL_WITH_ONEDNN): oneDNN's sgemm and bf16 matmul, the library
 //   PyTorch uses on CPU (pprl/nn/gemm_onednn.hpp).
 // - The blocking (MC, KC, NC): chosen at run time from the CPU's cache sizes (gemm_blocking_for), in the way of
@@ -30,11 +32,13 @@
 #include <cstdio>
 #include <cstdlib>
 #include <cstring>
+#include <exception>
 #include <memory>
 #include <new>
 #include <stdexcept>
 #include <string>
 #include <type_traits>
+#include <utility>
 #include <vector>
 
 #if defined(__AVX512F__)
@@ -128,6 +132,82 @@ inline void check_blocking(const GemmBlocking& b) {
   if (b.nc < kNR || b.nc % kNR != 0 || b.nc > 65536)
     throw gemm_error("NC must be a multiple of " + std::to_string(kNR) + " in [32, 65536], got " +
                      std::to_string(b.nc));
+}
+
+// The products that go to Eigen (and to oneDNN's sgemm where it runs on one thread) are cut among the threads
+// by bands of C: whole rows when M >= N, else whole columns, each band a product of its own on one thread.
+// Eigen's band results have the same bits as the whole product's wherever the cut falls, as long as each cut is
+// a multiple of its register tile (see eigen_gemm_reused): Eigen's products are cut into one band per thread,
+// and one thread computes a product whole, as it always has. oneDNN's are cut into a number of bands that
+// depends on the shape only (onednn_sgemm_parts). Either way the bits do not depend on the thread count.
+//
+// The threads a product of this shape is cut among: the default team (pprl/core/parallel.hpp: a team of
+// another size makes libgomp end and restart pool threads) outside a parallel region for at least 2e6
+// multiply-adds, else 1 (inside a region the product is one work item's serial work).
+inline int gemm_team(Eigen::Index M, Eigen::Index N, Eigen::Index K) {
+#if defined(PPRL_HAVE_OPENMP) && defined(_OPENMP)
+  if (!omp_in_parallel() && static_cast<double>(M) * N * K >= 2.0e6) return omp_get_max_threads();
+#else
+  (void)M, (void)N, (void)K;
+#endif
+  return 1;
+}
+
+// [start, end) of part p of n parts of `extent`, cut at multiples of `unit`.
+inline std::pair<Eigen::Index, Eigen::Index> unit_band(Eigen::Index extent, int p, int n, Eigen::Index unit) {
+  const Eigen::Index units = (extent + unit - 1) / unit;
+  return {std::min(extent, units * p / n * unit), std::min(extent, units * (p + 1) / n * unit)};
+}
+
+// Calls band(i0, i1, j0, j1) for each of `parts` bands of C [M, N] (rows cut at multiples of row_unit when
+// M >= N, else columns at multiples of col_unit; fewer bands when C has fewer units), the bands dealt in order to
+// the threads of a team of `team` threads, contiguous runs of them per thread, after every_thread() on each of
+// its threads (per-thread scratch grown whether or not the thread gets a band, so that which thread gets which
+// band never decides whether a later product allocates). With team 1 the bands run in order on the calling
+// thread. The first exception is rethrown after the region.
+template <class Band, class Every>
+void for_gemm_bands(Eigen::Index M, Eigen::Index N, Eigen::Index row_unit, Eigen::Index col_unit, int parts,
+                    int team, Band&& band, Every&& every_thread) {
+  const Eigen::Index row_units = (M + row_unit - 1) / row_unit, col_units = (N + col_unit - 1) / col_unit;
+  const bool by_rows = row_units >= 2 && (M >= N || col_units < 2);
+  const Eigen::Index extent = by_rows ? M : N, unit = by_rows ? row_unit : col_unit;
+  parts = static_cast<int>(std::min<Eigen::Index>(parts, by_rows ? row_units : col_units));
+  auto run = [&](int p0, int p1) {
+    for (int p = p0; p < p1; ++p) {
+      const auto [b0, b1] = unit_band(extent, p, parts, unit);
+      if (b1 <= b0) continue;
+      if (by_rows)
+        band(b0, b1, Eigen::Index(0), N);
+      else
+        band(Eigen::Index(0), M, b0, b1);
+    }
+  };
+  if (parts <= 1) {
+    band(Eigen::Index(0), M, Eigen::Index(0), N);
+    return;
+  }
+  if (team <= 1) {
+    run(0, parts);
+    return;
+  }
+#if defined(PPRL_HAVE_OPENMP) && defined(_OPENMP)
+  std::exception_ptr error;
+  std::atomic<bool> failed{false};
+#pragma omp parallel num_threads(team)
+  {
+    try {
+      every_thread();
+      const int t = omp_get_thread_num(), n = omp_get_num_threads();
+      run(parts * t / n, parts * (t + 1) / n);
+    } catch (...) {
+      if (!failed.exchange(true)) error = std::current_exception();
+    }
+  }
+  if (error) std::rethrow_exception(error);
+#else
+  (void)every_thread;
+  run(0, parts);
+#endif
 }
 }  // namespace detail
 
@@ -783,12 +863,7 @@ inline void gemm_builtin(Eigen::Index M, Eigen::Index N, Eigen::Index K, Operand
       }
     return;
   }
-  [[maybe_unused]] int threads = 1;
-#if defined(PPRL_HAVE_OPENMP) && defined(_OPENMP)
-  // a team of the default size, or none (pprl/core/parallel.hpp: a team of another size makes libgomp end and
-  // restart pool threads, which allocates); none for products too small to repay waking the team
-  if (!omp_in_parallel() && static_cast<double>(M) * N * K >= 2.0e6) threads = omp_get_max_threads();
-#endif
+  [[maybe_unused]] const int threads = gemm_team(M, N, K);
   const ThreadGrid grid = thread_grid(M, N, threads);
   if (grid.tm * grid.tn == 1) {
     const PrepackedB whole = pre ? pre->at_panel(0) : PrepackedB{};
@@ -897,34 +972,50 @@ ReusedEigenBlocking<T>& reused_eigen_blocking() {
 // transposed operands, where Eigen's product would take its GEMM path (rows and columns > 1, rows + columns +
 // depth >= EIGEN_GEMM_TO_COEFFBASED_THRESHOLD): what c.noalias() (+)= a * b computes, without its allocations.
 // Returns false for the shapes and layouts it leaves to that expression.
+//
+// On `team` threads (gemm_team) C is cut into bands (for_gemm_bands). Eigen computes the column-major product
+// B^T A^T: C's columns are its rows, run through register tiles of mr rows (then smaller tiles for the last
+// N mod mr), and C's rows are its columns, in tiles of nr (then one at a time for the last M mod nr). Its depth
+// blocking kc depends on K and the L1 size only, and its row and column blocks are multiples of mr and nr. So
+// with rows cut at multiples of nr, or columns at multiples of mr, every element of C goes through the same
+// tile and the same kc passes as in the whole product: the same bits (tests/test_gemm.cpp checks it).
 template <class T>
 bool eigen_gemm_reused(Eigen::Index M, Eigen::Index N, Eigen::Index K, Operand<T> A, Operand<T> B, T* C,
-                       Eigen::Index ldc, bool accumulate) {
+                       Eigen::Index ldc, bool accumulate, int team = 1) {
   if (M <= 1 || N <= 1 || K <= 0 || M + N + K < EIGEN_GEMM_TO_COEFFBASED_THRESHOLD) return false;
   if (Eigen::nbThreads() > 1) return false;  // a program that fixed Eigen's threads gets Eigen's parallel GEMM
   const bool a_rows = A.col_stride == 1, b_rows = B.col_stride == 1;
   if ((!a_rows && A.row_stride != 1) || (!b_rows && B.row_stride != 1)) return false;
-  if (!accumulate)
-    for (Eigen::Index i = 0; i < M; ++i) std::fill_n(C + i * ldc, N, T(0));
-  auto& blocking = reused_eigen_blocking<T>();
-  blocking.prepare(N, M, K);  // a row-major result is computed as the column-major product B^T A^T
   const Eigen::Index lda = a_rows ? A.row_stride : A.col_stride, ldb = b_rows ? B.row_stride : B.col_stride;
-  auto run = [&](auto a_order, auto b_order) {
-    Eigen::internal::general_matrix_matrix_product<Eigen::Index, T, decltype(a_order)::value, false, T,
-                                                   decltype(b_order)::value, false, Eigen::RowMajor,
-                                                   1>::run(M, N, K, A.data, lda, B.data, ldb, C, 1, ldc, T(1),
-                                                           blocking, nullptr);
+  auto band = [&](Eigen::Index i0, Eigen::Index i1, Eigen::Index j0, Eigen::Index j1) {
+    const Eigen::Index m = i1 - i0, n = j1 - j0;
+    const T* a = A.data + i0 * A.row_stride;
+    const T* b = B.data + j0 * B.col_stride;
+    T* c = C + i0 * ldc + j0;
+    if (!accumulate)
+      for (Eigen::Index i = 0; i < m; ++i) std::fill_n(c + i * ldc, n, T(0));
+    auto& blocking = reused_eigen_blocking<T>();
+    blocking.prepare(n, m, K);  // a row-major result is computed as the column-major product B^T A^T
+    auto run = [&](auto a_order, auto b_order) {
+      Eigen::internal::general_matrix_matrix_product<Eigen::Index, T, decltype(a_order)::value, false, T,
+                                                     decltype(b_order)::value, false, Eigen::RowMajor,
+                                                     1>::run(m, n, K, a, lda, b, ldb, c, 1, ldc, T(1), blocking,
+                                                             nullptr);
+    };
+    using R = std::integral_constant<int, Eigen::RowMajor>;
+    using Cm = std::integral_constant<int, Eigen::ColMajor>;
+    if (a_rows && b_rows)
+      run(R{}, R{});
+    else if (a_rows)
+      run(R{}, Cm{});
+    else if (b_rows)
+      run(Cm{}, R{});
+    else
+      run(Cm{}, Cm{});
   };
-  using R = std::integral_constant<int, Eigen::RowMajor>;
-  using Cm = std::integral_constant<int, Eigen::ColMajor>;
-  if (a_rows && b_rows)
-    run(R{}, R{});
-  else if (a_rows)
-    run(R{}, Cm{});
-  else if (b_rows)
-    run(Cm{}, R{});
-  else
-    run(Cm{}, Cm{});
+  using Traits = Eigen::internal::gebp_traits<T, T>;
+  for_gemm_bands(M, N, Eigen::Index(Traits::nr), Eigen::Index(Traits::mr), team, team, band,
+                 [] { reused_eigen_blocking<T>().reserve_largest(); });
   return true;
 }
 }  // namespace detail
@@ -956,10 +1047,12 @@ void gemm(Eigen::Index M, Eigen::Index N, Eigen::Index K, Operand<T> A, Operand<
     (void)bf16;
   }
   // Eigen with each operand mapped in its own storage order (a transposed operand is a column-major map), so
-  // that its matrix-vector and small-matrix kernels read memory contiguously. Serially: Eigen's own OpenMP GEMM
-  // allocates its blocking buffers on every call and opens teams whose size depends on the shape (see
-  // pprl/core/parallel.hpp), and the thin products that come here are small. Eigen reads the thread count from
-  // this thread's OpenMP setting, restored on return (unless the program fixed it with Eigen::setNbThreads).
+  // that its matrix-vector and small-matrix kernels read memory contiguously. Its blocked GEMM runs through
+  // eigen_gemm_reused, cut by bands among the threads; never through Eigen's own OpenMP GEMM, which allocates its
+  // blocking buffers on every call, opens teams whose size depends on the shape (see pprl/core/parallel.hpp) and
+  // gives bits that depend on the thread count. Eigen reads the thread count from this thread's OpenMP setting,
+  // set to 1 here and restored on return (unless the program fixed it with Eigen::setNbThreads).
+  const int team = detail::gemm_team(M, N, K);  // read before the serial scope below
 #if defined(PPRL_HAVE_OPENMP) && defined(_OPENMP)
   struct SerialEigen {
     int saved = omp_get_max_threads();
@@ -971,7 +1064,7 @@ void gemm(Eigen::Index M, Eigen::Index N, Eigen::Index K, Operand<T> A, Operand<
     }
   } serial_eigen;
 #endif
-  if (detail::eigen_gemm_reused(M, N, K, A, B, C, ldc, accumulate)) {
+  if (detail::eigen_gemm_reused(M, N, K, A, B, C, ldc, accumulate, team)) {
     if (bias) detail::add_bias_rows(M, N, C, ldc, bias);
     return;
   }

@@ -92,7 +92,8 @@ inline OnednnBf16& onednn_bf16_state() {
 
 // dnnl_sgemm for C (+)= A B. Without AVX-512, oneDNN 2.6's sgemm splits the reduction among its threads by
 // their number (the bits change with the thread count), so there each call runs on one thread, as a product
-// inside a parallel region does anyway; with AVX-512 it cuts only rows and columns and keeps its threads.
+// inside a parallel region does anyway, and pprl cuts the product itself (onednn_sgemm_parts); with AVX-512 it
+// cuts only rows and columns and keeps its threads.
 inline dnnl_status_t onednn_sgemm(char ta, char tb, Eigen::Index M, Eigen::Index N, Eigen::Index K, const float* A,
                                   Eigen::Index lda, const float* B, Eigen::Index ldb, float beta, float* C,
                                   Eigen::Index ldc) {
@@ -107,6 +108,19 @@ inline dnnl_status_t onednn_sgemm(char ta, char tb, Eigen::Index M, Eigen::Index
 #endif
 }
 
+// Without AVX-512: how many bands of C (for_gemm_bands) a product is cut into for oneDNN's single-threaded
+// sgemm. How oneDNN's kernels block a product is not pprl's to know, so the count depends on the shape only,
+// never on the thread count (the bands are dealt to however many threads there are, and the bits stay the
+// same): 1 below 2e6 multiply-adds, else the largest power of two (an even share for 2, 4, 8 or 16 threads) up
+// to 16 that leaves bands of at least 64 rows (or columns).
+inline int onednn_sgemm_parts(Eigen::Index M, Eigen::Index N, Eigen::Index K) {
+  if (static_cast<double>(M) * N * K < 2.0e6) return 1;
+  const Eigen::Index most = std::max(M, N) / 64;
+  int parts = 1;
+  while (parts < 16 && 2 * parts <= most) parts *= 2;
+  return parts;
+}
+
 template <class T>
 bool onednn_gemm(Eigen::Index M, Eigen::Index N, Eigen::Index K, Operand<T> A, Operand<T> B, T* C, Eigen::Index ldc,
                  bool accumulate, bool bf16) {
@@ -118,10 +132,22 @@ bool onednn_gemm(Eigen::Index M, Eigen::Index N, Eigen::Index K, Operand<T> A, O
     if (K == 0 || !blas_layout(M, K, A.row_stride, A.col_stride, ta, lda) ||
         !blas_layout(K, N, B.row_stride, B.col_stride, tb, ldb))
       return false;
+    // C (+)= a b through dnnl_sgemm, a and b laid out as ta, tb with leading dimensions la, lb
+    auto sgemm = [&](const float* a, Eigen::Index la, const float* b, Eigen::Index lb, const char* what) {
+      auto band = [&](Eigen::Index i0, Eigen::Index i1, Eigen::Index j0, Eigen::Index j1) {
+        const dnnl_status_t st = onednn_sgemm(ta, tb, i1 - i0, j1 - j0, K, a + (ta == 'N' ? i0 * la : i0), la,
+                                              b + (tb == 'N' ? j0 : j0 * lb), lb, accumulate ? 1.0f : 0.0f,
+                                              C + i0 * ldc + j0, ldc);
+        if (st != dnnl_success) throw onednn_error(what, st);
+      };
+#if defined(__AVX512F__)
+      band(0, M, 0, N);  // oneDNN cuts the product among its threads itself (rows and columns only)
+#else
+      for_gemm_bands(M, N, 16, 16, onednn_sgemm_parts(M, N, K), gemm_team(M, N, K), band, [] {});
+#endif
+    };
     if (!bf16) {
-      const dnnl_status_t st =
-          onednn_sgemm(ta, tb, M, N, K, A.data, lda, B.data, ldb, accumulate ? 1.0f : 0.0f, C, ldc);
-      if (st != dnnl_success) throw onednn_error("dnnl_sgemm", st);
+      sgemm(A.data, lda, B.data, ldb, "dnnl_sgemm");
       return true;
     }
     (void)cpu::request_amx();
@@ -131,9 +157,7 @@ bool onednn_gemm(Eigen::Index M, Eigen::Index N, Eigen::Index K, Operand<T> A, O
       s.bf.resize(static_cast<std::size_t>(K * N));
       round_bf16_dense(A.data, M, K, ta, lda, s.af.data());
       round_bf16_dense(B.data, K, N, tb, ldb, s.bf.data());
-      const dnnl_status_t st = onednn_sgemm(ta, tb, M, N, K, s.af.data(), ta == 'N' ? K : M, s.bf.data(),
-                                            tb == 'N' ? N : K, accumulate ? 1.0f : 0.0f, C, ldc);
-      if (st != dnnl_success) throw onednn_error("dnnl_sgemm (bf16-rounded operands)", st);
+      sgemm(s.af.data(), ta == 'N' ? K : M, s.bf.data(), tb == 'N' ? N : K, "dnnl_sgemm (bf16-rounded operands)");
       return true;
     };
     const OnednnBf16::Key key{M, N, K, ta, tb, ldc, accumulate};

@@ -99,10 +99,10 @@ struct SacConfig {
   /// whole through the networks on one thread of the default team with the gradients summed over the parts in
   /// a fixed order (BatchNorm statistics stay over the whole batch; PPRL+Aux's reconstruction loss runs in the
   /// same parts, its sequences padded to the batch's longest, as on the whole batch). 1: the whole batch at once, with each
-  /// product and pass cut among the threads instead (the products only by the built-in AVX-512 kernel: without
-  /// AVX-512, and with the oneDNN backend, they run on one thread, so there only the parts use more cores). The
-  /// result depends on the number of parts (the order of the sums) but not on the number of threads; more parts
-  /// than rows run as many parts as rows.
+  /// product and pass cut among the threads instead (the built-in AVX-512 kernel by regions of C, Eigen and
+  /// oneDNN's sgemm without AVX-512 by bands of rows or columns: nn::gemm). The result depends on the number of
+  /// parts (the order of the sums) but not on the number of threads; more parts than rows run as many parts as
+  /// rows.
   int shards = 1;
   /// Scales the three learning rates over the updates (constant by default; LrSchedule).
   LrSchedule lr_schedule;
