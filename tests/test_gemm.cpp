@@ -10,6 +10,7 @@
 #include <omp.h>
 #endif
 
+#include <array>
 #include <cmath>
 #include <cstdlib>
 #include <fstream>
@@ -330,21 +331,33 @@ TEST_CASE("gemm's bias: the same bits as adding it to every row after the produc
 
 // Products big enough to be cut among the threads give the same bits on any thread count, on every backend and
 // layout, and the same inside a parallel region (where they run serially): for the built-in kernel and for
-// Eigen's GEMM, which the products go to without AVX-512 (cut by bands of rows or of columns, at its register
-// tiles), in float and double. Shapes: cuts by rows (M >= N) and by columns, partial register tiles at every cut
-// and at the edges, K over several of Eigen's depth passes, few rows or columns.
+// Eigen's GEMM, which the products go to without AVX-512 (cut by bands of rows or of columns, every band with
+// the whole product's block sizes), in float and double. Shapes: cuts by rows (M >= N) and by columns, partial
+// register tiles at every cut and at the edges, K over several of Eigen's depth passes, few rows or columns (M = 2
+// with K = 120 gives Eigen row blocks that are not a multiple of its register tile), more threads than rows of
+// tiles; and the same under small cache sizes (Eigen's blocks then cut every dimension).
 TEST_CASE_TEMPLATE("gemm cut among threads: the same bits on any thread count and inside a parallel region", T,
                    float, double) {
   SettingsGuard guard;
   const int saved_threads = threads_now();
+  std::ptrdiff_t l1 = 0, l2 = 0, l3 = 0;
+  Eigen::internal::manage_caching_sizes(Eigen::GetAction, &l1, &l2, &l3);
   Rng rng(13);
   const std::tuple<Eigen::Index, Eigen::Index, Eigen::Index> shapes[] = {
-      {337, 97, 601}, {29, 700, 300}, {1001, 33, 130}, {66, 61, 2500}, {9, 4000, 60}, {3000, 2, 400}, {130, 131, 1203}};
+      {337, 97, 601}, {29, 700, 300}, {1001, 33, 130}, {66, 61, 2500}, {9, 4000, 60},
+      {3000, 2, 400}, {130, 131, 1203}, {2, 8400, 120}, {4, 8400, 60}, {13, 2000, 100}};
   std::vector<GemmBackend> backends{GemmBackend::builtin};
 #if defined(PPRL_HAVE_ONEDNN)
   if constexpr (std::is_same_v<T, float>) backends.push_back(GemmBackend::onednn);
 #endif
+  // the caches Eigen blocks for: this CPU's, and small ones (4 KiB L1 also on AVX-512 builds, where Eigen counts
+  // the L1 four times)
+  const std::array<std::array<std::ptrdiff_t, 3>, 3> caches{{{l1, l2, l3}, {4 << 10, 32 << 10, 256 << 10},
+                                                              {16 << 10, 128 << 10, 1 << 20}}};
+  for (const auto& cache : caches)
   for (const GemmBackend backend : backends) {
+    Eigen::setCpuCacheSizes(cache[0], cache[1], cache[2]);
+    CAPTURE(cache[0]);
     set_gemm_backend(backend);
     const std::string backend_name = to_string(backend);
     CAPTURE(backend_name);
@@ -391,6 +404,22 @@ TEST_CASE_TEMPLATE("gemm cut among threads: the same bits on any thread count an
         REQUIRE(inside[1] == one);
       }
     }
+  }
+  Eigen::setCpuCacheSizes(l1, l2, l3);
+  // the cut happens: Eigen's products (double always goes to Eigen) are cut on 2 threads, not on 1
+  if constexpr (std::is_same_v<T, double>) {
+    set_gemm_backend(GemmBackend::builtin);
+    const Mat<double> a = Mat<double>::Random(337, 601), b = Mat<double>::Random(601, 97);
+    Mat<double> c(337, 97);
+    const std::int64_t before = nn::detail::banded_gemms().load();
+    set_threads(1);
+    matmul_nn<double>(a, b, c);
+    CHECK(nn::detail::banded_gemms().load() == before);
+#if defined(PPRL_HAVE_OPENMP) && defined(_OPENMP)
+    set_threads(2);
+    matmul_nn<double>(a, b, c);
+    CHECK(nn::detail::banded_gemms().load() == before + 1);
+#endif
   }
   set_threads(saved_threads);
 }

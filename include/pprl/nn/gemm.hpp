@@ -159,19 +159,28 @@ inline std::pair<Eigen::Index, Eigen::Index> unit_band(Eigen::Index extent, int 
   return {std::min(extent, units * p / n * unit), std::min(extent, units * (p + 1) / n * unit)};
 }
 
+// How many products for_gemm_bands has cut into more than one band (for tests: that a cut happens at all).
+inline std::atomic<std::int64_t>& banded_gemms() {
+  static std::atomic<std::int64_t> count{0};
+  return count;
+}
+
 // Calls band(i0, i1, j0, j1) for each of `parts` bands of C [M, N] (rows cut at multiples of row_unit when
-// M >= N, else columns at multiples of col_unit; fewer bands when C has fewer units), the bands dealt in order to
-// the threads of a team of `team` threads, contiguous runs of them per thread, after every_thread() on each of
-// its threads (per-thread scratch grown whether or not the thread gets a band, so that which thread gets which
-// band never decides whether a later product allocates). With team 1 the bands run in order on the calling
-// thread. The first exception is rethrown after the region.
+// M >= N, else columns at multiples of col_unit; fewer bands when C has fewer units, or when bands would be
+// shorter than min_band rows or columns), the bands dealt in order to the threads of a team of `team` threads,
+// contiguous runs of them per thread, after every_thread() on each of its threads (per-thread scratch grown
+// whether or not the thread gets a band, so that which thread gets which band never decides whether a later
+// product allocates). With team 1 the bands run in order on the calling thread. The first exception is rethrown
+// after the region.
 template <class Band, class Every>
-void for_gemm_bands(Eigen::Index M, Eigen::Index N, Eigen::Index row_unit, Eigen::Index col_unit, int parts,
-                    int team, Band&& band, Every&& every_thread) {
+void for_gemm_bands(Eigen::Index M, Eigen::Index N, Eigen::Index row_unit, Eigen::Index col_unit,
+                    Eigen::Index min_band, int parts, int team, Band&& band, Every&& every_thread) {
   const Eigen::Index row_units = (M + row_unit - 1) / row_unit, col_units = (N + col_unit - 1) / col_unit;
   const bool by_rows = row_units >= 2 && (M >= N || col_units < 2);
   const Eigen::Index extent = by_rows ? M : N, unit = by_rows ? row_unit : col_unit;
-  parts = static_cast<int>(std::min<Eigen::Index>(parts, by_rows ? row_units : col_units));
+  parts = static_cast<int>(std::min<Eigen::Index>(
+      {Eigen::Index(parts), by_rows ? row_units : col_units, std::max<Eigen::Index>(1, extent / min_band)}));
+  if (parts > 1) banded_gemms().fetch_add(1, std::memory_order_relaxed);
   auto run = [&](int p0, int p1) {
     for (int p = p0; p < p1; ++p) {
       const auto [b0, b1] = unit_band(extent, p, parts, unit);
@@ -931,12 +940,20 @@ namespace detail {
 template <class T>
 class ReusedEigenBlocking : public Eigen::internal::level3_blocking<T, T> {
  public:
-  // for the column-major product of rows x depth by depth x cols
-  void prepare(Eigen::Index rows, Eigen::Index cols, Eigen::Index depth) {
-    this->m_mc = rows;
-    this->m_nc = cols;
-    this->m_kc = depth;
-    Eigen::internal::computeProductBlockingSizes<T, T, 1>(this->m_kc, this->m_mc, this->m_nc, Eigen::Index(1));
+  // Eigen's block sizes (mc, kc, nc) for the column-major product of rows x depth by depth x cols
+  struct Sizes {
+    Eigen::Index mc, kc, nc;
+  };
+  static Sizes sizes_for(Eigen::Index rows, Eigen::Index cols, Eigen::Index depth) {
+    Sizes z{rows, depth, cols};
+    Eigen::internal::computeProductBlockingSizes<T, T, 1>(z.kc, z.mc, z.nc, Eigen::Index(1));
+    return z;
+  }
+  // this thread's blocking set to these block sizes, its buffers grown to hold them
+  void prepare(const Sizes& z) {
+    this->m_mc = z.mc;
+    this->m_nc = z.nc;
+    this->m_kc = z.kc;
     grow(a_, this->m_mc * this->m_kc, largest(0));
     grow(b_, this->m_kc * this->m_nc, largest(1));
     this->m_blockA = a_.data();
@@ -973,12 +990,13 @@ ReusedEigenBlocking<T>& reused_eigen_blocking() {
 // depth >= EIGEN_GEMM_TO_COEFFBASED_THRESHOLD): what c.noalias() (+)= a * b computes, without its allocations.
 // Returns false for the shapes and layouts it leaves to that expression.
 //
-// On `team` threads (gemm_team) C is cut into bands (for_gemm_bands). Eigen computes the column-major product
-// B^T A^T: C's columns are its rows, run through register tiles of mr rows (then smaller tiles for the last
-// N mod mr), and C's rows are its columns, in tiles of nr (then one at a time for the last M mod nr). Its depth
-// blocking kc depends on K and the L1 size only, and its row and column blocks are multiples of mr and nr. So
-// with rows cut at multiples of nr, or columns at multiples of mr, every element of C goes through the same
-// tile and the same kc passes as in the whole product: the same bits (tests/test_gemm.cpp checks it).
+// On `team` threads (gemm_team) C is cut into bands (for_gemm_bands), every band with the whole product's block
+// sizes. Eigen computes the column-major product B^T A^T: C's columns are its rows, in blocks of mc, each block
+// run through register tiles of mr rows (then smaller tiles, with other sums, for the block's last rows); C's
+// rows are its columns, in blocks of nc, each run in tiles of nr columns (then one at a time for the block's
+// last ones); K in passes of kc. With the same (mc, kc, nc) in every band, C's rows cut at multiples of nr (nc is
+// a multiple of nr, or holds all of M), and C's columns at multiples of mc, every element of C goes through the
+// same tile and the same kc passes as in the whole product: the same bits (tests/test_gemm.cpp checks it).
 template <class T>
 bool eigen_gemm_reused(Eigen::Index M, Eigen::Index N, Eigen::Index K, Operand<T> A, Operand<T> B, T* C,
                        Eigen::Index ldc, bool accumulate, int team = 1) {
@@ -987,6 +1005,8 @@ bool eigen_gemm_reused(Eigen::Index M, Eigen::Index N, Eigen::Index K, Operand<T
   const bool a_rows = A.col_stride == 1, b_rows = B.col_stride == 1;
   if ((!a_rows && A.row_stride != 1) || (!b_rows && B.row_stride != 1)) return false;
   const Eigen::Index lda = a_rows ? A.row_stride : A.col_stride, ldb = b_rows ? B.row_stride : B.col_stride;
+  using Blocking = ReusedEigenBlocking<T>;
+  const typename Blocking::Sizes whole = Blocking::sizes_for(N, M, K);  // a row-major C is computed as B^T A^T
   auto band = [&](Eigen::Index i0, Eigen::Index i1, Eigen::Index j0, Eigen::Index j1) {
     const Eigen::Index m = i1 - i0, n = j1 - j0;
     const T* a = A.data + i0 * A.row_stride;
@@ -995,7 +1015,7 @@ bool eigen_gemm_reused(Eigen::Index M, Eigen::Index N, Eigen::Index K, Operand<T
     if (!accumulate)
       for (Eigen::Index i = 0; i < m; ++i) std::fill_n(c + i * ldc, n, T(0));
     auto& blocking = reused_eigen_blocking<T>();
-    blocking.prepare(n, m, K);  // a row-major result is computed as the column-major product B^T A^T
+    blocking.prepare(whole);
     auto run = [&](auto a_order, auto b_order) {
       Eigen::internal::general_matrix_matrix_product<Eigen::Index, T, decltype(a_order)::value, false, T,
                                                      decltype(b_order)::value, false, Eigen::RowMajor,
@@ -1013,9 +1033,10 @@ bool eigen_gemm_reused(Eigen::Index M, Eigen::Index N, Eigen::Index K, Operand<T
     else
       run(Cm{}, Cm{});
   };
-  using Traits = Eigen::internal::gebp_traits<T, T>;
-  for_gemm_bands(M, N, Eigen::Index(Traits::nr), Eigen::Index(Traits::mr), team, team, band,
-                 [] { reused_eigen_blocking<T>().reserve_largest(); });
+  const Eigen::Index nr = Eigen::internal::gebp_traits<T, T>::nr;
+  const Eigen::Index row_unit = whole.nc >= M || whole.nc % nr == 0 ? nr : whole.nc;
+  const Eigen::Index col_unit = std::min(whole.mc, N);
+  for_gemm_bands(M, N, row_unit, col_unit, 32, team, team, band, [] { reused_eigen_blocking<T>().reserve_largest(); });
   return true;
 }
 }  // namespace detail

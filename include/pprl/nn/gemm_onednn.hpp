@@ -143,7 +143,7 @@ bool onednn_gemm(Eigen::Index M, Eigen::Index N, Eigen::Index K, Operand<T> A, O
 #if defined(__AVX512F__)
       band(0, M, 0, N);  // oneDNN cuts the product among its threads itself (rows and columns only)
 #else
-      for_gemm_bands(M, N, 16, 16, onednn_sgemm_parts(M, N, K), gemm_team(M, N, K), band, [] {});
+      for_gemm_bands(M, N, 16, 16, 64, onednn_sgemm_parts(M, N, K), gemm_team(M, N, K), band, [] {});
 #endif
     };
     if (!bf16) {

@@ -99,8 +99,8 @@ struct SacConfig {
   /// whole through the networks on one thread of the default team with the gradients summed over the parts in
   /// a fixed order (BatchNorm statistics stay over the whole batch; PPRL+Aux's reconstruction loss runs in the
   /// same parts, its sequences padded to the batch's longest, as on the whole batch). 1: the whole batch at once, with each
-  /// product and pass cut among the threads instead (the built-in AVX-512 kernel by regions of C, Eigen and
-  /// oneDNN's sgemm without AVX-512 by bands of rows or columns: nn::gemm). The result depends on the number of
+  /// product and pass cut among the threads instead (nn::gemm: the built-in AVX-512 kernel by regions of C,
+  /// Eigen's GEMM and oneDNN's AVX2 sgemm by bands of rows or columns). The result depends on the number of
   /// parts (the order of the sums) but not on the number of threads; more parts than rows run as many parts as
   /// rows.
   int shards = 1;
