@@ -816,12 +816,6 @@ inline ThreadGrid thread_grid(Eigen::Index M, Eigen::Index N, int threads) {
   return best;
 }
 
-// [start, end) of band b of n bands over `extent`, cut at multiples of `unit`.
-inline std::pair<Eigen::Index, Eigen::Index> band(Eigen::Index extent, int b, int n, Eigen::Index unit) {
-  const Eigen::Index tiles = (extent + unit - 1) / unit;
-  const Eigen::Index t0 = tiles * b / n, t1 = tiles * (b + 1) / n;
-  return {std::min(extent, t0 * unit), std::min(extent, t1 * unit)};
-}
 
 inline void PackedWeight::pack(const float* w, Eigen::Index n, Eigen::Index k, Eigen::Index ld,
                                const GemmBlocking& blk, bool bf16) {
@@ -888,8 +882,8 @@ inline void gemm_builtin(Eigen::Index M, Eigen::Index N, Eigen::Index K, Operand
     pack_buffer(0).reserve(static_cast<std::size_t>(blk.mc * blk.kc));
     pack_buffer(1).reserve(static_cast<std::size_t>(blk.kc * blk.nc));
     if (t < grid.tm * grid.tn) {
-      const auto [i0, i1] = band(M, t / grid.tn, grid.tm, kMR);
-      const auto [j0, j1] = band(N, t % grid.tn, grid.tn, kNR);
+      const auto [i0, i1] = unit_band(M, t / grid.tn, grid.tm, kMR);
+      const auto [j0, j1] = unit_band(N, t % grid.tn, grid.tn, kNR);
       if (i1 > i0 && j1 > j0) {
         const PrepackedB part = pre ? pre->at_panel(j0 / kNR) : PrepackedB{};  // bands start at multiples of NR
         gemm_region(i1 - i0, j1 - j0, K, {A.data + i0 * A.row_stride, A.row_stride, A.col_stride},
