@@ -6,12 +6,13 @@
 //   with its backward, the online and target encoders on s', both critics, the actor, alpha, Polyak);
 //   acting: one environment step's policy evaluation at batch 1 (the encoder in eval mode and the actor), and
 //   the point-cloud pendulum's own step.
-// The paper-size updates with the batch whole and in 8 shards (SacConfig::shards). One thread unless
+// The paper-size updates with the batch whole and in 8 shards (SacConfig::shards), FP32 and bf16. One thread unless
 // OMP_NUM_THREADS says otherwise (real time is reported: with threads, CPU time sums them).
 #include <benchmark/benchmark.h>
 
 #include "agent_batches.hpp"
 #include "cpu_info.hpp"  // the CPU model and ISA extensions in the run's context
+#include "gemm_mode.hpp"  // FP32 or bf16 matmuls
 #include "pprl/rl/envs/pendulum.hpp"
 #include "pprl/rl/sac.hpp"
 
@@ -50,26 +51,30 @@ void BM_SacUpdate_State_RlTools(benchmark::State& state) {
 }
 BENCHMARK(BM_SacUpdate_State_RlTools)->Unit(benchmark::kMicrosecond);
 
-// range(0): batch; range(1): SacConfig::shards (1: the whole batch, each product cut among the threads)
+// range(0): batch; range(1): SacConfig::shards (1: the whole batch, each product cut among the threads);
+// range(2): gemm mode (0 built-in FP32, 1 built-in bf16; bench/gemm_mode.hpp)
 SacConfig with_shards(std::int64_t shards) {
   SacConfig c;
   c.shards = static_cast<int>(shards);
   return c;
 }
 void BM_SacUpdate_PPRL(benchmark::State& state) {
+  GemmMode mode(state, state.range(2));
   Rng init(1);
   PprlSac sac(with_shards(state.range(1)), CloudEncoder<PaperNet, 6>(init, 2), init, 1);
   run_updates(state, sac, cloud_batch<PprlSac>(state.range(0), 3));
 }
-BENCHMARK(BM_SacUpdate_PPRL)->Args({128, 1})->Args({128, 8})->Args({512, 1})->ArgNames({"B", "shards"})
-    ->Iterations(2)->Unit(benchmark::kSecond)->UseRealTime();
+BENCHMARK(BM_SacUpdate_PPRL)->Args({128, 1, 0})->Args({128, 8, 0})->Args({128, 1, 1})->Args({128, 8, 1})
+    ->Args({512, 1, 0})->ArgNames({"B", "shards", "gemm"})->Iterations(2)->Unit(benchmark::kSecond)->UseRealTime();
 
 void BM_SacUpdate_PPRLAux(benchmark::State& state) {
+  GemmMode mode(state, state.range(2));
   Rng init(1);
   AuxSac sac(with_shards(state.range(1)), AuxCloudEncoder<PaperAuxNet, 6>(init, 2, 0.1), init, 1);
   run_updates(state, sac, cloud_batch<AuxSac>(state.range(0), 3));
 }
-BENCHMARK(BM_SacUpdate_PPRLAux)->Args({128, 1})->Args({128, 8})->ArgNames({"B", "shards"})->Iterations(2)
+BENCHMARK(BM_SacUpdate_PPRLAux)->Args({128, 1, 0})->Args({128, 8, 0})->Args({128, 1, 1})->Args({128, 8, 1})
+    ->ArgNames({"B", "shards", "gemm"})->Iterations(2)
     ->Unit(benchmark::kSecond)->UseRealTime();
 
 template <class SacT>

@@ -487,6 +487,51 @@ TEST_CASE("SAC: Polyak averaging of the target encoder's parameters and BatchNor
   });
 }
 
+TEST_CASE("PointNet encoder: each cloud's max-pool takes the first maximum of its points' features") {
+  // against the plain loop over features then points, with ties (repeated points), one-point clouds and
+  // clouds of several lengths; the gradient of a pooled feature goes to the point it was taken from
+  using Enc = encoder::PointNetEncoder<3, 1, nn::NoNorm, 6, 4>;
+  Rng init(21), data(22);
+  Enc enc(init);
+  CloudBatch<3> clouds;
+  for (int n : {1, 7, 3, 12}) {
+    PointCloud<3> c;
+    for (int p = 0; p < n; ++p) {
+      float q[3] = {static_cast<float>(data.normal()), static_cast<float>(data.normal()), static_cast<float>(data.normal())};
+      c.push_back(q);
+      if (p % 3 == 1) c.push_back(q);  // a repeated point: equal features, the first must win
+    }
+    clouds.push_back(c.view());
+  }
+  const Index B = clouds.size(), N = clouds.total_points();
+  Mat<float> state(B, 1);
+  for (Index b = 0; b < B; ++b) state(b, 0) = 0.3f * static_cast<float>(b);
+  Mat<float> out(B, Enc::output_width);
+  Enc::Cache c;
+  enc.forward(clouds.view(), state, out, nn::Mode::train, &c);
+  Mat<float> pts(N, 3), feat(N, Enc::D);
+  for (Index i = 0; i < N; ++i)
+    for (int k = 0; k < 3; ++k) pts(i, k) = clouds.view().data[i * 3 + k];
+  auto mlp = enc.mlp;
+  mlp.forward(pts, feat, nn::Mode::train);
+  for (Index b = 0; b < B; ++b)
+    for (int d = 0; d < Enc::D; ++d) {
+      Index best = clouds.offsets()[b];
+      for (Index i = best + 1; i < clouds.offsets()[b + 1]; ++i)
+        if (feat(i, d) > feat(best, d)) best = i;
+      INFO("cloud " << b << ", feature " << d);
+      CHECK(c.argmax[static_cast<std::size_t>(b * Enc::D + d)] == best);
+      CHECK(out(b, d) == feat(best, d));
+    }
+  // d out(1, 2) / d (the last layer's bias, feature 2) is 1 through the chosen point, and no other bias moves
+  Mat<float> dout = Mat<float>::Zero(B, Enc::output_width);
+  dout(1, 2) = 1.0f;
+  nn::zero_grad(enc);
+  enc.backward(dout, c);
+  const auto& bias = boost::hana::back(enc.mlp.lins).bias.grad;
+  for (int d = 0; d < Enc::D; ++d) CHECK(bias(0, d) == (d == 2 ? 1.0f : 0.0f));
+}
+
 TEST_CASE("SAC: the policy file reproduces the agent's deterministic actions; a wrong file is refused") {
   Rng init(15);
   using S = Sac<StateEncoder<3>, 1, MlpHead<nn::ReLU, 16>, MlpHead<nn::ReLU, 16>>;

@@ -65,14 +65,23 @@ class PointNetEncoder {
     c.rows = N;
     c.offsets.assign(batch.offsets.begin(), batch.offsets.end());
     c.argmax.resize(static_cast<std::size_t>(B * D));
-    for (Index b = 0; b < B; ++b)
+    for (Index b = 0; b < B; ++b) {  // the running maximum of each feature, the cloud's rows in order
+      Index* best = c.argmax.data() + b * D;
+      T* top = out.data() + b * out.outerStride();
+      const T* first = feat.data() + batch.offsets[b] * D;
       for (int d = 0; d < D; ++d) {
-        Index best = batch.offsets[b];
-        for (Index i = batch.offsets[b] + 1; i < batch.offsets[b + 1]; ++i)
-          if (feat(i, d) > feat(best, d)) best = i;  // first maximum, as torch.max
-        c.argmax[static_cast<std::size_t>(b * D + d)] = best;
-        out(b, d) = feat(best, d);
+        best[d] = batch.offsets[b];
+        top[d] = first[d];
       }
+      for (Index i = batch.offsets[b] + 1; i < batch.offsets[b + 1]; ++i) {
+        const T* row = feat.data() + i * D;
+        for (int d = 0; d < D; ++d)
+          if (row[d] > top[d]) {  // strictly greater: the first maximum, as torch.max
+            top[d] = row[d];
+            best[d] = i;
+          }
+      }
+    }
     if constexpr (StateDim > 0) {
       nn::MatMap<T> st = c.state.view(B, StateDim);
       st = state;

@@ -5,6 +5,7 @@
 #include <boost/hana.hpp>
 
 #include <string>
+#include <type_traits>
 
 #include "pprl/nn/activation.hpp"
 #include "pprl/nn/linear.hpp"
@@ -53,6 +54,7 @@ struct Mlp {
   static constexpr int in_features = boost::hana::at_c<0>(widths);
   static constexpr int out_features = boost::hana::back(widths);
   using scalar_type = T;
+  static constexpr bool kPlain = std::is_same_v<Norm, NoNorm>;  // no norm layers: Act directly on each Linear's output
 
   template <int I>
   using LinearAt = Linear<boost::hana::at_c<I>(widths).value, boost::hana::at_c<I + 1>(widths).value, T>;
@@ -83,7 +85,7 @@ struct Mlp {
   Norms norms;
 
   /// Per-layer activations: z_i = lins[i](a_i), n_i = norms[i](z_i), a_{i+1} = Act(n_i); the input a_0 is the
-  /// caller's.
+  /// caller's. Without norm layers (NoNorm) n_i is z_i and is not stored.
   struct Cache {
     typename NormTuple<std::make_index_sequence<depth - 1>>::cache norm_caches;
     Workspace<T> z[depth], n[depth], a[depth];
@@ -111,10 +113,15 @@ struct Mlp {
       if constexpr (I == depth - 1) {
         boost::hana::at_c<I>(lins).forward(input, y);
       } else {
-        MatMap<T> z = c.z[I].view(R, w_out), nrm = c.n[I].view(R, w_out), a = c.a[I].view(R, w_out);
+        MatMap<T> z = c.z[I].view(R, w_out), a = c.a[I].view(R, w_out);
         boost::hana::at_c<I>(lins).forward(input, z);
-        boost::hana::at_c<I>(norms).forward(z, nrm, mode, &boost::hana::at_c<I>(c.norm_caches));
-        activation_forward<Act>(nrm.data(), a.data(), static_cast<std::size_t>(a.size()));
+        if constexpr (kPlain) {  // no norm: the activation reads z (a copy of z would be one more pass over it)
+          activation_forward<Act>(z.data(), a.data(), static_cast<std::size_t>(a.size()));
+        } else {
+          MatMap<T> nrm = c.n[I].view(R, w_out);
+          boost::hana::at_c<I>(norms).forward(z, nrm, mode, &boost::hana::at_c<I>(c.norm_caches));
+          activation_forward<Act>(nrm.data(), a.data(), static_cast<std::size_t>(a.size()));
+        }
       }
     });
   }
@@ -136,12 +143,17 @@ struct Mlp {
       if constexpr (I < depth - 1) {
         // g_ptr is d/d a_{I+1}: through Act and the norm to d/d z_I
         MatMap<T> gn = gz_[I].view(R, w_out);
-        const CMatMap<T> nrm(c.n[I].data(), R, w_out), a(c.a[I].data(), R, w_out), z(c.z[I].data(), R, w_out);
-        activation_backward<Act>(nrm.data(), a.data(), g_ptr, gn.data(), static_cast<std::size_t>(gn.size()));
-        MatMap<T> gzz = gzz_[I].view(R, w_out);
-        Out<T> gzz_out(gzz);
-        boost::hana::at_c<I>(norms).backward(z, gn, boost::hana::at_c<I>(c.norm_caches), &gzz_out);
-        g_ptr = gzz.data();
+        const CMatMap<T> a(c.a[I].data(), R, w_out), z(c.z[I].data(), R, w_out);
+        const T* pre = kPlain ? z.data() : c.n[I].data();  // the activation's input
+        activation_backward<Act>(pre, a.data(), g_ptr, gn.data(), static_cast<std::size_t>(gn.size()));
+        if constexpr (kPlain) {
+          g_ptr = gn.data();
+        } else {
+          MatMap<T> gzz = gzz_[I].view(R, w_out);
+          Out<T> gzz_out(gzz);
+          boost::hana::at_c<I>(norms).backward(z, gn, boost::hana::at_c<I>(c.norm_caches), &gzz_out);
+          g_ptr = gzz.data();
+        }
       }
       const CMatMap<T> g_out(g_ptr, R, w_out);
       if constexpr (I == 0) {
