@@ -232,6 +232,27 @@ TEST_CASE("max-pool over groups backward") {
   CHECK(fd_error(x, dx, loss, 60) < fd_tol);
 }
 
+TEST_CASE("MLP backward without norm layers: ReLU (its activation in place) and ELU") {
+  Rng rng(18);
+  auto check = [&](auto& mlp, Eigen::Index rows) {
+    randomise(mlp, rng);
+    M x = random(rows, 3, rng), R = random(rows, 2, rng), y(rows, 2), dx(rows, 3);
+    typename std::remove_reference_t<decltype(mlp)>::Cache c;
+    auto loss = [&] {
+      mlp.forward(x, y, Mode::train, &c);
+      return (y.array() * R.array()).sum();
+    };
+    loss();
+    Out<double> dxo(dx);
+    mlp.backward(x, R, c, &dxo);
+    check_all(mlp, x, dx, loss);
+  };
+  Mlp<double, NoNorm, ReLU, 3, 7, 6, 2> relu(rng);
+  check(relu, 11);
+  Mlp<double, NoNorm, ELU, 3, 7, 6, 2> elu(rng);
+  check(elu, 11);
+}
+
 TEST_CASE("MLP backward with BatchNorm (train) and with LayerNorm") {
   Rng rng(8);
   {

@@ -55,6 +55,7 @@ struct Mlp {
   static constexpr int out_features = boost::hana::back(widths);
   using scalar_type = T;
   static constexpr bool kPlain = std::is_same_v<Norm, NoNorm>;  // no norm layers: Act directly on each Linear's output
+  static constexpr bool kInPlace = kPlain && std::is_same_v<Act, ReLU>;  // and z_i not kept: a_{i+1} > 0 iff z_i > 0
 
   template <int I>
   using LinearAt = Linear<boost::hana::at_c<I>(widths).value, boost::hana::at_c<I + 1>(widths).value, T>;
@@ -85,7 +86,8 @@ struct Mlp {
   Norms norms;
 
   /// Per-layer activations: z_i = lins[i](a_i), n_i = norms[i](z_i), a_{i+1} = Act(n_i); the input a_0 is the
-  /// caller's. Without norm layers (NoNorm) n_i is z_i and is not stored.
+  /// caller's. Without norm layers (NoNorm) n_i is z_i and is not stored, and with ReLU neither is z_i (the
+  /// activation runs in place: ReLU's derivative, 1 where its input is positive, reads the same from its output).
   struct Cache {
     typename NormTuple<std::make_index_sequence<depth - 1>>::cache norm_caches;
     Workspace<T> z[depth], n[depth], a[depth];
@@ -113,11 +115,17 @@ struct Mlp {
       if constexpr (I == depth - 1) {
         boost::hana::at_c<I>(lins).forward(input, y);
       } else {
-        MatMap<T> z = c.z[I].view(R, w_out), a = c.a[I].view(R, w_out);
-        boost::hana::at_c<I>(lins).forward(input, z);
-        if constexpr (kPlain) {  // no norm: the activation reads z (a copy of z would be one more pass over it)
+        MatMap<T> a = c.a[I].view(R, w_out);
+        if constexpr (kInPlace) {  // ReLU without norm: the Linear writes a, the activation runs in place
+          boost::hana::at_c<I>(lins).forward(input, a);
+          activation_forward<Act>(a.data(), a.data(), static_cast<std::size_t>(a.size()));
+        } else if constexpr (kPlain) {  // no norm: the activation reads z (a copy of z would be one more pass)
+          MatMap<T> z = c.z[I].view(R, w_out);
+          boost::hana::at_c<I>(lins).forward(input, z);
           activation_forward<Act>(z.data(), a.data(), static_cast<std::size_t>(a.size()));
         } else {
+          MatMap<T> z = c.z[I].view(R, w_out);
+          boost::hana::at_c<I>(lins).forward(input, z);
           MatMap<T> nrm = c.n[I].view(R, w_out);
           boost::hana::at_c<I>(norms).forward(z, nrm, mode, &boost::hana::at_c<I>(c.norm_caches));
           activation_forward<Act>(nrm.data(), a.data(), static_cast<std::size_t>(a.size()));
@@ -142,13 +150,16 @@ struct Mlp {
       const T* g_ptr = I == depth - 1 ? dy.data() : grad_[I].data();
       if constexpr (I < depth - 1) {
         // g_ptr is d/d a_{I+1}: through Act and the norm to d/d z_I
-        MatMap<T> gn = gz_[I].view(R, w_out);
         const CMatMap<T> a(c.a[I].data(), R, w_out), z(c.z[I].data(), R, w_out);
-        const T* pre = kPlain ? z.data() : c.n[I].data();  // the activation's input
-        activation_backward<Act>(pre, a.data(), g_ptr, gn.data(), static_cast<std::size_t>(gn.size()));
-        if constexpr (kPlain) {
-          g_ptr = gn.data();
+        // the activation's input (ReLU in place: its output, which is positive where its input is)
+        const T* pre = kInPlace ? a.data() : kPlain ? z.data() : c.n[I].data();
+        if constexpr (kPlain) {  // d/d z_I in place of d/d a_{I+1} (grad_[I], written by layer I + 1)
+          T* g = grad_[I].view(R, w_out).data();
+          activation_backward<Act>(pre, a.data(), g, g, static_cast<std::size_t>(R * w_out));
+          g_ptr = g;
         } else {
+          MatMap<T> gn = gz_[I].view(R, w_out);
+          activation_backward<Act>(pre, a.data(), g_ptr, gn.data(), static_cast<std::size_t>(gn.size()));
           MatMap<T> gzz = gzz_[I].view(R, w_out);
           Out<T> gzz_out(gzz);
           boost::hana::at_c<I>(norms).backward(z, gn, boost::hana::at_c<I>(c.norm_caches), &gzz_out);
