@@ -232,57 +232,38 @@ TEST_CASE("max-pool over groups backward") {
   CHECK(fd_error(x, dx, loss, 60) < fd_tol);
 }
 
+// An MLP's input and parameter gradients of sum(MLP(x) * R) (train mode) against finite differences, on random
+// parameters, x and R of `rows` rows.
+template <class Net>
+void check_mlp_backward(Net& mlp, Eigen::Index rows, Rng& rng) {
+  randomise(mlp, rng);
+  M x = random(rows, Net::in_features, rng), R = random(rows, Net::out_features, rng), y(rows, Net::out_features),
+    dx(rows, Net::in_features);
+  typename Net::Cache c;
+  auto loss = [&] {
+    mlp.forward(x, y, Mode::train, &c);
+    return (y.array() * R.array()).sum();
+  };
+  loss();
+  Out<double> dxo(dx);
+  mlp.backward(x, R, c, &dxo);
+  check_all(mlp, x, dx, loss);
+}
+
 TEST_CASE("MLP backward without norm layers: ReLU (its activation in place) and ELU") {
   Rng rng(18);
-  auto check = [&](auto& mlp, Eigen::Index rows) {
-    randomise(mlp, rng);
-    M x = random(rows, 3, rng), R = random(rows, 2, rng), y(rows, 2), dx(rows, 3);
-    typename std::remove_reference_t<decltype(mlp)>::Cache c;
-    auto loss = [&] {
-      mlp.forward(x, y, Mode::train, &c);
-      return (y.array() * R.array()).sum();
-    };
-    loss();
-    Out<double> dxo(dx);
-    mlp.backward(x, R, c, &dxo);
-    check_all(mlp, x, dx, loss);
-  };
   Mlp<double, NoNorm, ReLU, 3, 7, 6, 2> relu(rng);
-  check(relu, 11);
+  check_mlp_backward(relu, 11, rng);
   Mlp<double, NoNorm, ELU, 3, 7, 6, 2> elu(rng);
-  check(elu, 11);
+  check_mlp_backward(elu, 11, rng);
 }
 
 TEST_CASE("MLP backward with BatchNorm (train) and with LayerNorm") {
   Rng rng(8);
-  {
-    Mlp<double, WithBatchNorm, ReLU, 3, 7, 6, 4> mlp(rng);
-    randomise(mlp, rng);
-    M x = random(9, 3, rng), R = random(9, 4, rng), y(9, 4), dx(9, 3);
-    decltype(mlp)::Cache c;
-    auto loss = [&] {
-      mlp.forward(x, y, Mode::train, &c);
-      return (y.array() * R.array()).sum();
-    };
-    loss();
-    Out<double> dxo(dx);
-    mlp.backward(x, R, c, &dxo);
-    check_all(mlp, x, dx, loss);
-  }
-  {
-    Mlp<double, WithLayerNorm, GELU, 3, 7, 4> mlp(rng);
-    randomise(mlp, rng);
-    M x = random(5, 3, rng), R = random(5, 4, rng), y(5, 4), dx(5, 3);
-    decltype(mlp)::Cache c;
-    auto loss = [&] {
-      mlp.forward(x, y, Mode::train, &c);
-      return (y.array() * R.array()).sum();
-    };
-    loss();
-    Out<double> dxo(dx);
-    mlp.backward(x, R, c, &dxo);
-    check_all(mlp, x, dx, loss);
-  }
+  Mlp<double, WithBatchNorm, ReLU, 3, 7, 6, 4> batch_norm(rng);
+  check_mlp_backward(batch_norm, 9, rng);
+  Mlp<double, WithLayerNorm, GELU, 3, 7, 4> layer_norm(rng);
+  check_mlp_backward(layer_norm, 5, rng);
 }
 
 TEST_CASE("dropout: identity in evaluation, inverted scaling and the requested rate in training") {
