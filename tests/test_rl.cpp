@@ -514,22 +514,30 @@ TEST_CASE("PointNet encoder: each cloud's max-pool takes the first maximum of it
     for (int k = 0; k < 3; ++k) pts(i, k) = clouds.view().data[i * 3 + k];
   auto mlp = enc.mlp;
   mlp.forward(pts, feat, nn::Mode::train);
+  int ties = 0;  // maxima that a later point equals (where taking the last maximum would differ)
   for (Index b = 0; b < B; ++b)
     for (int d = 0; d < Enc::D; ++d) {
       Index best = clouds.offsets()[b];
       for (Index i = best + 1; i < clouds.offsets()[b + 1]; ++i)
         if (feat(i, d) > feat(best, d)) best = i;
+      for (Index i = best + 1; i < clouds.offsets()[b + 1]; ++i) ties += feat(i, d) == feat(best, d);
       INFO("cloud " << b << ", feature " << d);
       CHECK(c.argmax[static_cast<std::size_t>(b * Enc::D + d)] == best);
       CHECK(out(b, d) == feat(best, d));
     }
-  // d out(1, 2) / d (the last layer's bias, feature 2) is 1 through the chosen point, and no other bias moves
+  CHECK(ties > 0);
+  // d out(1, 2) / d (the last layer's bias, feature 2) is 1 through the chosen point, and no other bias moves;
+  // the last layer's weight gradient in feature 2 is the chosen point's hidden activations
   Mat<float> dout = Mat<float>::Zero(B, Enc::output_width);
   dout(1, 2) = 1.0f;
   nn::zero_grad(enc);
   enc.backward(dout, c);
-  const auto& bias = boost::hana::back(enc.mlp.lins).bias.grad;
-  for (int d = 0; d < Enc::D; ++d) CHECK(bias(0, d) == (d == 2 ? 1.0f : 0.0f));
+  const auto& last = boost::hana::back(enc.mlp.lins);
+  for (int d = 0; d < Enc::D; ++d) CHECK(last.bias.grad(0, d) == (d == 2 ? 1.0f : 0.0f));
+  const Index chosen = c.argmax[static_cast<std::size_t>(1 * Enc::D + 2)];
+  const nn::CMatMap<float> hidden(c.mlp.a[0].data(), N, 6);
+  CHECK(last.weight.grad.row(2) == hidden.row(chosen));
+  CHECK(last.weight.grad.row(1).isZero());
 }
 
 TEST_CASE("SAC: the policy file reproduces the agent's deterministic actions; a wrong file is refused") {

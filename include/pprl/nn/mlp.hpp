@@ -150,14 +150,15 @@ struct Mlp {
       const T* g_ptr = I == depth - 1 ? dy.data() : grad_[I].data();
       if constexpr (I < depth - 1) {
         // g_ptr is d/d a_{I+1}: through Act and the norm to d/d z_I
-        const CMatMap<T> a(c.a[I].data(), R, w_out), z(c.z[I].data(), R, w_out);
+        const CMatMap<T> a(c.a[I].data(), R, w_out);
         // the activation's input (ReLU in place: its output, which is positive where its input is)
-        const T* pre = kInPlace ? a.data() : kPlain ? z.data() : c.n[I].data();
+        const T* pre = kInPlace ? a.data() : kPlain ? c.z[I].data() : c.n[I].data();
         if constexpr (kPlain) {  // d/d z_I in place of d/d a_{I+1} (grad_[I], written by layer I + 1)
           T* g = grad_[I].view(R, w_out).data();
           activation_backward<Act>(pre, a.data(), g, g, static_cast<std::size_t>(R * w_out));
           g_ptr = g;
         } else {
+          const CMatMap<T> z(c.z[I].data(), R, w_out);
           MatMap<T> gn = gz_[I].view(R, w_out);
           activation_backward<Act>(pre, a.data(), g_ptr, gn.data(), static_cast<std::size_t>(gn.size()));
           MatMap<T> gzz = gzz_[I].view(R, w_out);
