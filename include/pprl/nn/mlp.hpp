@@ -119,16 +119,16 @@ struct Mlp {
         if constexpr (kInPlace) {  // ReLU without norm: the Linear writes a, the activation runs in place
           boost::hana::at_c<I>(lins).forward(input, a);
           activation_forward<Act>(a.data(), a.data(), static_cast<std::size_t>(a.size()));
-        } else if constexpr (kPlain) {  // no norm: the activation reads z (a copy of z would be one more pass)
-          MatMap<T> z = c.z[I].view(R, w_out);
-          boost::hana::at_c<I>(lins).forward(input, z);
-          activation_forward<Act>(z.data(), a.data(), static_cast<std::size_t>(a.size()));
         } else {
           MatMap<T> z = c.z[I].view(R, w_out);
           boost::hana::at_c<I>(lins).forward(input, z);
-          MatMap<T> nrm = c.n[I].view(R, w_out);
-          boost::hana::at_c<I>(norms).forward(z, nrm, mode, &boost::hana::at_c<I>(c.norm_caches));
-          activation_forward<Act>(nrm.data(), a.data(), static_cast<std::size_t>(a.size()));
+          const T* act_in = z.data();  // no norm: the activation reads z (a copy of z would be one more pass)
+          if constexpr (!kPlain) {
+            MatMap<T> nrm = c.n[I].view(R, w_out);
+            boost::hana::at_c<I>(norms).forward(z, nrm, mode, &boost::hana::at_c<I>(c.norm_caches));
+            act_in = nrm.data();
+          }
+          activation_forward<Act>(act_in, a.data(), static_cast<std::size_t>(a.size()));
         }
       }
     });
