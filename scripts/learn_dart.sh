@@ -21,9 +21,10 @@ bin=$build/examples/dart
 seeds=${SEEDS:-0 1 2}
 steps_arg=()
 [ -z "${STEPS:-}" ] || steps_arg=(--steps "$STEPS")
+# seed by seed, every encoder of a seed before the next seed: a queue stopped early leaves whole comparisons
 jobs=()
-for enc in "${encoders[@]}"; do
-  for seed in $seeds; do
+for seed in $seeds; do
+  for enc in "${encoders[@]}"; do
     jobs+=("$enc:$seed")
   done
 done
