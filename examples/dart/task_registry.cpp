@@ -10,7 +10,8 @@
   X(push)                  \
   X(open_drawer)           \
   X(reach_wam)             \
-  X(push_behind)
+  X(push_behind)           \
+  X(push_over)
 
 namespace pprl::dart_env {
 

@@ -1125,6 +1125,44 @@ TEST_CASE("reach_wam: the WAM's joints 1, 2, 4 and 6 take the actions, and the c
   }
 }
 
+TEST_CASE("push_over: push_behind's episodes, the fingertip's term a path over the box, never shorter") {
+  // the solver plays the same episode on push_behind and push_over. The fingertip term t = -(r + progress / 0.1) / 5
+  // is on push_over the length of a path to push_behind's aim, so it is never below push_behind's straight distance
+  // (the triangle inequality), it equals it while the fingertip is on the push side (the solver's push), and it is
+  // longer where the fingertip starts on the goal's side of the box
+  const Task behind = parse_task("push_behind"), over = parse_task("push_over");
+  EnvOptions a = small(behind), b = small(over);
+  a.task = behind;
+  b.task = over;
+  CHECK(task_spec(over).time_limit == task_spec(behind).time_limit);
+  CHECK(task_spec(over).discount == task_spec(behind).discount);
+  DartEnv pb(a), po(b);
+  int equal_steps = 0, longer_steps = 0, successes = 0;
+  for (std::uint64_t seed : {11u, 12u, 13u, 14u, 15u, 16u}) {
+    pb.reset(seed);
+    po.reset(seed);
+    for (;;) {
+      const auto act = pb.scripted_action();
+      REQUIRE(act == po.scripted_action());
+      const auto r1 = pb.step(act), r2 = po.step(act);
+      REQUIRE(pb.progress() == po.progress());
+      REQUIRE(r1.success == r2.success);
+      const double t1 = -(r1.reward + pb.progress() / 0.1) * 0.2, t2 = -(r2.reward + po.progress() / 0.1) * 0.2;
+      INFO("seed " << seed << ": straight " << t1 << " m, over the box " << t2 << " m");
+      CHECK(t2 >= t1 - 1e-9);
+      if (std::abs(t2 - t1) < 1e-9) ++equal_steps;
+      if (t2 > t1 + 0.01) ++longer_steps;
+      if (r1.terminated || r1.truncated) {
+        successes += r1.success ? 1 : 0;
+        break;
+      }
+    }
+  }
+  CHECK(equal_steps > 20);
+  CHECK(longer_steps > 5);
+  CHECK(successes >= 5);
+}
+
 TEST_CASE("push_behind: push's scenes, physics and success, the fingertip's reward term measured behind the box") {
   // the scripted solver plays the same episode on both (the reward does not act on the physics): the box's progress
   // is the same at every step, and the fingertip term -(r + progress / 0.1) / 5 = |tip - aim| is near zero on

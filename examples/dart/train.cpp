@@ -8,7 +8,7 @@
 //         [--resume] [--envs N] [--camera PIXELS] [--max-points N] [--frame world|base|camera] [--warmup N]
 //         [--eval-episodes N] [--eval-every N] [--checkpoint-every N] [--threads N] [--shards N] [--quiet]
 //         [--batch N] [--overlap] [--precision fp32|bf16] [--lr X] [--alpha-lr X] [--tau X] [--initial-alpha X]
-//         [--updates-per-step X] [--reward-scale X] [--lr-final F] [--lr-decay-start F]
+//         [--updates-per-step X] [--reward-scale X] [--discount G] [--lr-final F] [--lr-decay-start F]
 // Prints, at the end, where the time went (acting, environment, replay, updates, evaluation, checkpoints) and
 // writes it to OUT/timing.txt.
 //
@@ -54,7 +54,7 @@ struct Args {
   int envs = 1, eval_episodes = 20, threads = 0, shards = -1;
   std::int64_t warmup = -1, batch = -1;
   // SAC's settings (0 or below: the task's, examples/dart/agents.hpp)
-  double lr = 0, alpha_lr = 0, tau = 0, initial_alpha = 0, updates_per_step = 0, reward_scale = 0;
+  double lr = 0, alpha_lr = 0, tau = 0, initial_alpha = 0, updates_per_step = 0, reward_scale = 0, discount = 0;
   double lr_final = -1, lr_decay_start = -1;  // below 0: the task's
 };
 
@@ -112,6 +112,8 @@ void add_options(CLI::App& app, Args& a) {
   app.add_option("--reward-scale", a.reward_scale,
                  "multiplies the rewards in the TD target (SacConfig::reward_scale; default: the task's)")
       ->check(CLI::PositiveNumber);
+  app.add_option("--discount", a.discount, "SAC's discount gamma, in (0, 1) (default: the task's)")
+      ->check(CLI::Range(1e-9, 1.0 - 1e-9));
 }
 
 // What the options set beyond the Args themselves: the matmul precision, the threads, the default run folder.
@@ -157,6 +159,7 @@ int run(const Args& a, const EnvOptions& opt, MakeEnc&& make_encoder) {
   if (a.tau > 0) sc.tau = a.tau;
   if (a.initial_alpha > 0) sc.initial_alpha = a.initial_alpha;
   if (a.reward_scale > 0) sc.reward_scale = a.reward_scale;
+  if (a.discount > 0) sc.gamma = a.discount;
   // the schedule spans this run's budget of updates (from step 0: resuming with more --steps stretches it)
   sc.lr_schedule = LrSchedule::linear_decay(tc.planned_updates(), a.lr_decay_start >= 0 ? a.lr_decay_start : kLrDecayStart,
                                             a.lr_final >= 0 ? a.lr_final : kLrFinal);
@@ -173,12 +176,12 @@ int run(const Args& a, const EnvOptions& opt, MakeEnc&& make_encoder) {
   }
   if (leader()) {
     std::printf("task %s, encoder %s, seed %llu: %lld steps, camera %dx%d, at most %d scene points, %d threads, %d "
-                "shards, batch %lld, lr %g, alpha lr %g%s, tau %g, alpha %g at the start, reward scale %g, %g updates per step, "
+                "shards, batch %lld, lr %g, alpha lr %g%s, tau %g, discount %g, alpha %g at the start, reward scale %g, %g updates per step, "
                 "%d rank%s -> %s\n",
                 task_name(opt.task), a.encoder.c_str(), static_cast<unsigned long long>(a.seed),
                 static_cast<long long>(tc.total_steps), opt.camera_width, opt.camera_height, opt.max_points,
                 pprl::default_threads(), sc.shards, static_cast<long long>(tc.batch_size), sc.critic_lr, sc.alpha_lr,
-                schedule_text(sc.lr_schedule).c_str(), sc.tau, sc.initial_alpha, sc.reward_scale, tc.updates_per_step, ranks, ranks > 1 ? "s" : "", a.out.c_str());
+                schedule_text(sc.lr_schedule).c_str(), sc.tau, sc.gamma, sc.initial_alpha, sc.reward_scale, tc.updates_per_step, ranks, ranks > 1 ? "s" : "", a.out.c_str());
     std::fflush(stdout);
   }
   const auto t0 = std::chrono::steady_clock::now();

@@ -4,6 +4,9 @@
 // push_behind: the same task with the fingertip's term measured to the point behind the box on the line from the
 // goal through it (where the solver pushes from), -0.5 |tip - behind| / 0.1 - |box - goal|_xy / 0.1, so that the
 // shaping leads the hand round to the far side instead of onto the box from wherever it comes.
+// push_over: the same task with the fingertip's term the length of a path to that point that does not go through
+// the box: straight to it when the fingertip is already on the push side of the box's footprint, otherwise up to
+// the clearance height above it and down, -0.5 path / 0.1 - |box - goal|_xy / 0.1.
 // Solver: lift, go behind the box on the line from the goal through the box, come down to the box's mid-height
 // with the hand pointing down, then push along that line, steering back onto it; when the box has slid off the
 // line (or the fingertip got in front of it) start again from the lift.
@@ -31,7 +34,11 @@ struct PushGeometry {
 };
 }  // namespace
 
-template <bool TipBehind>
+/// What the fingertip's reward term measures to: the box's centre (push), the push's start (push_behind), or the
+/// push's start along a path over the box (push_over).
+enum class PushShaping { centre, behind, over };
+
+template <PushShaping Shaping>
 struct PushTaskT {
   static constexpr TaskSpec kSpec{100, 0.97, 0.05};  // 100 steps, discount 0.97, success within 5 cm
   dart::dynamics::BodyNode* body = nullptr;
@@ -40,9 +47,12 @@ struct PushTaskT {
   enum class Phase { lift, above, down, push } phase = Phase::lift;
 
   static TaskInfo info() {
-    if constexpr (TipBehind)
+    if constexpr (Shaping == PushShaping::behind)
       return {"push_behind", {}, kSpec, 128,
               "push, the fingertip's reward term measured to the point behind the box (the push's start)"};
+    else if constexpr (Shaping == PushShaping::over)
+      return {"push_over", {}, kSpec, 128,
+              "push, the fingertip's reward term the length of a path over the box to the push's start"};
     else
       return {"push", {}, kSpec, 128, "push a box into a goal region on the floor"};
   }
@@ -75,8 +85,23 @@ struct PushTaskT {
   }
   bool success(const Stage& s) const { return progress(s) <= kSpec.success_threshold; }
   double reward(const Stage& s) const {
-    const Eigen::Vector3d aim = TipBehind ? behind_point() : box_centre();
+    if constexpr (Shaping == PushShaping::over) return -0.5 * path_to_push(s.arm.tip()) / 0.1 - progress(s) / 0.1;
+    const Eigen::Vector3d aim = Shaping == PushShaping::behind ? behind_point() : box_centre();
     return -0.5 * (s.arm.tip() - aim).norm() / 0.1 - progress(s) / 0.1;
+  }
+  // the length of a path from the fingertip to the push's start that does not cross the box: straight when the
+  // fingertip is on the push side of the box's footprint (behind its far edge, seen from the goal), else to the
+  // point above the push's start at the solver's clearance height, then down
+  double path_to_push(const Eigen::Vector3d& tip) const {
+    const Eigen::Vector3d b = box_centre(), q = behind_point();
+    Eigen::Vector2d d(goal.x() - b.x(), goal.y() - b.y());
+    d = d.norm() > 1e-9 ? Eigen::Vector2d(d.normalized()) : Eigen::Vector2d(1, 0);
+    const double along = Eigen::Vector2d(tip.x() - b.x(), tip.y() - b.y()).dot(d);
+    const double reach = 0.5 * std::hypot(size.x(), size.y());
+    if (along <= -(reach + kTipRadius)) return (tip - q).norm();
+    const double high = size.z() + kTipRadius + 0.05;
+    const Eigen::Vector3d over(q.x(), q.y(), std::max(high, q.z()));
+    return (tip - over).norm() + (over.z() - q.z());
   }
   // where a push toward the goal starts: behind the box on the line from the goal through its centre, clear of its
   // footprint by the fingertip's radius and 1.5 cm, at the box's mid-height (the solver's push point)
@@ -133,11 +158,13 @@ struct PushTaskT {
   void set_target(const Eigen::Vector3d& p) { goal = p; }
   dart::dynamics::BodyNode* box() const { return body; }
 };
-using PushTask = PushTaskT<false>;
-using PushBehindTask = PushTaskT<true>;
-static_assert(DartTask<PushTask> && DartTask<PushBehindTask>);
+using PushTask = PushTaskT<PushShaping::centre>;
+using PushBehindTask = PushTaskT<PushShaping::behind>;
+using PushOverTask = PushTaskT<PushShaping::over>;
+static_assert(DartTask<PushTask> && DartTask<PushBehindTask> && DartTask<PushOverTask>);
 
 PPRL_DART_TASK(push, PushTask)
 PPRL_DART_TASK(push_behind, PushBehindTask)
+PPRL_DART_TASK(push_over, PushOverTask)
 
 }  // namespace pprl::dart_env
