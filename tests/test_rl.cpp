@@ -5,6 +5,7 @@
 // parameters and BatchNorm buffers, the policy file, bootstrap intervals, and that a short run learns.
 #include <doctest/doctest.h>
 
+#include <algorithm>
 #include <filesystem>
 #include <fstream>
 #include <limits>
@@ -762,3 +763,77 @@ static_assert(TrainableAgent<DSac> && TrainableAgent<Sac<DPointNet, 2, DHead, DH
 static_assert(nn::CachedModule<DHead::Net<double, 3, 2>> && nn::StochasticModule<DPointNet> && RlEncoder<DPointNet>);
 static_assert(nn::Optimizer<nn::Adam<double>> && !nn::Optimizer<int>);
 static_assert(!nn::Module<Rng> && !TrainableAgent<DHead::Net<double, 3, 2>>);
+
+TEST_CASE("Trainer: a demonstrator acts the first demo_steps steps, in both loops; its bad actions are refused") {
+  using S = Sac<StateEncoder<3>, 1, MlpHead<nn::ReLU, 16>, MlpHead<nn::ReLU, 16>>;
+  using R = ReplayBuffer<0, 3, 1>;
+  using T = Trainer<S, Pendulum, R>;
+  TrainerConfig tc;
+  tc.total_steps = 160;
+  tc.warmup_steps = 100;
+  tc.demo_steps = 50;
+  tc.warmup_mode = ActMode::uniform;
+  tc.updates_per_step = 0.5;
+  tc.batch_size = 16;
+  tc.eval_every = 0;
+  tc.eval_episodes = 1;
+  tc.progress = false;
+  // the demonstrator's action: the pendulum's state seen through the environment it is handed, with noise
+  // from the trainer's generator (a spread of actions, not one constant)
+  auto stored_actions = [&](bool overlap, std::vector<std::size_t>* calls) {
+    Rng init(2);
+    S sac(SacConfig{}, StateEncoder<3>{}, init, 1);
+    VectorEnv<Pendulum> venv(std::vector<Pendulum>(2));
+    R replay(1000, 2, 1 << 20, 3);
+    TrainerConfig c = tc;
+    c.overlap_acting = overlap;
+    T trainer(c, sac, venv, replay, [] { return Pendulum(); });
+    trainer.set_demonstrator([&, calls](std::size_t i, Pendulum& env, std::span<float> a, Rng& rng) {
+      CHECK(&env == &venv.env(i));
+      if (calls) calls->push_back(i);
+      a[0] = static_cast<float>(std::clamp(0.5 + 0.1 * rng.normal(), 0.0, 1.0));
+    });
+    trainer.run();
+    CHECK(sac.updates == 30);  // the warm-up still holds the updates back: 0.5 per step after step 100
+    std::vector<std::int64_t> all(160);
+    for (std::int64_t k = 0; k < 160; ++k) all[static_cast<std::size_t>(k)] = k;
+    R::Batch b;
+    replay.gather(all, b);
+    return std::vector<float>(b.actions.data(), b.actions.data() + b.actions.size());
+  };
+  std::vector<std::size_t> calls;
+  const auto sync = stored_actions(false, &calls);
+  CHECK(calls.size() == 50);  // 25 loop steps of 2 environments, each asked once per step, in order
+  for (std::size_t k = 0; k < calls.size(); ++k) CHECK(calls[k] == k % 2);
+  std::set<float> demo;
+  int uniform_below_zero = 0;
+  for (std::size_t k = 0; k < 160; ++k) {
+    if (k < 50) {  // transitions k = time * 2 + env: the first 50 are the demonstrator's
+      CHECK(sync[k] >= 0.0f);
+      CHECK(sync[k] <= 1.0f);
+      demo.insert(sync[k]);
+    } else if (k < 100 && sync[k] < 0.0f) {
+      ++uniform_below_zero;  // then the uniform warm-up's, half of them below 0
+    }
+  }
+  CHECK(demo.size() > 40);
+  CHECK(uniform_below_zero > 10);
+  // the loop beside the updates acts with the same demonstrator on the same steps: the same demonstrations
+  const auto overlapped = stored_actions(true, nullptr);
+  CHECK(std::equal(sync.begin(), sync.begin() + 50, overlapped.begin()));
+
+  // demo_steps with no demonstrator, and a demonstrator's action outside [-1, 1], are refused naming them
+  Rng init(2);
+  S sac(SacConfig{}, StateEncoder<3>{}, init, 1);
+  VectorEnv<Pendulum> venv(std::vector<Pendulum>(2));
+  R replay(1000, 2, 1 << 20, 3);
+  T none(tc, sac, venv, replay, [] { return Pendulum(); });
+  CHECK_THROWS_WITH_AS(none.run(), doctest::Contains("no demonstrator is set"), InvalidArgument);
+  T bad(tc, sac, venv, replay, [] { return Pendulum(); });
+  bad.set_demonstrator([](std::size_t, Pendulum&, std::span<float> a, Rng&) { a[0] = 1.5f; });
+  CHECK_THROWS_WITH_AS(bad.run(), doctest::Contains("demonstrator's action 0 for environment 0 at step 0 is 1.5"),
+                       InvalidArgument);
+  TrainerConfig negative = tc;
+  negative.demo_steps = -1;
+  CHECK_THROWS_AS(negative.validate(), InvalidArgument);
+}

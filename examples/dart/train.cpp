@@ -9,6 +9,10 @@
 //         [--eval-episodes N] [--eval-every N] [--checkpoint-every N] [--threads N] [--shards N] [--quiet]
 //         [--batch N] [--overlap] [--precision fp32|bf16] [--lr X] [--alpha-lr X] [--tau X] [--initial-alpha X]
 //         [--updates-per-step X] [--reward-scale X] [--discount G] [--lr-final F] [--lr-decay-start F]
+//         [--demos N] [--demo-noise S]
+// --demos N: the first N steps are acted by the task's scripted solver (DartEnv::scripted_action, which reads the
+// simulator's true state; with --demo-noise S, Gaussian noise of std S added to its actions, then clipped), its
+// transitions kept in the replay with the agent's own: SAC from demonstrations, not the paper's setting.
 // Prints, at the end, where the time went (acting, environment, replay, updates, evaluation, checkpoints) and
 // writes it to OUT/timing.txt.
 //
@@ -18,6 +22,7 @@
 // Rank 0 logs, prints and writes the policy;
 // every rank writes its part of the checkpoint into OUT (training_state.rank<r>.safetensors beside rank 0's), and
 // --resume needs the same number of ranks. A rank that fails ends the job with a message naming it.
+#include <algorithm>
 #include <chrono>
 #include <cstdio>
 #include <filesystem>
@@ -52,7 +57,8 @@ struct Args {
   std::uint64_t seed = 0;
   bool resume = false, quiet = false, overlap = false;
   int envs = 1, eval_episodes = 20, threads = 0, shards = -1;
-  std::int64_t warmup = -1, batch = -1;
+  std::int64_t warmup = -1, batch = -1, demos = 0;
+  double demo_noise = 0;
   // SAC's settings (0 or below: the task's, examples/dart/agents.hpp)
   double lr = 0, alpha_lr = 0, tau = 0, initial_alpha = 0, updates_per_step = 0, reward_scale = 0, discount = 0;
   double lr_final = -1, lr_decay_start = -1;  // below 0: the task's
@@ -75,6 +81,11 @@ void add_options(CLI::App& app, Args& a) {
   a.env.add_max_points(app);
   a.env.add_frame(app);
   app.add_option("--warmup", a.warmup, "uniform-action steps before the first update")->check(CLI::Range(0, 1000000000));
+  app.add_option("--demos", a.demos,
+                 "steps at the start acted by the task's scripted solver, from the true state (TrainerConfig::demo_steps)")
+      ->check(CLI::Range(0, 1000000000));
+  app.add_option("--demo-noise", a.demo_noise, "std of Gaussian noise added to the solver's actions (then clipped)")
+      ->check(CLI::Range(0.0, 10.0));
   app.add_option("--eval-episodes", a.eval_episodes, "episodes per evaluation")->check(CLI::Range(1, 1000000000));
   app.add_option("--eval-every", a.eval_every, "steps between evaluations (0: only at the end)")
       ->check(CLI::Range(0, 1000000000));
@@ -140,6 +151,7 @@ int run(const Args& a, const EnvOptions& opt, MakeEnc&& make_encoder) {
   if (a.eval_every >= 0) tc.eval_every = a.eval_every;
   if (a.warmup >= 0) tc.warmup_steps = a.warmup;
   if (a.batch > 0) tc.batch_size = a.batch;
+  tc.demo_steps = a.demos;
   if (a.updates_per_step > 0) tc.updates_per_step = a.updates_per_step;
   tc.overlap_acting = a.overlap;
   tc.policy_metadata = cli::RunSettings::of(opt, a.encoder, a.seed).metadata();  // what evaluate reads back
@@ -166,6 +178,12 @@ int run(const Args& a, const EnvOptions& opt, MakeEnc&& make_encoder) {
   Agent<Enc> sac(sc, make_encoder(init, a.seed + 1), init, a.seed);
   sac.set_collective(g_world);  // before the trainer: it seeds this rank's acting from it
   Trainer<Agent<Enc>, DartEnv, Replay> trainer(tc, sac, venv, replay, make_env);
+  if (a.demos > 0)
+    trainer.set_demonstrator([noise = a.demo_noise](std::size_t, DartEnv& env, std::span<float> act, Rng& rng) {
+      const auto s = env.scripted_action();
+      for (std::size_t k = 0; k < s.size(); ++k)
+        act[k] = static_cast<float>(std::clamp(static_cast<double>(s[k]) + (noise > 0 ? noise * rng.normal() : 0.0), -1.0, 1.0));
+    });
   const auto state = cli::training_state_file(a.out);
   if (a.resume) {
     require<IoError>(std::filesystem::exists(state), "--resume but ", state.string(), " does not exist");
@@ -177,11 +195,12 @@ int run(const Args& a, const EnvOptions& opt, MakeEnc&& make_encoder) {
   if (leader()) {
     std::printf("task %s, encoder %s, seed %llu: %lld steps, camera %dx%d, at most %d scene points, %d threads, %d "
                 "shards, batch %lld, lr %g, alpha lr %g%s, tau %g, discount %g, alpha %g at the start, reward scale %g, %g updates per step, "
-                "%d rank%s -> %s\n",
+                "%lld solver steps (noise %g), %d rank%s -> %s\n",
                 task_name(opt.task), a.encoder.c_str(), static_cast<unsigned long long>(a.seed),
                 static_cast<long long>(tc.total_steps), opt.camera_width, opt.camera_height, opt.max_points,
                 pprl::default_threads(), sc.shards, static_cast<long long>(tc.batch_size), sc.critic_lr, sc.alpha_lr,
-                schedule_text(sc.lr_schedule).c_str(), sc.tau, sc.gamma, sc.initial_alpha, sc.reward_scale, tc.updates_per_step, ranks, ranks > 1 ? "s" : "", a.out.c_str());
+                schedule_text(sc.lr_schedule).c_str(), sc.tau, sc.gamma, sc.initial_alpha, sc.reward_scale, tc.updates_per_step,
+                static_cast<long long>(tc.demo_steps), a.demo_noise, ranks, ranks > 1 ? "s" : "", a.out.c_str());
     std::fflush(stdout);
   }
   const auto t0 = std::chrono::steady_clock::now();

@@ -1,5 +1,6 @@
 #pragma once
-// The training loop: a VectorEnv acts with warm-up actions (the reference: the policy with a fixed std of
+// The training loop: a VectorEnv acts, optionally first with a demonstrator's actions for demo_steps steps
+// (set_demonstrator), then with warm-up actions (the reference: the policy with a fixed std of
 // 0.75; SB3 and rl-tools: uniform) for warmup_steps environment steps, then with the stochastic policy, and
 // after the warm-up SAC updates run at updates_per_step per environment step (the reference's replay ratio
 // 64 at batch 512 is 64 / 512 = 0.125 updates per step). Around this core loop its observers (observers.hpp):
@@ -18,6 +19,7 @@
 #include <algorithm>
 #include <array>
 #include <chrono>
+#include <cmath>
 #include <exception>
 #include <deque>
 #include <filesystem>
@@ -80,6 +82,14 @@ class Trainer {
   /// Adds an observer, called after the built-in ones at every hook (on every rank); it must outlive the runs.
   void add_observer(Observer& o) { observers_.push_back(&o); }
 
+  /// The actions of the first TrainerConfig::demo_steps steps: called once per step for each of this rank's
+  /// environments i (in order, on the thread that steps them), it writes action_dim values in [-1, 1] into
+  /// `action` for the environment's current state; `rng` is the trainer's acting generator (saved in checkpoints),
+  /// for noise a demonstrator adds. A demonstrator with state of its own (a solver's phase) keeps it in the
+  /// environment, which resets it with each episode.
+  using Demonstrator = std::function<void(std::size_t i, Env& env, std::span<float> action, Rng& rng)>;
+  void set_demonstrator(Demonstrator d) { demonstrator_ = std::move(d); }
+
   /// With overlap_acting: does the updates owed and refreshes the acting copy, so that the state is the whole
   /// run's (save_state calls it; a resumed run starts from a fresh copy of the agent, as this one goes on).
   void settle() {
@@ -93,6 +103,8 @@ class Trainer {
 
   /// Trains until total_steps environment steps (continuing from a loaded checkpoint).
   void run() {
+    require(config.demo_steps <= env_steps || static_cast<bool>(demonstrator_), "Trainer: demo_steps is ",
+            config.demo_steps, " but no demonstrator is set (Trainer::set_demonstrator)");
     start_ = Clock::now();
     steps_at_start_ = env_steps;
     if (!started_) {
@@ -152,16 +164,34 @@ class Trainer {
     while (env_steps < config.total_steps) {
       auto t0 = Clock::now();
       obs_.assign(current_observations());
-      if (env_steps < config.warmup_steps)
-        agent.act(obs_, actions, config.warmup_mode, act_rng_, config.warmup_std);
-      else
-        agent.act(obs_, actions, ActMode::stochastic, act_rng_);
+      choose_actions(agent, actions);
       lap(t0, timing_.acting);
       const auto& results = envs.step(actions);
       lap(t0, timing_.environment);
       const std::int64_t before = store_step(actions, results, t0);
       pay_updates(share, t0);
       after_step(before, t0);
+    }
+  }
+
+  // this step's actions: the demonstrator's, the warm-up policy's or the stochastic policy's
+  void choose_actions(SacT& policy, nn::Mat<float>& actions) {
+    if (env_steps < config.demo_steps) {
+      std::array<float, SacT::A> a{};
+      for (std::size_t i = 0; i < envs.size(); ++i) {
+        a.fill(std::nanf(""));
+        demonstrator_(i, envs.env(i), std::span<float>(a), act_rng_);
+        for (int k = 0; k < SacT::A; ++k) {
+          const float v = a[static_cast<std::size_t>(k)];
+          require(v >= -1.0f && v <= 1.0f, "Trainer: the demonstrator's action ", k, " for environment ", i, " at step ",
+                  env_steps, " is ", v, ", not in [-1, 1]");
+          actions(static_cast<Eigen::Index>(i), k) = v;
+        }
+      }
+    } else if (env_steps < config.warmup_steps) {
+      policy.act(obs_, actions, config.warmup_mode, act_rng_, config.warmup_std);
+    } else {
+      policy.act(obs_, actions, ActMode::stochastic, act_rng_);
     }
   }
 
@@ -241,7 +271,6 @@ class Trainer {
     while (env_steps < config.total_steps) {
       auto t0 = Clock::now();
       obs_.assign(current_observations());
-      const bool warm = env_steps < config.warmup_steps;
       const std::vector<StepResult<Obs>>* results = nullptr;
       std::exception_ptr failed;
       double acting = 0, environment = 0;
@@ -249,10 +278,7 @@ class Trainer {
         try {
           set_default_threads(config.actor_threads);
           auto a0 = Clock::now();
-          if (warm)
-            acting_->act(obs_, actions, config.warmup_mode, act_rng_, config.warmup_std);
-          else
-            acting_->act(obs_, actions, ActMode::stochastic, act_rng_);
+          choose_actions(*acting_, actions);  // env_steps changes only after the join
           lap(a0, acting);
           results = &envs.step(actions);
           lap(a0, environment);
@@ -565,6 +591,7 @@ class Trainer {
   bool resumed_since_refresh_ = false;
   int ranks_ = 1, rank_ = 0;
   Rng act_rng_;
+  Demonstrator demonstrator_;
   ObsBatch<Obs::cloud_width, Obs::state_dim> obs_;
   typename ReplayT::Batch batch_;
   std::deque<typename VectorEnv<Env>::Episode> recent_;

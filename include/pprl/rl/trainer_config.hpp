@@ -19,6 +19,11 @@ namespace pprl::rl {
 struct TrainerConfig {
   std::int64_t total_steps = 1000000;  ///< environment steps to train for
   std::int64_t warmup_steps = 10000;   ///< steps before the first update, acting with warmup_mode
+  /// steps at the start acted by the trainer's demonstrator (Trainer::set_demonstrator: e.g. a scripted solver
+  /// that reads a simulator's true state) instead of the warm-up policy; their transitions go into the replay
+  /// like any other. They count toward total_steps and, while below warmup_steps, toward the warm-up (with
+  /// demo_steps > warmup_steps the updates begin while the demonstrator still acts). 0: none.
+  std::int64_t demo_steps = 0;
   ActMode warmup_mode = ActMode::fixed_std;
   double warmup_std = 0.75;            ///< the std of ActMode::fixed_std
   std::int64_t batch_size = 512;
@@ -59,7 +64,7 @@ struct TrainerConfig {
   }
 
   void validate() const {
-    require(total_steps >= 0 && warmup_steps >= 0, "TrainerConfig: step counts must be >= 0");
+    require(total_steps >= 0 && warmup_steps >= 0 && demo_steps >= 0, "TrainerConfig: step counts must be >= 0");
     require(batch_size > 0, "TrainerConfig: batch_size must be positive");
     require(updates_per_step >= 0.0, "TrainerConfig: updates_per_step must be >= 0");
     require(eval_episodes > 0, "TrainerConfig: eval_episodes must be positive");
