@@ -164,6 +164,60 @@ TEST_CASE("replay: uniform sampling with replacement from a seeded generator") {
   CHECK(b1.index == b2.index);
 }
 
+TEST_CASE("replay: a share of each batch from a range of indices (demonstrations), spread over the rows") {
+  // 2 environments, 30 steps; capacity 40 transitions: the oldest 10 slots are dropped after step 20
+  ReplayBuffer<0, 1, 1, FloatColour> rb(40, 2, 1 << 20, 5);
+  using O = Observation<0, 1>;
+  std::vector<O> first{{{}, {0.0f}}, {{}, {0.0f}}};
+  rb.start(std::span<const O>(first));
+  auto add_step = [&](int t) {
+    CHECK(rb.next_index() == 2 * t);
+    nn::Mat<float> a(2, 1);
+    a(0, 0) = a(1, 0) = static_cast<float>(t);
+    std::vector<StepResult<O>> r(2);
+    r[0].observation.state = r[1].observation.state = {static_cast<float>(t + 1)};
+    rb.add(a, r, [&](int e) -> const O& { return r[static_cast<std::size_t>(e)].observation; });
+  };
+  for (int t = 0; t < 15; ++t) add_step(t);
+  ReplayBuffer<0, 1, 1, FloatColour>::Batch b;
+  const int n = 4000;
+  rb.sample_with_share(n, b, 0, 10, 0.25);  // steps 0-4 (indices 0-9) are "demonstrations"
+  int focus_rows = 0, early = 0;
+  for (int k = 0; k < n; ++k) {
+    const bool focus = (k + 1) / 4 > k / 4;  // floor((k + 1) / 4) > floor(k / 4): every fourth row
+    const auto idx = b.index[static_cast<std::size_t>(k)];
+    CHECK(static_cast<int>(b.actions(k, 0)) == idx / 2);  // what the index holds
+    if (focus) {
+      ++focus_rows;
+      CHECK(idx >= 0);
+      CHECK(idx < 10);
+    } else if (idx < 10) {
+      ++early;  // the other rows draw from all 30 transitions, a third of them early
+    }
+  }
+  CHECK(focus_rows == n / 4);
+  const double expect = 0.75 * n / 3.0;
+  CHECK(std::abs(early - expect) < 5 * std::sqrt(0.75 * n * (1.0 / 3) * (2.0 / 3)));
+  // share 0 draws exactly what sample() draws
+  auto copy = rb;
+  ReplayBuffer<0, 1, 1, FloatColour>::Batch b1, b2;
+  rb.sample(64, b1);
+  copy.sample_with_share(64, b2, 0, 10, 0.0);
+  CHECK(b1.index == b2.index);
+  // once the range has been dropped, every row comes from what is held
+  for (int t = 15; t < 30; ++t) add_step(t);
+  rb.sample_with_share(200, b, 0, 10, 1.0);
+  for (auto idx : b.index) CHECK(idx >= 20);
+  rb.sample_with_share(200, b, 16, 24, 1.0);  // partly dropped: the part that is held
+  for (auto idx : b.index) {
+    CHECK(idx >= 20);
+    CHECK(idx < 24);
+  }
+  CHECK_THROWS_WITH_AS(rb.sample_with_share(8, b, 0, 10, 1.5), doctest::Contains("share must be in [0, 1]"),
+                       InvalidArgument);
+  CHECK_THROWS_WITH_AS(rb.sample_with_share(8, b, 10, 0, 0.5), doctest::Contains("reversed"), InvalidArgument);
+}
+
 TEST_CASE("replay: the paper's 500,000 transitions of 800-point xyz+rgb clouds fit in 8 GB") {
   using R = ReplayBuffer<6, 47, 12, Uint8Colour>;
   const std::size_t need = R::bytes_needed(500000, 800);

@@ -822,6 +822,38 @@ TEST_CASE("Trainer: a demonstrator acts the first demo_steps steps, in both loop
   const auto overlapped = stored_actions(true, nullptr);
   CHECK(std::equal(sync.begin(), sync.begin() + 50, overlapped.begin()));
 
+  // where the demonstrations lie in the replay travels in the checkpoint; with demo_share the updates draw on
+  // them (a resumed run too)
+  {
+    Rng init(2);
+    S sac(SacConfig{}, StateEncoder<3>{}, init, 1);
+    VectorEnv<Pendulum> venv(std::vector<Pendulum>(2));
+    R replay(1000, 2, 1 << 20, 3);
+    TrainerConfig c = tc;
+    c.demo_share = 0.5;
+    T trainer(c, sac, venv, replay, [] { return Pendulum(); });
+    trainer.set_demonstrator([](std::size_t, Pendulum&, std::span<float> a, Rng&) { a[0] = 0.25f; });
+    trainer.run();
+    CHECK(sac.updates == 30);
+    const auto dir = test::unique_temp_path("demos");
+    std::filesystem::create_directories(dir);
+    trainer.save_state(dir / "a.safetensors");
+    const auto d = io::SafeTensors::load(dir / "a.safetensors").get<std::int64_t>("trainer.demo_transitions");
+    CHECK(std::vector<std::int64_t>(d.begin(), d.end()) == std::vector<std::int64_t>{0, 50});
+    c.total_steps = 200;
+    T resumed(c, sac, venv, replay, [] { return Pendulum(); });  // past demo_steps: no demonstrator needed
+    resumed.load_state(dir / "a.safetensors");
+    resumed.run();
+    CHECK(sac.updates == 50);
+    resumed.save_state(dir / "b.safetensors");
+    const auto e = io::SafeTensors::load(dir / "b.safetensors").get<std::int64_t>("trainer.demo_transitions");
+    CHECK(std::vector<std::int64_t>(e.begin(), e.end()) == std::vector<std::int64_t>{0, 50});
+    std::filesystem::remove_all(dir);
+    TrainerConfig over = tc;
+    over.demo_share = 1.5;
+    CHECK_THROWS_WITH_AS(over.validate(), doctest::Contains("demo_share must be in [0, 1]"), InvalidArgument);
+  }
+
   // demo_steps with no demonstrator, and a demonstrator's action outside [-1, 1], are refused naming them
   Rng init(2);
   S sac(SacConfig{}, StateEncoder<3>{}, init, 1);

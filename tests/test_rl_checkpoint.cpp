@@ -750,6 +750,9 @@ TEST_CASE("checkpoint: a damaged training state is refused naming the tensor, an
   refuse("a started flag of 7", "'trainer.started'", [&](const fs::path& p) {
     poke<std::int64_t>(p, "trainer.started", 0, 7);
   });
+  refuse("a reversed range of demonstrations", "'trainer.demo_transitions' is [9, 0]", [&](const fs::path& p) {
+    poke<std::int64_t>(p, "trainer.demo_transitions", 0, 9);
+  });
   // the agent
   refuse("a non-finite parameter", "'" + first_param + "'", [&](const fs::path& p) { poke<float>(p, first_param, 0, std::nanf("")); });
   refuse("a negative second moment", "'" + first_exp_avg_sq + "'", [&](const fs::path& p) {
@@ -794,7 +797,7 @@ TEST_CASE("checkpoint: a damaged training state is refused naming the tensor, an
                     keep("envs.0.camera_offset", double{}, std::vector<std::int64_t>{4}, std::vector<double>(4, 0.0));
                   });
   });
-  CHECK(refused == 34);
+  CHECK(refused == 35);
 
   // the refused files changed nothing: the target trains on exactly as its twin
   target.trainer.config.total_steps = twin.trainer.config.total_steps = 140;

@@ -9,10 +9,11 @@
 //         [--eval-episodes N] [--eval-every N] [--checkpoint-every N] [--threads N] [--shards N] [--quiet]
 //         [--batch N] [--overlap] [--precision fp32|bf16] [--lr X] [--alpha-lr X] [--tau X] [--initial-alpha X]
 //         [--updates-per-step X] [--reward-scale X] [--discount G] [--lr-final F] [--lr-decay-start F]
-//         [--demos N] [--demo-noise S]
+//         [--demos N] [--demo-noise S] [--demo-share F]
 // --demos N: the first N steps are acted by the task's scripted solver (DartEnv::scripted_action, which reads the
 // simulator's true state; with --demo-noise S, Gaussian noise of std S added to its actions, then clipped), its
-// transitions kept in the replay with the agent's own: SAC from demonstrations, not the paper's setting.
+// transitions kept in the replay with the agent's own (--demo-share F: that share of each update's batch drawn from
+// them, RLPD's symmetric sampling at 0.5): SAC from demonstrations, not the paper's setting.
 // Prints, at the end, where the time went (acting, environment, replay, updates, evaluation, checkpoints) and
 // writes it to OUT/timing.txt.
 //
@@ -58,7 +59,7 @@ struct Args {
   bool resume = false, quiet = false, overlap = false;
   int envs = 1, eval_episodes = 20, threads = 0, shards = -1;
   std::int64_t warmup = -1, batch = -1, demos = 0;
-  double demo_noise = 0;
+  double demo_noise = 0, demo_share = 0;
   // SAC's settings (0 or below: the task's, examples/dart/agents.hpp)
   double lr = 0, alpha_lr = 0, tau = 0, initial_alpha = 0, updates_per_step = 0, reward_scale = 0, discount = 0;
   double lr_final = -1, lr_decay_start = -1;  // below 0: the task's
@@ -86,6 +87,9 @@ void add_options(CLI::App& app, Args& a) {
       ->check(CLI::Range(0, 1000000000));
   app.add_option("--demo-noise", a.demo_noise, "std of Gaussian noise added to the solver's actions (then clipped)")
       ->check(CLI::Range(0.0, 10.0));
+  app.add_option("--demo-share", a.demo_share,
+                 "share of each update's batch drawn from the solver's transitions (TrainerConfig::demo_share)")
+      ->check(CLI::Range(0.0, 1.0));
   app.add_option("--eval-episodes", a.eval_episodes, "episodes per evaluation")->check(CLI::Range(1, 1000000000));
   app.add_option("--eval-every", a.eval_every, "steps between evaluations (0: only at the end)")
       ->check(CLI::Range(0, 1000000000));
@@ -152,6 +156,7 @@ int run(const Args& a, const EnvOptions& opt, MakeEnc&& make_encoder) {
   if (a.warmup >= 0) tc.warmup_steps = a.warmup;
   if (a.batch > 0) tc.batch_size = a.batch;
   tc.demo_steps = a.demos;
+  tc.demo_share = a.demo_share;
   if (a.updates_per_step > 0) tc.updates_per_step = a.updates_per_step;
   tc.overlap_acting = a.overlap;
   tc.policy_metadata = cli::RunSettings::of(opt, a.encoder, a.seed).metadata();  // what evaluate reads back
@@ -195,12 +200,12 @@ int run(const Args& a, const EnvOptions& opt, MakeEnc&& make_encoder) {
   if (leader()) {
     std::printf("task %s, encoder %s, seed %llu: %lld steps, camera %dx%d, at most %d scene points, %d threads, %d "
                 "shards, batch %lld, lr %g, alpha lr %g%s, tau %g, discount %g, alpha %g at the start, reward scale %g, %g updates per step, "
-                "%lld solver steps (noise %g), %d rank%s -> %s\n",
+                "%lld solver steps (noise %g, share %g), %d rank%s -> %s\n",
                 task_name(opt.task), a.encoder.c_str(), static_cast<unsigned long long>(a.seed),
                 static_cast<long long>(tc.total_steps), opt.camera_width, opt.camera_height, opt.max_points,
                 pprl::default_threads(), sc.shards, static_cast<long long>(tc.batch_size), sc.critic_lr, sc.alpha_lr,
                 schedule_text(sc.lr_schedule).c_str(), sc.tau, sc.gamma, sc.initial_alpha, sc.reward_scale, tc.updates_per_step,
-                static_cast<long long>(tc.demo_steps), a.demo_noise, ranks, ranks > 1 ? "s" : "", a.out.c_str());
+                static_cast<long long>(tc.demo_steps), a.demo_noise, tc.demo_share, ranks, ranks > 1 ? "s" : "", a.out.c_str());
     std::fflush(stdout);
   }
   const auto t0 = std::chrono::steady_clock::now();

@@ -250,6 +250,27 @@ class ReplayBuffer {
     for (auto& idx : out.index) idx = oldest_ * E_ + static_cast<std::int64_t>(rng_.below(static_cast<std::uint64_t>(size())));
     gather(out.index, out);
   }
+  /// Samples n transitions with replacement into out, a share of them (rows k with floor((k + 1) * share) >
+  /// floor(k * share): spread evenly over the batch) uniformly from the absolute indices [first, last) that the
+  /// buffer still holds (e.g. demonstrations at its start), the others uniformly from the whole buffer. When none
+  /// of [first, last) is held any more, every row comes from the whole buffer. share 0 draws what sample() draws.
+  void sample_with_share(std::int64_t n, Batch& out, std::int64_t first, std::int64_t last, double share) {
+    require(size() > 0, "ReplayBuffer::sample_with_share: the buffer holds no transition yet");
+    require(n > 0, "ReplayBuffer::sample_with_share: batch size must be positive, got ", n);
+    require(share >= 0.0 && share <= 1.0, "ReplayBuffer::sample_with_share: the share must be in [0, 1], got ", share);
+    require(first <= last, "ReplayBuffer::sample_with_share: the range [", first, ", ", last, ") is reversed");
+    const std::int64_t all = oldest_ * E_, lo = std::max(first, all), hi = std::min(last, all + size());
+    out.index.resize(static_cast<std::size_t>(n));
+    for (std::int64_t k = 0; k < n; ++k) {
+      const bool focus = hi > lo && std::floor(static_cast<double>(k + 1) * share) > std::floor(static_cast<double>(k) * share);
+      out.index[static_cast<std::size_t>(k)] =
+          focus ? lo + static_cast<std::int64_t>(rng_.below(static_cast<std::uint64_t>(hi - lo)))
+                : all + static_cast<std::int64_t>(rng_.below(static_cast<std::uint64_t>(size())));
+    }
+    gather(out.index, out);
+  }
+  /// The absolute index (time * num_envs + env) the next add() gives environment 0's transition.
+  std::int64_t next_index() const { return newest_ * E_; }
   /// Gathers the transitions of the given absolute indices (time * num_envs + env) into out.
   void gather(std::span<const std::int64_t> indices, Batch& out) const {
     const auto n = static_cast<Eigen::Index>(indices.size());

@@ -199,6 +199,11 @@ class Trainer {
   // the step count before it
   std::int64_t store_step(const nn::Mat<float>& actions, const std::vector<StepResult<Obs>>& results,
                           Clock::time_point& t0) {
+    if (env_steps < config.demo_steps) {  // the demonstrator's transitions: where they lie in the replay
+      const std::int64_t at = replay.next_index();
+      if (demo_end_ <= demo_first_) demo_first_ = at;
+      demo_end_ = at + static_cast<std::int64_t>(envs.size());
+    }
     replay.add(actions, results, [&](int e) -> const Obs& { return envs.final_observation(static_cast<std::size_t>(e)); });
     lap(t0, timing_.replay);
     const std::int64_t before = env_steps, steps = static_cast<std::int64_t>(envs.size()) * ranks_;
@@ -223,7 +228,10 @@ class Trainer {
   // the updates owed (debt_ >= 1), on the calling thread
   void pay_updates(std::int64_t share, Clock::time_point& t0) {
     while (debt_ >= 1.0) {
-      replay.sample(share, batch_);
+      if (config.demo_share > 0.0 && demo_end_ > demo_first_)
+        replay.sample_with_share(share, batch_, demo_first_, demo_end_, config.demo_share);
+      else
+        replay.sample(share, batch_);
       lap(t0, timing_.replay);
       const UpdateInfo u = agent.update(batch_);
       lap(t0, timing_.updates);
@@ -395,6 +403,7 @@ class Trainer {
     ar.add_copy<std::int64_t>("trainer.started", {started_ ? 1 : 0});
     ar.add_copy<double>("trainer.debt", {debt_});
     ar.add_rng("trainer.act_rng", act_rng_);
+    ar.add_copy<std::int64_t>("trainer.demo_transitions", {demo_first_, demo_end_});
     ar.save(path, {{"pprl", "training_state"}, {"env_steps", std::to_string(env_steps)},
                    {"updates", std::to_string(agent.updates)}, {"replay", with_replay ? "yes" : "no"},
                    {"ranks", std::to_string(ranks_)}, {"rank", std::to_string(rank_)}});
@@ -484,6 +493,7 @@ class Trainer {
     std::array<std::int64_t, 3> c{};
     double debt = 0;
     Rng act;
+    std::array<std::int64_t, 2> demo{0, 0};
     bool with_replay = false;
     typename ReplayT::Saved saved;
     [[maybe_unused]] bool restore_envs = false;
@@ -496,6 +506,14 @@ class Trainer {
       require<IoError>(debt >= 0.0 && debt < 1.0, src, ": tensor 'trainer.debt' is ", debt,
                        ", outside [0, 1) (the fraction of an update carried over)");
       act = detail::read_rng(st, "trainer.act_rng");
+      if (st.contains("trainer.demo_transitions")) {  // (files before demonstrations: none)
+        detail::require_tensor_of<std::int64_t>(st, "trainer.demo_transitions", 2);
+        const auto d = st.get<std::int64_t>("trainer.demo_transitions");
+        require<IoError>(d[0] >= 0 && d[0] <= d[1] && d[1] <= detail::max_count, src,
+                         ": tensor 'trainer.demo_transitions' is [", d[0], ", ", d[1],
+                         "], not a range of replay indices");
+        demo = {d[0], d[1]};
+      }
       restore_agent(agent, agent_st, /*check_only=*/true);
       // the writer says whether it saved the replay (files without the key: whether its counters are there); a
       // file that says so and lacks a replay tensor is refused below
@@ -538,6 +556,8 @@ class Trainer {
     env_steps = c[0];
     episodes_ = c[1];
     debt_ = debt;
+    demo_first_ = demo[0];
+    demo_end_ = demo[1];
     act_rng_ = act;
     if (with_replay) {
       replay_started_ = replay.started();
@@ -592,6 +612,7 @@ class Trainer {
   int ranks_ = 1, rank_ = 0;
   Rng act_rng_;
   Demonstrator demonstrator_;
+  std::int64_t demo_first_ = 0, demo_end_ = 0;  // the replay indices of the demonstrator's transitions
   ObsBatch<Obs::cloud_width, Obs::state_dim> obs_;
   typename ReplayT::Batch batch_;
   std::deque<typename VectorEnv<Env>::Episode> recent_;

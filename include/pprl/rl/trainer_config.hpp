@@ -24,6 +24,10 @@ struct TrainerConfig {
   /// like any other. They count toward total_steps and, while below warmup_steps, toward the warm-up (with
   /// demo_steps > warmup_steps the updates begin while the demonstrator still acts). 0: none.
   std::int64_t demo_steps = 0;
+  /// the share of each update's batch drawn from the demonstrations' transitions (spread evenly over its rows),
+  /// the rest uniformly from the whole replay (RLPD's symmetric sampling: 0.5); 0: every row uniform from the
+  /// whole replay, the demonstrations among them
+  double demo_share = 0.0;
   ActMode warmup_mode = ActMode::fixed_std;
   double warmup_std = 0.75;            ///< the std of ActMode::fixed_std
   std::int64_t batch_size = 512;
@@ -66,6 +70,7 @@ struct TrainerConfig {
   void validate() const {
     require(total_steps >= 0 && warmup_steps >= 0 && demo_steps >= 0, "TrainerConfig: step counts must be >= 0");
     require(batch_size > 0, "TrainerConfig: batch_size must be positive");
+    require(demo_share >= 0.0 && demo_share <= 1.0, "TrainerConfig: demo_share must be in [0, 1], got ", demo_share);
     require(updates_per_step >= 0.0, "TrainerConfig: updates_per_step must be >= 0");
     require(eval_episodes > 0, "TrainerConfig: eval_episodes must be positive");
     require(log_every > 0, "TrainerConfig: log_every must be positive");
