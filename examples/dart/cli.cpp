@@ -38,6 +38,11 @@ CLI::Option* EnvArgs::add_frame(CLI::App& app, const std::string& help) {
   return app.add_option("--frame", frame, help)->check(CLI::IsMember({"world", "base", "camera"}));
 }
 
+CLI::Option* EnvArgs::add_control(CLI::App& app, const std::string& help) {
+  return app.add_option("--control", control, help)
+      ->check(CLI::IsMember({"joint_velocity", "joint", "tip_velocity", "tip"}));
+}
+
 CLI::Option* EnvArgs::add_geometry(CLI::App& app, const std::string& help) {
   return app.add_option("--geometry", geometry, help)->check(CLI::IsMember({"train", "held_out", "held-out", "heldout"}));
 }
@@ -47,6 +52,7 @@ EnvOptions EnvArgs::options() const {
   o.task = parse_task(task);
   o.geometry = parse_geometry(geometry);
   o.frame = parse_frame(frame);
+  o.control = parse_control(control);
   o.camera_width = o.camera_height = camera;
   o.max_points = max_points > 0 ? max_points : task_info(o.task).max_points;
   o.validate();
@@ -85,6 +91,7 @@ constexpr const char* kCamera = "camera";
 constexpr const char* kMaxPoints = "max_points";
 constexpr const char* kFrame = "frame";
 constexpr const char* kSeed = "seed";
+constexpr const char* kControl = "control";
 constexpr const char* kPrefix = "run.";
 
 std::uint64_t unsigned_value(const std::string& where, const std::string& text, std::uint64_t max = UINT64_MAX) {
@@ -107,6 +114,7 @@ RunSettings RunSettings::of(const EnvOptions& env, const std::string& encoder, s
   s.task = task_name(env.task);
   s.encoder = encoder;
   s.frame = frame_name(env.frame);
+  s.control = control_name(env.control);
   s.camera = env.camera_width;
   s.max_points = env.max_points;
   s.seed = seed;
@@ -120,6 +128,7 @@ std::map<std::string, std::string> RunSettings::metadata() const {
           {p + kCamera, std::to_string(camera)},
           {p + kMaxPoints, std::to_string(max_points)},
           {p + kFrame, frame},
+          {p + kControl, control},
           {p + kSeed, std::to_string(seed)}};
 }
 
@@ -153,6 +162,7 @@ RunSettings RunSettings::read(const std::filesystem::path& run) {
   s.task = kv.at(kTask);
   s.encoder = kv.at(kEncoder);
   if (kv.count(kFrame)) s.frame = kv.at(kFrame);
+  if (kv.count(kControl)) s.control = kv.at(kControl);
   s.camera = static_cast<int>(unsigned_value(source + " " + kCamera, kv.at(kCamera), INT_MAX));
   s.max_points = static_cast<int>(unsigned_value(source + " " + kMaxPoints, kv.at(kMaxPoints), INT_MAX));
   s.seed = unsigned_value(source + " " + kSeed, kv.at(kSeed));
@@ -166,6 +176,7 @@ EnvOptions RunSettings::env_options(Geometry geometry) const {
   o.camera_width = o.camera_height = camera;
   o.max_points = max_points;
   o.frame = parse_frame(frame);
+  o.control = parse_control(control);
   o.validate();
   return o;
 }

@@ -30,7 +30,7 @@ int fail(const char* program, const std::exception& e);
 /// The environment as a command line gives it. Each program adds the options it takes (with the defaults set
 /// in the fields before, as evaluate does for geometry) and builds the EnvOptions from them.
 struct EnvArgs {
-  std::string task = "reach", frame = "base", geometry = "train";
+  std::string task = "reach", frame = "base", geometry = "train", control = "joint_velocity";
   int camera = 48;      ///< pixels per side
   int max_points = 0;   ///< 0: the task's default (default_max_points)
 
@@ -42,11 +42,13 @@ struct EnvArgs {
   CLI::Option* add_max_points(CLI::App& app, const std::string& help = "scene points kept (default: the task's)");
   /// --frame world|base|camera.
   CLI::Option* add_frame(CLI::App& app, const std::string& help = "world, base or camera");
+  /// --control joint_velocity|tip_velocity (or joint, tip).
+  CLI::Option* add_control(CLI::App& app, const std::string& help = "what an action commands: joint_velocity or tip_velocity");
   /// --geometry train|held_out (or held-out, heldout).
   CLI::Option* add_geometry(CLI::App& app, const std::string& help = "train or held_out");
 
-  /// The environment's options (validated): the task, geometry, frame, a square camera and max_points (or the
-  /// task's default).
+  /// The environment's options (validated): the task, geometry, frame, control, a square camera and max_points
+  /// (or the task's default).
   EnvOptions options() const;
 };
 
@@ -64,10 +66,11 @@ std::filesystem::path training_state_file(const std::filesystem::path& run);
 std::string default_run_folder(const std::string& task, const std::string& encoder, std::uint64_t seed);
 
 /// What evaluate needs to rebuild a run's agent and environment. train writes it into the policy file's
-/// metadata as run.task, run.encoder, run.camera, run.max_points, run.frame, run.seed; read() takes it back from
-/// there (runs of earlier versions: run.conf's key=value lines, without frame: base).
+/// metadata as run.task, run.encoder, run.camera, run.max_points, run.frame, run.control, run.seed; read() takes it
+/// back from there (runs of earlier versions: run.conf's key=value lines; without frame: base; without control:
+/// joint_velocity).
 struct RunSettings {
-  std::string task, encoder, frame = "base";
+  std::string task, encoder, frame = "base", control = "joint_velocity";
   int camera = 48, max_points = 128;
   std::uint64_t seed = 0;
   std::string source;  ///< where read() found them (for messages)

@@ -34,6 +34,7 @@ int main(int argc, char** argv) try {
   scene.add_max_points(app);  // by default the task's, as train and evaluate: the cloud the agent sees
   scene.add_geometry(app);
   scene.add_frame(app);
+  scene.add_control(app);
   app.add_option("--out", out, "the files' prefix: PREFIX_obs.ply, PREFIX_obs.png, PREFIX_raw.ply, PREFIX_raw.png");
   if (const auto code = cli::parse(app, argc, argv)) return *code;
   const EnvOptions opt = scene.options();

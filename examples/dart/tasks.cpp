@@ -116,6 +116,20 @@ const char* frame_name(Frame f) {
   return "?";
 }
 
+Control parse_control(std::string_view name) {
+  if (name == "joint_velocity" || name == "joint") return Control::joint_velocity;
+  if (name == "tip_velocity" || name == "tip") return Control::tip_velocity;
+  throw InvalidArgument(detail::cat("unknown control '", name, "' (known: joint_velocity, tip_velocity)"));
+}
+
+const char* control_name(Control c) {
+  switch (c) {
+    case Control::joint_velocity: return "joint_velocity";
+    case Control::tip_velocity: return "tip_velocity";
+  }
+  return "?";
+}
+
 void EnvOptions::validate() const {
   require(find_entry(task) != nullptr, "EnvOptions: unknown task id ", static_cast<int>(task));
   require(camera_width > 0 && camera_height > 0 && camera_width <= 1024 && camera_height <= 1024,
@@ -361,6 +375,52 @@ Action tip_action(const Stage& stage, const TipGoal& g) {
   return out;
 }
 
+// ---- Control::tip_velocity ---------------------------------------------------------------------------------------
+
+namespace {
+using TipJacobian = Eigen::Matrix<double, 3, kJoints>;
+using JointVector = Eigen::Matrix<double, kJoints, 1>;
+static_assert(kJoints == 4, "the tip's null space is one direction for 4 joints and a 3-D fingertip");
+
+// The unit direction of the joint motions that leave the fingertip where it is: the generalised cross product
+// of the Jacobian's rows (n_i = (-1)^i det(J without column i)), so that it varies continuously with the pose
+// and never flips sign on its own; zero where the Jacobian loses rank.
+JointVector tip_null_direction(const TipJacobian& j) {
+  JointVector n;
+  for (int i = 0; i < kJoints; ++i) {
+    Eigen::Matrix3d m;
+    for (int c = 0, k = 0; c < kJoints; ++c)
+      if (c != i) m.col(k++) = j.col(c);
+    n[i] = (i % 2 == 0 ? 1.0 : -1.0) * m.determinant();
+  }
+  const double norm = n.norm();
+  return norm > 1e-9 ? JointVector(n / norm) : JointVector::Zero();
+}
+
+// Joint velocities (rad/s) for a tip_velocity action: the fingertip's velocity through the damped
+// least-squares inverse, plus the null-space motion, scaled down together so that no joint exceeds kMaxSpeed.
+JointVector tip_command(const TipJacobian& j, std::span<const double> action) {
+  const Vector3d v = Vector3d(action[0], action[1], action[2]) * kMaxTipSpeed;
+  constexpr double damping = 0.02;  // as the solvers' inverse kinematics
+  const Eigen::Matrix3d jjt = j * j.transpose() + damping * damping * Eigen::Matrix3d::Identity();
+  JointVector dq = j.transpose() * jjt.ldlt().solve(v) + tip_null_direction(j) * (action[3] * kMaxSpeed);
+  const double biggest = dq.cwiseAbs().maxCoeff();
+  if (biggest > kMaxSpeed) dq *= kMaxSpeed / biggest;
+  return dq;
+}
+
+// The tip_velocity action that asks for joint velocities dq (rad/s): the fingertip's velocity J dq and the
+// null-space part of dq, clipped to [-1, 1].
+Action tip_action_of(const TipJacobian& j, const JointVector& dq) {
+  const Vector3d v = j * dq / kMaxTipSpeed;
+  const double null = tip_null_direction(j).dot(dq) / kMaxSpeed;
+  Action a{};
+  for (int k = 0; k < 3; ++k) a[static_cast<std::size_t>(k)] = static_cast<float>(std::clamp(v[k], -1.0, 1.0));
+  a[3] = static_cast<float>(std::clamp(null, -1.0, 1.0));
+  return a;
+}
+}  // namespace
+
 // ---- the environment ---------------------------------------------------------------------------------------------
 
 namespace {
@@ -518,14 +578,17 @@ struct DartEnv::Impl {
   rl::StepResult<Obs> step(std::span<const float> action) {
     require<ShapeError>(action.size() == static_cast<std::size_t>(kJoints), "DartEnv::step: expected ", kJoints,
                         " action values, got ", action.size());
+    std::array<double, kJoints> act{};
     Eigen::VectorXd cmd(kJoints);
     for (int k = 0; k < kJoints; ++k) {
       require(std::isfinite(action[static_cast<std::size_t>(k)]), "DartEnv::step: action ", k, " is not finite");
-      cmd[k] = std::clamp(static_cast<double>(action[static_cast<std::size_t>(k)]), -1.0, 1.0) * kMaxSpeed;
+      act[static_cast<std::size_t>(k)] = std::clamp(static_cast<double>(action[static_cast<std::size_t>(k)]), -1.0, 1.0);
+      cmd[k] = act[static_cast<std::size_t>(k)] * kMaxSpeed;
     }
     const int n = std::max(1, static_cast<int>(std::lround(opt.control_dt / opt.physics_dt)));
     const auto dofs = static_cast<Eigen::Index>(arm.skel->getNumDofs());
     for (int i = 0; i < n; ++i) {
+      if (opt.control == Control::tip_velocity) cmd = tip_command(arm.tip_jacobian(), act);  // at this step's pose
       const Eigen::VectorXd q = arm.skel->getPositions();
       Eigen::VectorXd c = Eigen::VectorXd::Zero(dofs);  // the joints not driven: held still
       for (int k = 0; k < kJoints; ++k) {  // stop at the joint limits instead of pushing into them
@@ -566,7 +629,11 @@ bool DartEnv::success() const { return impl_->success(); }
 double DartEnv::reward() const { return impl_->reward(); }
 std::array<float, kJoints> DartEnv::scripted_action() {
   require(impl_->world != nullptr, "DartEnv::scripted_action: reset the environment first");
-  return impl_->task->solve(impl_->stage());
+  const Action a = impl_->task->solve(impl_->stage());
+  if (impl_->opt.control == Control::joint_velocity) return a;
+  JointVector dq;
+  for (int k = 0; k < kJoints; ++k) dq[k] = static_cast<double>(a[static_cast<std::size_t>(k)]) * kMaxSpeed;
+  return tip_action_of(impl_->arm.tip_jacobian(), dq);
 }
 
 namespace {

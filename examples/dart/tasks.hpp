@@ -55,6 +55,19 @@ enum class Frame { world, base, camera };
 /// "world", "base", "camera"; throws InvalidArgument naming the known frames.
 Frame parse_frame(std::string_view name);
 const char* frame_name(Frame f);
+/// What an action commands (both: kJoints values in [-1, 1]):
+///   joint_velocity  each driven joint's velocity as a fraction of the maximum joint speed (the paper's kind);
+///   tip_velocity    the fingertip's velocity in the world frame, the first three values times kMaxTipSpeed, and
+///                   the fourth a motion that leaves the fingertip where it is (along the null space of the tip's
+///                   Jacobian, as a fraction of the maximum joint speed): the joint velocities follow by the damped
+///                   least-squares inverse of the Jacobian at every physics step, scaled down together so that
+///                   none exceeds the maximum.
+enum class Control { joint_velocity, tip_velocity };
+/// "joint_velocity" (or "joint"), "tip_velocity" (or "tip"); throws InvalidArgument naming the known kinds.
+Control parse_control(std::string_view name);
+const char* control_name(Control c);
+/// The fingertip's speed at |action| = 1 under Control::tip_velocity (m/s, per axis).
+inline constexpr double kMaxTipSpeed = 0.5;
 
 inline constexpr int kJoints = 4;
 /// joint positions / pi, joint velocities / max speed, fingertip position in the base frame (m)
@@ -70,6 +83,7 @@ struct EnvOptions {
   int max_points = 128;                       ///< subsample the scene points to at most this many
   int target_points = 16;                     ///< appended target points (reach, push); 0 disables
   Frame frame = Frame::base;
+  Control control = Control::joint_velocity;
   int ray_threads = 1;                        ///< threads that cast a frame's rays (0: default)
   int time_limit = 0;                         ///< control steps per episode; 0: the task's own
   double control_dt = 0.1;                    ///< seconds per action
@@ -126,7 +140,8 @@ class DartEnv {
   ~DartEnv();
 
   Obs reset(std::uint64_t seed);
-  /// Actions in [-1, 1]: joint velocities as a fraction of the maximum speed, held for control_dt.
+  /// Actions in [-1, 1], held for control_dt: joint velocities as a fraction of the maximum speed, or with
+  /// Control::tip_velocity the fingertip's velocity and a motion about it (see Control).
   rl::StepResult<Obs> step(std::span<const float> action);
 
   const EnvOptions& options() const;
@@ -161,7 +176,8 @@ class DartEnv {
   /// The task's scripted solver: the action for the current state, computed from the simulator's true state
   /// (inverse kinematics through the arm's Jacobian and a hand-written sequence of phases); the upper baseline
   /// beside the random policy. It keeps its phase across the steps of an episode (reset() starts it afresh), so
-  /// call it once per step.
+  /// call it once per step. Its action is in the options' control: with Control::tip_velocity its joint
+  /// velocities are turned into the fingertip's velocity and the null-space motion that give them back.
   std::array<float, kJoints> scripted_action();
 
  private:

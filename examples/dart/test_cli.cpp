@@ -43,6 +43,7 @@ TEST_CASE("cli: the environment's options build EnvOptions; a bad value names it
   env.add_camera(app);
   env.add_max_points(app);
   env.add_frame(app);
+  env.add_control(app);
   env.add_geometry(app);
   SUBCASE("defaults: reach at 48 x 48, the task's scene points, base frame, training geometries") {
     parse_args(app, {});
@@ -52,23 +53,25 @@ TEST_CASE("cli: the environment's options build EnvOptions; a bad value names it
     CHECK(o.camera_height == 48);
     CHECK(o.max_points == task_info(Task::reach).max_points);
     CHECK(o.frame == Frame::base);
+    CHECK(o.control == Control::joint_velocity);
     CHECK(o.geometry == Geometry::train);
   }
   SUBCASE("an alias, the task's default points, and the other choices") {
-    parse_args(app, {"--task", "drawer", "--camera", "24", "--frame", "camera", "--geometry", "held-out"});
+    parse_args(app, {"--task", "drawer", "--camera", "24", "--frame", "camera", "--geometry", "held-out", "--control", "tip"});
     const auto o = env.options();
     CHECK(o.task == Task::open_drawer);
     CHECK(o.max_points == task_info(Task::open_drawer).max_points);
     CHECK(o.camera_width == 24);
     CHECK(o.frame == Frame::camera);
     CHECK(o.geometry == Geometry::held_out);
+    CHECK(o.control == Control::tip_velocity);
     parse_args(app, {"--max-points", "64"});
     CHECK(env.options().max_points == 64);
   }
   SUBCASE("bad values") {
     for (const auto& [option, value] : std::vector<std::pair<std::string, std::string>>{
              {"--camera", "x"}, {"--camera", "0"}, {"--max-points", "-1"}, {"--task", "fly"},
-             {"--frame", "hand"}, {"--geometry", "test"}}) {
+             {"--frame", "hand"}, {"--geometry", "test"}, {"--control", "torque"}}) {
       CAPTURE(option);
       CAPTURE(value);
       try {
@@ -103,11 +106,13 @@ TEST_CASE("cli: the run's settings go into the policy's metadata and come back; 
   env.camera_width = env.camera_height = 32;
   env.max_points = 96;
   env.frame = Frame::world;
+  env.control = Control::tip_velocity;
   const auto written = cli::RunSettings::of(env, "aux", 12345678901234ULL);
   const auto meta = written.metadata();
   CHECK(meta == std::map<std::string, std::string>{{"run.task", "push"},      {"run.encoder", "aux"},
                                                    {"run.camera", "32"},      {"run.max_points", "96"},
-                                                   {"run.frame", "world"},    {"run.seed", "12345678901234"}});
+                                                   {"run.frame", "world"},    {"run.seed", "12345678901234"},
+                                                   {"run.control", "tip_velocity"}});
   CHECK(cli::default_run_folder("push", "aux", 3) == "runs/push-aux-s3");
   CHECK(cli::policy_file("runs/a") == std::filesystem::path("runs/a/policy.safetensors"));
   CHECK(cli::training_state_file("runs/a") == std::filesystem::path("runs/a/training_state.safetensors"));
@@ -131,14 +136,17 @@ TEST_CASE("cli: the run's settings go into the policy's metadata and come back; 
     CHECK(o.camera_height == 32);
     CHECK(o.max_points == 96);
     CHECK(o.frame == Frame::world);
+    CHECK(o.control == Control::tip_velocity);
     CHECK(o.geometry == Geometry::held_out);
   }
-  SUBCASE("from run.conf (a policy without run.* metadata), without frame: base") {
+  SUBCASE("from run.conf (a policy without run.* metadata), without frame: base, without control: joint_velocity") {
     pprl::io::save_safetensors(cli::policy_file(dir), {}, {{"pprl", "policy"}});
     std::ofstream(dir / "run.conf") << "task=reach\nencoder=pprl\ncamera=48\nmax_points=128\nseed=7\n";
     const auto read = cli::RunSettings::read(dir);
     CHECK(read.task == "reach");
     CHECK(read.frame == "base");
+    CHECK(read.control == "joint_velocity");
+    CHECK(read.env_options(Geometry::train).control == Control::joint_velocity);
     CHECK(read.seed == 7);
     CHECK(read.source == (dir / "run.conf").string());
   }

@@ -1197,3 +1197,57 @@ TEST_CASE("push_behind: push's scenes, physics and success, the fingertip's rewa
   }
   CHECK(successes >= 2);
 }
+
+TEST_CASE("tip_velocity control: the fingertip moves as asked, the fourth action leaves it in place, the solvers succeed") {
+  EnvOptions o;
+  o.task = Task::reach;
+  o.control = Control::tip_velocity;
+  o.camera_width = o.camera_height = 12;
+  auto moved = [&](std::uint64_t seed, const std::array<float, kJoints>& a, int steps) {
+    DartEnv env(o);
+    env.reset(seed);
+    const auto p0 = env.fingertip();
+    const auto q0 = env.joint_positions();
+    for (int i = 0; i < steps; ++i) env.step(a);
+    const auto p1 = env.fingertip();
+    const auto q1 = env.joint_positions();
+    double dq = 0;
+    for (int k = 0; k < kJoints; ++k) dq += (q1[k] - q0[k]) * (q1[k] - q0[k]);
+    return std::make_pair(std::array<double, 3>{p1[0] - p0[0], p1[1] - p0[1], p1[2] - p0[2]}, std::sqrt(dq));
+  };
+  for (std::uint64_t seed = 1; seed <= 4; ++seed) {
+    CAPTURE(seed);
+    // each axis in turn at 0.4 of kMaxTipSpeed for 3 steps of 0.1 s: 6 cm along it (the servos' lag aside)
+    for (int axis = 0; axis < 3; ++axis) {
+      CAPTURE(axis);
+      std::array<float, kJoints> a{};
+      a[static_cast<std::size_t>(axis)] = (axis == 2 ? -0.4f : 0.4f);  // down, not up, to stay in the workspace
+      const auto [d, joints] = moved(seed, a, 3);
+      const double want = 0.4 * kMaxTipSpeed * 0.3;
+      CHECK(std::abs(d[static_cast<std::size_t>(axis)]) == doctest::Approx(want).epsilon(0.15));
+      CHECK(d[static_cast<std::size_t>(axis)] * a[static_cast<std::size_t>(axis)] > 0);
+      for (int other = 0; other < 3; ++other)
+        if (other != axis) CHECK(std::abs(d[static_cast<std::size_t>(other)]) < 0.006);
+    }
+    // the fourth value turns the arm about its fingertip: the joints move, the fingertip barely
+    const auto [d, joints] = moved(seed, {0, 0, 0, 0.5f}, 3);
+    CHECK(joints > 0.2);
+    CHECK(std::sqrt(d[0] * d[0] + d[1] * d[1] + d[2] * d[2]) < 0.006);
+  }
+  // the same action under joint control means joint velocities: the turret alone turns, moving the tip sideways
+  o.control = Control::joint_velocity;
+  const auto [d, joints] = moved(1, {0.4f, 0, 0, 0}, 3);
+  CHECK(std::abs(d[1]) > 0.03);
+  // the solvers, their joint velocities turned into tip actions, still succeed in >= 90 % of held-out episodes
+  for (Task t : {Task::reach, Task::push}) {
+    EnvOptions s;
+    s.task = t;
+    s.control = Control::tip_velocity;
+    const auto run = run_solver(s, 20, 7100000, [](auto&) {});
+    MESSAGE(std::string(task_name(t)) << " with tip_velocity control: the solver succeeded in " << run.successes << " of 20");
+    CHECK(run.successes >= 18);
+  }
+  CHECK(parse_control("tip") == Control::tip_velocity);
+  CHECK(std::string(control_name(Control::joint_velocity)) == "joint_velocity");
+  CHECK_THROWS_WITH_AS(parse_control("torque"), doctest::Contains("known: joint_velocity, tip_velocity"), pprl::InvalidArgument);
+}

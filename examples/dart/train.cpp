@@ -5,6 +5,7 @@
 // confidence intervals over deterministic episodes.
 //
 //   train [--task reach|push|open_drawer|reach_wam|...] [--encoder pprl|aux|pointnet] [--steps N] [--seed S] [--out DIR]
+//         [--control joint_velocity|tip_velocity]
 //         [--resume] [--envs N] [--camera PIXELS] [--max-points N] [--frame world|base|camera] [--warmup N]
 //         [--eval-episodes N] [--eval-every N] [--checkpoint-every N] [--threads N] [--shards N] [--quiet]
 //         [--batch N] [--overlap] [--precision fp32|bf16] [--lr X] [--alpha-lr X] [--tau X] [--initial-alpha X]
@@ -81,6 +82,7 @@ void add_options(CLI::App& app, Args& a) {
   a.env.add_camera(app);
   a.env.add_max_points(app);
   a.env.add_frame(app);
+  a.env.add_control(app);
   app.add_option("--warmup", a.warmup, "uniform-action steps before the first update")->check(CLI::Range(0, 1000000000));
   app.add_option("--demos", a.demos,
                  "steps at the start acted by the task's scripted solver, from the true state (TrainerConfig::demo_steps)")
@@ -198,10 +200,10 @@ int run(const Args& a, const EnvOptions& opt, MakeEnc&& make_encoder) {
                   static_cast<long long>(trainer.env_steps), static_cast<long long>(sac.updates));
   }
   if (leader()) {
-    std::printf("task %s, encoder %s, seed %llu: %lld steps, camera %dx%d, at most %d scene points, %d threads, %d "
+    std::printf("task %s (%s control), encoder %s, seed %llu: %lld steps, camera %dx%d, at most %d scene points, %d threads, %d "
                 "shards, batch %lld, lr %g, alpha lr %g%s, tau %g, discount %g, alpha %g at the start, reward scale %g, %g updates per step, "
                 "%lld solver steps (noise %g, share %g), %d rank%s -> %s\n",
-                task_name(opt.task), a.encoder.c_str(), static_cast<unsigned long long>(a.seed),
+                task_name(opt.task), control_name(opt.control), a.encoder.c_str(), static_cast<unsigned long long>(a.seed),
                 static_cast<long long>(tc.total_steps), opt.camera_width, opt.camera_height, opt.max_points,
                 pprl::default_threads(), sc.shards, static_cast<long long>(tc.batch_size), sc.critic_lr, sc.alpha_lr,
                 schedule_text(sc.lr_schedule).c_str(), sc.tau, sc.gamma, sc.initial_alpha, sc.reward_scale, tc.updates_per_step,
