@@ -20,11 +20,13 @@ for task in reach push open_drawer; do
   "$bin/look" --task "$task" --steps 3 --camera 24 --out "$out/$task/look"
   test -s "$out/$task/look_obs.ply" && test -s "$out/$task/look_obs.png"
 done
-echo "-- demonstrations: the scripted solver acts the first steps"
-OMP_NUM_THREADS=1 "$bin/train" --task push --steps 150 --warmup 100 --demos 120 --demo-noise 0.1 --demo-share 0.5 --eval-every 0 \
-  --eval-episodes 1 --camera 24 --out "$out/push-demos" --quiet | tee "$out/demos.log"
+echo "-- demonstrations: the scripted solver acts the first steps; fingertip-velocity control"
+OMP_NUM_THREADS=1 "$bin/train" --task push --control tip --steps 150 --warmup 100 --demos 120 --demo-noise 0.1 \
+  --demo-share 0.5 --eval-every 0 --eval-episodes 1 --camera 24 --out "$out/push-demos" --quiet | tee "$out/demos.log"
+grep -q "(tip_velocity control)" "$out/demos.log"
 grep -q "120 solver steps (noise 0.1, share 0.5)" "$out/demos.log"
 grep -q "^final: 150 steps, 25 updates" "$out/demos.log"
+OMP_NUM_THREADS=1 "$bin/evaluate" --geometry held_out --episodes 1 "$out/push-demos"
 echo "-- resume"
 OMP_NUM_THREADS=1 "$bin/train" --task reach --steps 300 --warmup 120 --eval-every 0 --eval-episodes 2 --camera 24 \
   --out "$out/reach" --resume --quiet | tee "$out/resume.log"
