@@ -89,17 +89,26 @@ struct PushTaskT {
     const Eigen::Vector3d aim = Shaping == PushShaping::behind ? behind_point() : box_centre();
     return -0.5 * (s.arm.tip() - aim).norm() / 0.1 - progress(s) / 0.1;
   }
+  // the unit direction of the push in the floor plane: from the box's centre b toward the goal (+x when they meet)
+  Eigen::Vector2d push_direction(const Eigen::Vector3d& b) const {
+    const Eigen::Vector2d d(goal.x() - b.x(), goal.y() - b.y());
+    return d.norm() > 1e-9 ? Eigen::Vector2d(d.normalized()) : Eigen::Vector2d(1, 0);
+  }
+  // how far the box's footprint reaches from its centre at most (half its diagonal), and the heights of the
+  // solver's push (the box's mid-height, above the floor) and of its passage over the box
+  double footprint_reach() const { return 0.5 * std::hypot(size.x(), size.y()); }
+  double push_height() const { return std::max(kTipRadius + 0.004, 0.5 * size.z()); }
+  double clearance_height() const { return size.z() + kTipRadius + 0.05; }
   // the length of a path from the fingertip to the push's start that does not cross the box: straight when the
   // fingertip is on the push side of the box's footprint (behind its far edge, seen from the goal), else to the
   // point above the push's start at the solver's clearance height, then down
   double path_to_push(const Eigen::Vector3d& tip) const {
     const Eigen::Vector3d b = box_centre(), q = behind_point();
-    Eigen::Vector2d d(goal.x() - b.x(), goal.y() - b.y());
-    d = d.norm() > 1e-9 ? Eigen::Vector2d(d.normalized()) : Eigen::Vector2d(1, 0);
+    const Eigen::Vector2d d = push_direction(b);
     const double along = Eigen::Vector2d(tip.x() - b.x(), tip.y() - b.y()).dot(d);
-    const double reach = 0.5 * std::hypot(size.x(), size.y());
+    const double reach = footprint_reach();
     if (along <= -(reach + kTipRadius)) return (tip - q).norm();
-    const double high = size.z() + kTipRadius + 0.05;
+    const double high = clearance_height();
     const Eigen::Vector3d over(q.x(), q.y(), std::max(high, q.z()));
     return (tip - over).norm() + (over.z() - q.z());
   }
@@ -107,10 +116,9 @@ struct PushTaskT {
   // footprint by the fingertip's radius and 1.5 cm, at the box's mid-height (the solver's push point)
   Eigen::Vector3d behind_point() const {
     const Eigen::Vector3d b = box_centre();
-    Eigen::Vector2d d(goal.x() - b.x(), goal.y() - b.y());
-    d = d.norm() > 1e-9 ? Eigen::Vector2d(d.normalized()) : Eigen::Vector2d(1, 0);
-    const double standoff = 0.5 * std::hypot(size.x(), size.y()) + kTipRadius + 0.015;
-    return {b.x() - standoff * d.x(), b.y() - standoff * d.y(), std::max(kTipRadius + 0.004, 0.5 * size.z())};
+    const Eigen::Vector2d d = push_direction(b);
+    const double standoff = footprint_reach() + kTipRadius + 0.015;
+    return {b.x() - standoff * d.x(), b.y() - standoff * d.y(), push_height()};
   }
   void target_points(const Stage&, std::vector<Eigen::Vector3d>& out, int n) const {
     disc_points(out, {goal.x(), goal.y(), 0.005}, 0.05, n);
@@ -118,14 +126,12 @@ struct PushTaskT {
 
   Action solve(const Stage& s) {
     const Eigen::Vector3d tip = s.arm.tip(), b = box_centre();
-    Eigen::Vector2d d(goal.x() - b.x(), goal.y() - b.y());
-    d = d.norm() > 1e-9 ? Eigen::Vector2d(d.normalized()) : Eigen::Vector2d(1, 0);
+    const Eigen::Vector2d d = push_direction(b);
     const Eigen::Vector2d rel(tip.x() - b.x(), tip.y() - b.y());
     const double along = rel.dot(d), across = d.x() * rel.y() - d.y() * rel.x();
-    // the box's footprint reaches at most half its diagonal from the centre
-    const double reach = 0.5 * std::hypot(size.x(), size.y());
+    const double reach = footprint_reach();
     const double standoff = reach + kTipRadius + 0.015;
-    const double low = std::max(kTipRadius + 0.004, 0.5 * size.z()), high = size.z() + kTipRadius + 0.05;
+    const double low = push_height(), high = clearance_height();
     const Eigen::Vector2d behind = Eigen::Vector2d(b.x(), b.y()) - standoff * d;
     TipGoal g;
     g.pitch = M_PI;  // the hand pointing down
