@@ -7,7 +7,9 @@
 # geometries (examples/evaluate, EVAL_EPISODES episodes per run, default 50, each run on episodes of its own) and
 # tools/summarize_runs.py tabulates the runs and draws the curves (mean over runs, 95 % band).
 # Usage: scripts/learn_dart.sh TASK [ENCODER...] (default encoders: pprl), with SEEDS="0 1 2" and STEPS=N (default:
-# the task's budget) in the environment. Needs scripts/setup.sh --with-dart.
+# the task's budget) in the environment; TRAIN_ARGS="..." adds arguments to every train command (e.g.
+# "--demos 3000 --demo-share 0.5"), and RUNS=DIR puts the runs in DIR instead of runs/<task>. Needs
+# scripts/setup.sh --with-dart.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 task=${1:?usage: scripts/learn_dart.sh TASK [ENCODER...]}
@@ -21,6 +23,9 @@ bin=$build/examples/dart
 seeds=${SEEDS:-0 1 2}
 steps_arg=()
 [ -z "${STEPS:-}" ] || steps_arg=(--steps "$STEPS")
+read -r -a extra_args <<< "${TRAIN_ARGS:-}"
+steps_arg+=("${extra_args[@]}")
+dir=${RUNS:-runs/$task}
 # seed by seed, every encoder of a seed before the next seed: a queue stopped early leaves whole comparisons
 jobs=()
 for seed in $seeds; do
@@ -30,7 +35,7 @@ for seed in $seeds; do
 done
 run_one() {
   local enc=${1%%:*} seed=${1##*:}
-  local out=runs/$task/${enc}_s${seed}
+  local out=$dir/${enc}_s${seed}
   if [ -f "$out/log.txt" ] && grep -q "^final:" "$out/log.txt"; then
     echo "== $out: done"
     return
@@ -43,18 +48,18 @@ run_one() {
   echo "== $out: $(grep '^final:' "$out/log.txt")"
 }
 export -f run_one
-export task bin
+export task bin dir
 export STEPS_ARG="${steps_arg[*]:-}"
 printf '%s\n' "${jobs[@]}" | xargs -P "${PPRL_PARALLEL:-2}" -I{} bash -c 'steps_arg=($STEPS_ARG); run_one "$@"' _ {}
 echo "== evaluation of every run's final policy, training and held-out geometries"
 for enc in "${encoders[@]}"; do
   runs=()
-  for seed in $seeds; do runs+=("runs/$task/${enc}_s${seed}"); done
+  for seed in $seeds; do runs+=("$dir/${enc}_s${seed}"); done
   for geo in train held_out; do
     OMP_NUM_THREADS=1 "$bin/evaluate" --geometry "$geo" --episodes "${EVAL_EPISODES:-50}" \
-      --csv "runs/$task/${enc}_eval_${geo}.csv" "${runs[@]}" | tee "runs/$task/${enc}_eval_${geo}.txt"
+      --csv "$dir/${enc}_eval_${geo}.csv" "${runs[@]}" | tee "$dir/${enc}_eval_${geo}.txt"
   done
 done
 echo "== curves: the mean over runs with its 95 % interval as a band (tools/summarize_runs.py)"
-/usr/bin/python3 tools/summarize_runs.py "runs/$task" --metric success --svg "runs/$task/curves.svg" \
-  | tee "runs/$task/summary.md"
+/usr/bin/python3 tools/summarize_runs.py "$dir" --metric success --svg "$dir/curves.svg" \
+  | tee "$dir/summary.md"
