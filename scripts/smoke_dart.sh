@@ -26,7 +26,8 @@ OMP_NUM_THREADS=1 "$bin/train" --task push --control tip --steps 150 --warmup 10
 grep -q "(tip_velocity control)" "$out/demos.log"
 grep -q "120 solver steps (noise 0.1, share 0.5)" "$out/demos.log"
 grep -q "^final: 150 steps, 25 updates" "$out/demos.log"
-OMP_NUM_THREADS=1 "$bin/evaluate" --geometry held_out --episodes 1 "$out/push-demos"
+OMP_NUM_THREADS=1 "$bin/evaluate" --geometry held_out --episodes 1 "$out/push-demos" | tee "$out/demos-eval.txt"
+grep -q "^push (tip_velocity control), held-out geometries" "$out/demos-eval.txt"  # the control from the metadata
 echo "-- resume"
 OMP_NUM_THREADS=1 "$bin/train" --task reach --steps 300 --warmup 120 --eval-every 0 --eval-episodes 2 --camera 24 \
   --out "$out/reach" --resume --quiet | tee "$out/resume.log"

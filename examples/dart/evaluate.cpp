@@ -95,12 +95,14 @@ int main(int argc, char** argv) try {
 
   std::vector<RunResult> results;
   std::string task;
+  Control control = Control::joint_velocity;
   std::set<std::uint64_t> starts;
   if (baseline) {
     require(dirs.empty(), "--policy ", policy, " takes no run directories (it needs no training)");
     require(!env.task.empty(), "--policy ", policy, " needs --task");
     const EnvOptions opt = env.options();
     task = task_name(opt.task);
+    control = opt.control;
     for (int r = 0; r < baseline_runs; ++r) {
       const std::uint64_t run_seed = first_seed + static_cast<std::uint64_t>(r);
       const std::uint64_t base = evaluation_seed(run_seed, stream);
@@ -121,8 +123,13 @@ int main(int argc, char** argv) try {
     for (const auto& dir : dirs) {
       const auto run = cli::RunSettings::read(dir);
       const EnvOptions opt = run.env_options(geometry);
-      if (task.empty()) task = task_name(opt.task);
+      if (task.empty()) {
+        task = task_name(opt.task);
+        control = opt.control;
+      }
       require(task_name(opt.task) == task, dir.string(), " is a run of ", task_name(opt.task), ", not ", task);
+      require(opt.control == control, dir.string(), " is a run with ", control_name(opt.control), " control, not ",
+              control_name(control));
       const std::uint64_t run_seed = run.seed;
       const std::uint64_t base = evaluation_seed(run_seed, stream);
       auto res = with_encoder(run.encoder, [&](auto type, auto) {
@@ -152,9 +159,11 @@ int main(int argc, char** argv) try {
     run_return.push_back(e.ret.mean);
   }
   const auto s = summarize_runs(run_success), ret = summarize_runs(run_return);
-  std::printf("%s, %s geometries, %s policy, %zu runs x %d %s episodes (%zu distinct start states): success over "
+  const std::string control_text =
+      control == Control::joint_velocity ? "" : std::string(" (") + control_name(control) + " control)";
+  std::printf("%s%s, %s geometries, %s policy, %zu runs x %d %s episodes (%zu distinct start states): success over "
               "runs %.1f%% [95%% stratified bootstrap over runs %.1f, %.1f]",
-              task.c_str(), geometry == Geometry::train ? "training" : "held-out", policy.c_str(), results.size(),
+              task.c_str(), control_text.c_str(), geometry == Geometry::train ? "training" : "held-out", policy.c_str(), results.size(),
               episodes, stochastic || policy == "random" ? "stochastic" : "deterministic", starts.size(),
               100 * s.mean.mean, 100 * s.mean.low, 100 * s.mean.high);
   if (s.iqm)
