@@ -33,6 +33,27 @@ OMP_NUM_THREADS=1 "$bin/train" --task reach --steps 300 --warmup 120 --eval-ever
   --out "$out/reach" --resume --quiet | tee "$out/resume.log"
 grep -q "resumed from" "$out/resume.log"
 grep -q "^final: 300 steps" "$out/resume.log"
+echo "-- learn_dart.sh in pieces: a stopped run resumes from its checkpoint, two queues share the folder"
+grid=$out/grid
+mkdir -p "$grid/pointnet_s0"
+# a piece stopped after its checkpoint at step 120: its log has no final line
+OMP_NUM_THREADS=1 "$bin/train" --task reach --encoder pointnet --seed 0 --steps 120 --warmup 60 --eval-every 60 \
+  --eval-episodes 1 --camera 24 --checkpoint-every 60 --out "$grid/pointnet_s0" --quiet > "$grid/pointnet_s0/log.txt"
+sed -i '/^final:/d' "$grid/pointnet_s0/log.txt"
+queue() {
+  RUNS=$grid SEEDS="0 1" STEPS=240 EVAL_EVERY=60 CURVE_EPISODES=1 EVAL_EPISODES=1 PPRL_BIN=$bin PPRL_PARALLEL=1 \
+    TRAIN_ARGS="--warmup 60 --camera 24 --checkpoint-every 60" bash scripts/learn_dart.sh reach pointnet
+}
+queue > "$out/queue1.log" 2>&1 &
+queue > "$out/queue2.log" 2>&1
+wait $!
+cat "$out/queue1.log" "$out/queue2.log"
+grep -q "pointnet_s0: resumed" "$out/queue1.log" "$out/queue2.log"
+grep -q "^resumed from .* at 120 steps" "$grid/pointnet_s0/log.txt"
+for s in 0 1; do grep -q "^final: 240 steps" "$grid/pointnet_s$s/log.txt"; done
+# each evaluation step once in the resumed run's log, and both runs evaluated by the queue that finished last
+test "$(cut -d, -f1 "$grid/pointnet_s0/eval.csv" | tail -n +2 | tr '\n' ' ')" = "60 120 180 240 "
+test "$(wc -l < "$grid/pointnet_eval_held_out.csv")" = 3
 echo "-- bad values name their option"
 for prog in train evaluate look; do
   if "$bin/$prog" --camera x > "$out/bad.txt" 2>&1; then exit 1; fi

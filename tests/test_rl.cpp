@@ -738,14 +738,40 @@ TEST_CASE("Trainer: an added observer sees every update, step and evaluation; th
                        IoError);
   // a resumed run appends to its logs (the header once), but not to a file of other columns
   trainer.save_state(dir / "state.safetensors");
+  // the state keeps the run's seconds of training: the resumed run's rows count on from them
+  const double saved_seconds = io::SafeTensors::load(dir / "state.safetensors").get<double>("trainer.wall_seconds")[0];
+  CHECK(saved_seconds >= read_csv_columns<EvalRow>(dir / "eval.csv", {"wall_seconds"})[0][2]);
+  TrainerConfig more = tc;
+  more.total_steps = 400;
   {
-    TrainerConfig more = tc;
-    more.total_steps = 400;
     T resumed(more, sac, venv, replay, [] { return Pendulum(); });
     resumed.load_state(dir / "state.safetensors");
     resumed.run();
-    const auto again = read_csv_columns<EvalRow>(dir / "eval.csv", {"env_steps"});
+    const auto again = read_csv_columns<EvalRow>(dir / "eval.csv", {"env_steps", "wall_seconds"});
     CHECK(again[0] == std::vector<double>{100, 200, 300, 400});
+    CHECK(again[1][3] >= saved_seconds);
+  }
+  {
+    // a piece that went on past its checkpoint (to 400) and was stopped: resumed from the checkpoint (300), the
+    // run drops the logs' rows past 300 before it writes those steps again, so that each step has one row
+    T resumed(more, sac, venv, replay, [] { return Pendulum(); });
+    resumed.load_state(dir / "state.safetensors");
+    resumed.run();
+    CHECK(read_csv_columns<EvalRow>(dir / "eval.csv", {"env_steps"})[0] == std::vector<double>{100, 200, 300, 400});
+    CHECK(read_csv_columns<LossRow>(dir / "losses.csv", {"env_steps"})[0] ==
+          std::vector<double>{50, 100, 150, 200, 250, 300, 350, 400});
+  }
+  {
+    // a row whose step cannot be read is refused, naming the file's line, and the file stays as it was
+    std::ofstream bad(dir / "losses.csv", std::ios::app);
+    bad << "x50,1,2\n";
+  }
+  const auto size_before = std::filesystem::file_size(dir / "losses.csv");
+  {
+    T resumed(more, sac, venv, replay, [] { return Pendulum(); });
+    resumed.load_state(dir / "state.safetensors");
+    CHECK_THROWS_WITH_AS(resumed.run(), doctest::Contains("losses.csv line 10 starts with 'x50'"), IoError);
+    CHECK(std::filesystem::file_size(dir / "losses.csv") == size_before);
   }
   {
     std::ofstream other(dir / "eval.csv");

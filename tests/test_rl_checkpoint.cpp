@@ -647,12 +647,20 @@ void flip(const fs::path& p, std::size_t offset, std::size_t n) {
   for (std::size_t i = 0; i < n; ++i) bytes[offset + i] = static_cast<std::uint8_t>(~bytes[offset + i]);
   write_bytes(p, bytes);
 }
+// A saved training state's bytes with its seconds of training (a wall-clock, which two equal runs do not share)
+// set to 0.
+std::vector<std::uint8_t> bytes_without_clock(const fs::path& p) {
+  auto b = read_bytes(p);
+  const double zero = 0.0;
+  std::memcpy(b.data() + data_range(p, "trainer.wall_seconds").first, &zero, sizeof zero);
+  return b;
+}
 // Everything a training state holds, as the bytes of a save (agent, optimisers, generators, replay, environments
-// and counters): equal snapshots mean an unchanged trainer.
+// and counters; the seconds of training set to 0): equal snapshots mean an unchanged trainer.
 template <class Run>
 std::vector<std::uint8_t> snapshot(Run& run, const fs::path& p) {
   run.trainer.save_state(p);
-  auto b = read_bytes(p);
+  auto b = bytes_without_clock(p);
   fs::remove(p);
   return b;
 }
@@ -797,7 +805,13 @@ TEST_CASE("checkpoint: a damaged training state is refused naming the tensor, an
                     keep("envs.0.camera_offset", double{}, std::vector<std::int64_t>{4}, std::vector<double>(4, 0.0));
                   });
   });
-  CHECK(refused == 35);
+  refuse("a negative time of training", "'trainer.wall_seconds' is -1", [&](const fs::path& p) {
+    poke<double>(p, "trainer.wall_seconds", 0, -1.0);
+  });
+  refuse("a non-finite time of training", "'trainer.wall_seconds' is nan", [&](const fs::path& p) {
+    poke<double>(p, "trainer.wall_seconds", 0, nan);
+  });
+  CHECK(refused == 37);
 
   // the refused files changed nothing: the target trains on exactly as its twin
   target.trainer.config.total_steps = twin.trainer.config.total_steps = 140;
@@ -808,7 +822,7 @@ TEST_CASE("checkpoint: a damaged training state is refused naming the tensor, an
 
   // and the valid state still loads (saving it again gives the same bytes) and resumes as the original
   target.trainer.load_state(good);
-  CHECK(snapshot(target, snap) == read_bytes(good));
+  CHECK(snapshot(target, snap) == bytes_without_clock(good));
   target.trainer.config.total_steps = source.trainer.config.total_steps = 440;
   target.trainer.run();
   source.trainer.run();

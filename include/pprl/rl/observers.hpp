@@ -15,12 +15,15 @@
 // ranks wait in the next collective.
 #include <unistd.h>
 
+#include <charconv>
 #include <chrono>
 #include <cmath>
 #include <cstdio>
 #include <filesystem>
+#include <cstdint>
 #include <fstream>
 #include <string>
+#include <system_error>
 
 #include "pprl/rl/distributed.hpp"
 #include "pprl/rl/evaluation.hpp"
@@ -74,14 +77,15 @@ struct UpdateMeans {
 };
 
 /// Writes TrainerConfig::eval_csv (a row per evaluation) and loss_csv (a row per log_every steps) on rank 0; a
-/// resumed run appends to the files it finds.
+/// resumed run appends to the files it finds, after dropping their rows past the step it resumed at (the rows of
+/// a piece that went on after its last checkpoint and was stopped: the resumed run writes those steps again).
 template <class TrainerT>
 class CsvLog : public TrainingObserver<TrainerT> {
  public:
   void on_start(TrainerT& t) override {
     if (!t.leader()) return;
-    open(eval_, t.config.eval_csv, csv_header<EvalRow>(), t.resumed());
-    open(loss_, t.config.loss_csv, csv_header<LossRow>(), t.resumed());
+    open(eval_, t.config.eval_csv, csv_header<EvalRow>(), t.resumed(), t.env_steps);
+    open(loss_, t.config.loss_csv, csv_header<LossRow>(), t.resumed(), t.env_steps);
   }
   void on_update(TrainerT&, const UpdateInfo& u) override { means_.add(u); }
   void on_step(TrainerT& t, std::int64_t before) override {
@@ -98,7 +102,7 @@ class CsvLog : public TrainingObserver<TrainerT> {
   }
   void on_evaluation(TrainerT& t, const EvalResult& res) override {
     if (!eval_.is_open()) return;
-    const EvalRow row{t.env_steps,       t.agent.updates, t.elapsed(),     res.ret.mean,
+    const EvalRow row{t.env_steps,       t.agent.updates, t.training_seconds(), res.ret.mean,
                       res.ret.low,       res.ret.high,    res.success.mean, static_cast<std::int64_t>(res.returns.size()),
                       res.success.low,   res.success.high};
     eval_ << csv_line(row);
@@ -106,7 +110,8 @@ class CsvLog : public TrainingObserver<TrainerT> {
   }
 
  private:
-  static void open(std::ofstream& f, const std::string& path, const std::string& header, bool resumed) {
+  static void open(std::ofstream& f, const std::string& path, const std::string& header, bool resumed,
+                   std::int64_t resumed_at) {
     if (path.empty() || f.is_open()) return;
     // (an empty file: a run stopped before the header was written)
     const bool fresh = !resumed || !std::filesystem::exists(path) || std::filesystem::file_size(path) == 0;
@@ -117,10 +122,44 @@ class CsvLog : public TrainingObserver<TrainerT> {
       require<IoError>(first + '\n' == header, "Trainer: ", path, " has the header '", first, "', not this log's ('",
                        header.substr(0, header.size() - 1), "'): the resumed run would append rows of other columns "
                        "(move the file away, or log to another file)");
+      drop_rows_after(in, path, header, resumed_at);
     }
     f.open(path, std::ios::out | (resumed ? std::ios::app : std::ios::trunc));
     require<IoError>(f.good(), "Trainer: cannot write ", path);
     if (fresh) f << header << std::flush;  // readers find the header before the first row
+  }
+  // keeps the rows (after the header, already read from `in`) whose first column, the step, is at most `step`; the
+  // file is rewritten (a new file, then renamed over it) only when a row goes, and a row whose step cannot be
+  // read stops it with the line's number
+  static void drop_rows_after(std::ifstream& in, const std::string& path, const std::string& header, std::int64_t step) {
+    std::string kept = header, line;
+    bool dropped = false;
+    for (std::size_t n = 2; std::getline(in, line); ++n) {
+      if (line.empty()) continue;
+      const auto comma = line.find(',');
+      std::int64_t at = 0;
+      const char* end = line.data() + (comma == std::string::npos ? line.size() : comma);
+      const auto [p, ec] = std::from_chars(line.data(), end, at);
+      require<IoError>(ec == std::errc{} && p == end, "Trainer: ", path, " line ", n, " starts with '",
+                       line.substr(0, comma), "', not a step number (the first column): the resumed run cannot tell "
+                       "which rows are past its checkpoint");
+      if (at > step) {
+        dropped = true;
+        continue;
+      }
+      kept += line + '\n';
+    }
+    in.close();
+    if (!dropped) return;
+    auto fresh = std::filesystem::path(path);
+    fresh += ".new";
+    {
+      std::ofstream out(fresh, std::ios::out | std::ios::trunc);
+      out << kept;
+      out.close();
+      require<IoError>(out.good(), "Trainer: cannot write ", fresh.string());
+    }
+    std::filesystem::rename(fresh, path);
   }
   std::ofstream eval_, loss_;
   UpdateMeans means_;

@@ -107,6 +107,14 @@ class Trainer {
             config.demo_steps, " but no demonstrator is set (Trainer::set_demonstrator)");
     start_ = Clock::now();
     steps_at_start_ = env_steps;
+    running_ = true;
+    struct Stop {  // (however run() ends) this call's seconds join the run's
+      Trainer& t;
+      ~Stop() {
+        t.seconds_before_ += t.elapsed();
+        t.running_ = false;
+      }
+    } stop{*this};
     if (!started_) {
       // a fresh run, or a resumed one whose environments could not be restored: they start new episodes
       // (seeded past the ones already run)
@@ -138,7 +146,9 @@ class Trainer {
   /// For observers: whether this process is rank 0 or alone (it logs and writes the policy), the ranks (null:
   /// alone), whether the state was loaded from a checkpoint, the step of the last evaluation (-1: none yet),
   /// the episodes finished, the mean return and success of the last 20 finished episodes (NaN before the
-  /// first), and the seconds and steps per second of this run() call.
+  /// first), the seconds and steps per second of this run() call, and the run's seconds of training since step 0
+  /// (over every run() call, and over the pieces of a resumed run: a training state keeps them; eval.csv's
+  /// wall_seconds column).
   Collective* world() const { return world_; }
   bool resumed() const { return resumed_; }
   std::int64_t evaluated_at() const { return last_eval_step_; }
@@ -153,6 +163,7 @@ class Trainer {
     return {r / static_cast<double>(recent_.size()), s / static_cast<double>(recent_.size())};
   }
   double elapsed() const { return std::chrono::duration<double>(Clock::now() - start_).count(); }
+  double training_seconds() const { return seconds_before_ + (running_ ? elapsed() : 0.0); }
   double steps_per_second() const {
     const double t = elapsed();
     return t > 0 ? static_cast<double>(env_steps - steps_at_start_) / t : 0.0;
@@ -402,6 +413,7 @@ class Trainer {
     ar.add_copy<std::int64_t>("trainer.episodes", {episodes_});
     ar.add_copy<std::int64_t>("trainer.started", {started_ ? 1 : 0});
     ar.add_copy<double>("trainer.debt", {debt_});
+    ar.add_copy<double>("trainer.wall_seconds", {training_seconds()});
     ar.add_rng("trainer.act_rng", act_rng_);
     ar.add_copy<std::int64_t>("trainer.demo_transitions", {demo_first_, demo_end_});
     ar.save(path, {{"pprl", "training_state"}, {"env_steps", std::to_string(env_steps)},
@@ -491,7 +503,7 @@ class Trainer {
   void load_from(const io::SafeTensors& agent_st, const io::SafeTensors& st, bool over_ranks = false) {
     const std::string& src = st.source();
     std::array<std::int64_t, 3> c{};
-    double debt = 0;
+    double debt = 0, seconds = 0;
     Rng act;
     std::array<std::int64_t, 2> demo{0, 0};
     bool with_replay = false;
@@ -506,6 +518,12 @@ class Trainer {
       require<IoError>(debt >= 0.0 && debt < 1.0, src, ": tensor 'trainer.debt' is ", debt,
                        ", outside [0, 1) (the fraction of an update carried over)");
       act = detail::read_rng(st, "trainer.act_rng");
+      if (st.contains("trainer.wall_seconds")) {  // (files before it: the resumed run's seconds count from 0)
+        detail::require_tensor_of<double>(st, "trainer.wall_seconds", 1);
+        seconds = st.get<double>("trainer.wall_seconds")[0];
+        require<IoError>(std::isfinite(seconds) && seconds >= 0.0, src, ": tensor 'trainer.wall_seconds' is ", seconds,
+                         ", not a number of seconds");
+      }
       if (st.contains("trainer.demo_transitions")) {  // (files before demonstrations: none)
         detail::require_tensor_of<std::int64_t>(st, "trainer.demo_transitions", 2);
         const auto d = st.get<std::int64_t>("trainer.demo_transitions");
@@ -556,6 +574,7 @@ class Trainer {
     env_steps = c[0];
     episodes_ = c[1];
     debt_ = debt;
+    seconds_before_ = seconds;
     demo_first_ = demo[0];
     demo_end_ = demo[1];
     act_rng_ = act;
@@ -618,6 +637,8 @@ class Trainer {
   std::deque<typename VectorEnv<Env>::Episode> recent_;
   std::int64_t episodes_ = 0, last_eval_step_ = -1, steps_at_start_ = 0;
   double debt_ = 0.0;
+  double seconds_before_ = 0.0;  // training seconds of the run() calls before this one (and of earlier pieces)
+  bool running_ = false;
   bool started_ = false, resumed_ = false, replay_started_ = false;
   Clock::time_point start_{};
   TimeBreakdown timing_;
