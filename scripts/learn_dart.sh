@@ -1,7 +1,7 @@
 #!/usr/bin/env bash
 # The learning runs behind bench/RESULTS.md's DART figures: SAC with a point-cloud encoder on a DART task,
-# over seeds, one core per run, PPRL_PARALLEL runs at a time (default 2). A run whose eval.csv already reaches
-# its budget is skipped, so the script can be restarted. Results go to runs/<task>/<encoder>_s<seed>/ (eval.csv,
+# over seeds, one core per run, PPRL_PARALLEL runs at a time (default 2). A run whose log has train's final line
+# is skipped, so the script can be restarted. Results go to runs/<task>/<encoder>_s<seed>/ (eval.csv,
 # losses.csv, curve.svg, checkpoints, log.txt), with an evaluation every EVAL_EVERY steps (default 1,000) of
 # CURVE_EPISODES episodes (default 10); then each run's policy is evaluated on the training and held-out
 # geometries (examples/evaluate, EVAL_EPISODES episodes per run, default 50, each run on episodes of its own) and
@@ -44,10 +44,11 @@ for seed in $seeds; do
     jobs+=("$enc:$seed")
   done
 done
+finished() { grep -qs "^final:" "$1/log.txt"; }  # a run's log ends with train's final line
 run_one() {
   local enc=${1%%:*} seed=${1##*:}
   local out=$dir/${enc}_s${seed}
-  if [ -f "$out/log.txt" ] && grep -q "^final:" "$out/log.txt"; then
+  if finished "$out"; then
     echo "== $out: done"
     return
   fi
@@ -73,13 +74,13 @@ run_one() {
     --eval-every "${EVAL_EVERY:-1000}" --eval-episodes "${CURVE_EPISODES:-10}" --quiet "${resume[@]}" >> "$out/log.txt" 2>&1 || { echo "== $out: FAILED (see $out/log.txt)"; return 1; }
   echo "== $out: $(grep '^final:' "$out/log.txt")"
 }
-export -f run_one
+export -f finished run_one
 export task bin dir
 export STEPS_ARG="${steps_arg[*]:-}"
 printf '%s\n' "${jobs[@]}" | xargs -P "${PPRL_PARALLEL:-2}" -I{} bash -c 'steps_arg=($STEPS_ARG); run_one "$@"' _ {}
 for seed in $seeds; do
   for enc in "${encoders[@]}"; do
-    if ! grep -qs "^final:" "$dir/${enc}_s${seed}/log.txt"; then
+    if ! finished "$dir/${enc}_s${seed}"; then
       echo "== $dir/${enc}_s${seed} has not finished (another queue may be running it): no evaluation yet"
       exit 0
     fi

@@ -24,7 +24,9 @@
 #include <fstream>
 #include <string>
 #include <system_error>
+#include <vector>
 
+#include "pprl/io/safetensors.hpp"
 #include "pprl/rl/distributed.hpp"
 #include "pprl/rl/evaluation.hpp"
 #include "pprl/rl/logs.hpp"
@@ -129,7 +131,7 @@ class CsvLog : public TrainingObserver<TrainerT> {
     if (fresh) f << header << std::flush;  // readers find the header before the first row
   }
   // keeps the rows (after the header, already read from `in`) whose first column, the step, is at most `step`; the
-  // file is rewritten (a new file, then renamed over it) only when a row goes, and a row whose step cannot be
+  // file is rewritten (atomically, io::write_file_atomic) only when a row goes, and a row whose step cannot be
   // read stops it with the line's number
   static void drop_rows_after(std::ifstream& in, const std::string& path, const std::string& header, std::int64_t step) {
     std::string kept = header, line;
@@ -150,16 +152,7 @@ class CsvLog : public TrainingObserver<TrainerT> {
       kept += line + '\n';
     }
     in.close();
-    if (!dropped) return;
-    auto fresh = std::filesystem::path(path);
-    fresh += ".new";
-    {
-      std::ofstream out(fresh, std::ios::out | std::ios::trunc);
-      out << kept;
-      out.close();
-      require<IoError>(out.good(), "Trainer: cannot write ", fresh.string());
-    }
-    std::filesystem::rename(fresh, path);
+    if (dropped) io::write_file_atomic(path, std::vector<std::uint8_t>(kept.begin(), kept.end()));
   }
   std::ofstream eval_, loss_;
   UpdateMeans means_;
