@@ -32,7 +32,7 @@ echo "-- resume"
 OMP_NUM_THREADS=1 "$bin/train" --task reach --steps 300 --warmup 120 --eval-every 0 --eval-episodes 2 --camera 24 \
   --out "$out/reach" --resume --quiet | tee "$out/resume.log"
 grep -q "resumed from" "$out/resume.log"
-grep -q "^final: 300 steps" "$out/resume.log"
+grep -q "^final: 300 steps, .* over its pieces (this one: " "$out/resume.log"  # the seconds of all pieces, and this one's
 echo "-- learn_dart.sh in pieces: a stopped run resumes from its checkpoint, two queues share the folder"
 grid=$out/grid
 mkdir -p "$grid/pointnet_s0"

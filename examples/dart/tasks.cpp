@@ -347,13 +347,33 @@ double Arm::hand_pitch() const {
 
 // ---- the solvers' inverse kinematics -----------------------------------------------------------------------------
 
+namespace {
+using JointVector = Eigen::Matrix<double, kJoints, 1>;
+
+// Joint velocities dq with A dq = b in the damped least-squares sense: A^T (A A^T + lambda^2 I)^-1 b, lambda 2 cm.
+// Both the solvers and the tip_velocity control go through it.
+template <int Rows>
+JointVector damped_least_squares(const Eigen::Matrix<double, Rows, kJoints>& a, const Eigen::Matrix<double, Rows, 1>& b) {
+  constexpr double damping = 0.02;
+  const Eigen::Matrix<double, Rows, Rows> aat =
+      a * a.transpose() + damping * damping * Eigen::Matrix<double, Rows, Rows>::Identity();
+  return a.transpose() * aat.ldlt().solve(b);
+}
+
+// dq scaled down as a whole (its direction kept) so that no joint exceeds kMaxSpeed.
+JointVector cap_joint_speed(JointVector dq) {
+  const double biggest = dq.cwiseAbs().maxCoeff();
+  if (biggest > kMaxSpeed) dq *= kMaxSpeed / biggest;
+  return dq;
+}
+}  // namespace
+
 Action tip_action(const Stage& stage, const TipGoal& g) {
   const double dt = stage.options.control_dt;
   Vector3d v = g.gain * (g.goal - stage.arm.tip()) / dt;
   if (v.norm() > g.max_speed) v *= g.max_speed / v.norm();
   const Eigen::Matrix<double, 3, kJoints> jp = stage.arm.tip_jacobian();
-  Eigen::Matrix<double, kJoints, 1> dq;
-  constexpr double damping = 0.02;  // m: the damped least squares' lambda
+  JointVector dq;
   if (g.pitch) {
     Eigen::Matrix<double, 4, kJoints> a;
     a.topRows<3>() = jp;
@@ -361,14 +381,11 @@ Action tip_action(const Stage& stage, const TipGoal& g) {
     Eigen::Vector4d b;
     b.head<3>() = v;
     b[3] = g.pitch_weight * g.gain * (*g.pitch - stage.arm.hand_pitch()) / dt;
-    const Eigen::Matrix4d aat = a * a.transpose() + damping * damping * Eigen::Matrix4d::Identity();
-    dq = a.transpose() * aat.ldlt().solve(b);
+    dq = damped_least_squares<4>(a, b);
   } else {
-    const Eigen::Matrix3d aat = jp * jp.transpose() + damping * damping * Eigen::Matrix3d::Identity();
-    dq = jp.transpose() * aat.ldlt().solve(v);
+    dq = damped_least_squares<3>(jp, v);
   }
-  const double biggest = dq.cwiseAbs().maxCoeff();
-  if (biggest > kMaxSpeed) dq *= kMaxSpeed / biggest;
+  dq = cap_joint_speed(dq);
   Action out{};
   for (int k = 0; k < kJoints; ++k)
     out[static_cast<std::size_t>(k)] = static_cast<float>(std::clamp(dq[k] / kMaxSpeed, -1.0, 1.0));
@@ -379,7 +396,6 @@ Action tip_action(const Stage& stage, const TipGoal& g) {
 
 namespace {
 using TipJacobian = Eigen::Matrix<double, 3, kJoints>;
-using JointVector = Eigen::Matrix<double, kJoints, 1>;
 static_assert(kJoints == 4, "the tip's null space is one direction for 4 joints and a 3-D fingertip");
 
 // The unit direction of the joint motions that leave the fingertip where it is: the generalised cross product
@@ -401,12 +417,7 @@ JointVector tip_null_direction(const TipJacobian& j) {
 // least-squares inverse, plus the null-space motion, scaled down together so that no joint exceeds kMaxSpeed.
 JointVector tip_command(const TipJacobian& j, std::span<const double> action) {
   const Vector3d v = Vector3d(action[0], action[1], action[2]) * kMaxTipSpeed;
-  constexpr double damping = 0.02;  // as the solvers' inverse kinematics
-  const Eigen::Matrix3d jjt = j * j.transpose() + damping * damping * Eigen::Matrix3d::Identity();
-  JointVector dq = j.transpose() * jjt.ldlt().solve(v) + tip_null_direction(j) * (action[3] * kMaxSpeed);
-  const double biggest = dq.cwiseAbs().maxCoeff();
-  if (biggest > kMaxSpeed) dq *= kMaxSpeed / biggest;
-  return dq;
+  return cap_joint_speed(damped_least_squares<3>(j, v) + tip_null_direction(j) * (action[3] * kMaxSpeed));
 }
 
 // The tip_velocity action that asks for joint velocities dq (rad/s): the fingertip's velocity J dq and the

@@ -220,10 +220,18 @@ int run(const Args& a, const EnvOptions& opt, MakeEnc&& make_encoder) {
                        std::string(task_name(opt.task)) + ", " + a.encoder + ", seed " + std::to_string(a.seed),
                        tc.loss_csv);
   const auto& e = *trainer.last_eval;
-  std::printf("final: %lld steps, %lld updates in %.0f s (%.1f steps/s); success rate %.0f%% [95%% Wilson %.0f, %.0f], "
+  // a resumed run: the seconds over all its pieces (as eval.csv's wall_seconds), and this piece's own
+  const double rate = static_cast<double>(trainer.env_steps - steps0) / secs;
+  char took[160];
+  if (steps0 > 0)
+    std::snprintf(took, sizeof took, "%.0f s over its pieces (this one: %lld steps in %.0f s, %.1f steps/s)",
+                  trainer.training_seconds(), static_cast<long long>(trainer.env_steps - steps0), secs, rate);
+  else
+    std::snprintf(took, sizeof took, "%.0f s (%.1f steps/s)", secs, rate);
+  std::printf("final: %lld steps, %lld updates in %s; success rate %.0f%% [95%% Wilson %.0f, %.0f], "
               "mean return %.1f [95%% bootstrap %.1f, %.1f] over %zu deterministic episodes; curve %s\n",
-              static_cast<long long>(trainer.env_steps), static_cast<long long>(sac.updates), secs,
-              static_cast<double>(trainer.env_steps - steps0) / secs, 100 * e.success.mean, 100 * e.success.low,
+              static_cast<long long>(trainer.env_steps), static_cast<long long>(sac.updates), took,
+              100 * e.success.mean, 100 * e.success.low,
               100 * e.success.high, e.ret.mean, e.ret.low, e.ret.high, e.returns.size(), svg.c_str());
   std::string timing = trainer.timing().table();
 #if defined(PPRL_HAVE_MPI)
