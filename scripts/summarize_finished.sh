@@ -22,11 +22,13 @@ for enc in "${encoders[@]}"; do
   runs=()
   for d in "$R/${enc}"_s*/; do d=${d%/}; if finished "$d"; then runs+=("$d"); fi; done
   [ ${#runs[@]} -gt 0 ] || continue
+  pids=()
   for geo in "${geometries[@]}"; do
     OMP_NUM_THREADS=1 "$bin/evaluate" --geometry "$geo" --episodes "${EVAL_EPISODES:-50}" \
       --csv "$R/${enc}_eval_$geo.csv" "${runs[@]}" > "$R/${enc}_eval_$geo.txt" &
+    pids+=($!)
   done
-  wait
+  for p in "${pids[@]}"; do wait "$p" || { echo "evaluate of $enc failed (see $R/${enc}_eval_*.txt)" >&2; exit 1; }; done
 done
 T=$(mktemp -d)
 trap 'rm -rf "$T"' EXIT
