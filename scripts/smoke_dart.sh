@@ -54,6 +54,26 @@ for s in 0 1; do grep -q "^final: 240 steps" "$grid/pointnet_s$s/log.txt"; done
 # each evaluation step once in the resumed run's log, and both runs evaluated by the queue that finished last
 test "$(cut -d, -f1 "$grid/pointnet_s0/eval.csv" | tail -n +2 | tr '\n' ' ')" = "60 120 180 240 "
 test "$(wc -l < "$grid/pointnet_eval_held_out.csv")" = 3
+echo "-- summarize_finished.sh: the finished runs' records outlive the runs folder"
+rec=$out/grid-record
+EVAL_EPISODES=1 GEOMETRIES=held_out PPRL_BIN=$bin bash scripts/summarize_finished.sh "$grid" "$rec" \
+  "$out/queue1.log" > "$out/record1.txt"
+test -s "$rec/pointnet_s0/policy.safetensors" && test -s "$rec/pointnet_s1-log.txt" && test -s "$rec/queue1.log"
+# evaluated one by one, the runs give what learn_dart.sh's evaluation of them together gave (the run's path aside)
+cut -d, -f2- "$grid/pointnet_eval_held_out.csv" > "$out/together.csv"
+cut -d, -f2- "$rec/pointnet_eval_held_out.csv" > "$out/one-by-one.csv"
+cmp "$out/together.csv" "$out/one-by-one.csv"
+# a later machine: seed 0 is gone with its folder, seed 1's policy was not kept; seed 2 is new
+rm -rf "$grid/pointnet_s0" "$grid/pointnet_s1" "$rec/pointnet_s1/policy.safetensors"
+mkdir -p "$grid/pointnet_s2"
+OMP_NUM_THREADS=1 "$bin/train" --task reach --encoder pointnet --seed 2 --steps 120 --warmup 60 --eval-every 60 \
+  --eval-episodes 1 --camera 24 --out "$grid/pointnet_s2" --quiet > "$grid/pointnet_s2/log.txt"
+EVAL_EPISODES=1 GEOMETRIES=held_out PPRL_BIN=$bin bash scripts/summarize_finished.sh "$grid" "$rec" > "$out/record2.txt"
+test "$(wc -l < "$rec/pointnet_eval_held_out.csv")" = 4
+head -n 3 "$rec/pointnet_eval_held_out.csv" | cut -d, -f2- | cmp - "$out/together.csv"
+if EVAL_EPISODES=1 GEOMETRIES=train PPRL_BIN=$bin bash scripts/summarize_finished.sh "$grid" "$rec" \
+  > "$out/record3.txt" 2>&1; then exit 1; fi
+grep -q "pointnet_s1 has neither a policy nor an evaluation on train" "$out/record3.txt"
 echo "-- bad values name their option"
 for prog in train evaluate look; do
   if "$bin/$prog" --camera x > "$out/bad.txt" 2>&1; then exit 1; fi
