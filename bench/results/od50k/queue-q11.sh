@@ -1,6 +1,6 @@
 #!/usr/bin/env bash
 # one queue of the 50,000-step OpenDrawer grid, from 2026-12-25 11:35 UTC (resumed in the next session): PPRL seeds 1 and 3
-cd /work/main
-C=(env RUNS=runs/od50k STEPS=50000 EVAL_EVERY=5000 CURVE_EPISODES=20 TRAIN_ARGS="--checkpoint-every 2500" PPRL_BIN=runs/bin-927da4a PPRL_PARALLEL=1)
+cd "$(dirname "$0")/../../.."
+C=(env RUNS=runs/od50k STEPS=50000 EVAL_EVERY=5000 CURVE_EPISODES=20 TRAIN_ARGS="--checkpoint-every 2500" PPRL_BIN="${PPRL_BIN:-runs/bin-927da4a}" PPRL_PARALLEL=1)
 "${C[@]}" SEEDS=1 bash scripts/learn_dart.sh open_drawer pprl
 "${C[@]}" SEEDS=3 bash scripts/learn_dart.sh open_drawer pprl
