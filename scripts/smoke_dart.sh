@@ -28,6 +28,12 @@ grep -q "120 solver steps (noise 0.1, share 0.5)" "$out/demos.log"
 grep -q "^final: 150 steps, 25 updates" "$out/demos.log"
 OMP_NUM_THREADS=1 "$bin/evaluate" --geometry held_out --episodes 1 "$out/push-demos" | tee "$out/demos-eval.txt"
 grep -q "^push (tip_velocity control), held-out geometries" "$out/demos-eval.txt"  # the control from the metadata
+echo "-- joint position targets, with demonstrations"
+OMP_NUM_THREADS=1 "$bin/train" --task reach --control position --steps 150 --warmup 100 --demos 60 \
+  --eval-every 0 --eval-episodes 1 --camera 24 --out "$out/reach-position" --quiet | tee "$out/position.log"
+grep -q "(joint_position control)" "$out/position.log"
+OMP_NUM_THREADS=1 "$bin/evaluate" --geometry held_out --episodes 1 "$out/reach-position" | tee "$out/position-eval.txt"
+grep -q "^reach (joint_position control), held-out geometries" "$out/position-eval.txt"
 echo "-- resume"
 OMP_NUM_THREADS=1 "$bin/train" --task reach --steps 300 --warmup 120 --eval-every 0 --eval-episodes 2 --camera 24 \
   --out "$out/reach" --resume --quiet | tee "$out/resume.log"

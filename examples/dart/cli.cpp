@@ -40,7 +40,7 @@ CLI::Option* EnvArgs::add_frame(CLI::App& app, const std::string& help) {
 
 CLI::Option* EnvArgs::add_control(CLI::App& app, const std::string& help) {
   return app.add_option("--control", control, help)
-      ->check(CLI::IsMember({"joint_velocity", "joint", "tip_velocity", "tip"}));
+      ->check(CLI::IsMember({"joint_velocity", "joint", "tip_velocity", "tip", "joint_position", "position"}));
 }
 
 CLI::Option* EnvArgs::add_geometry(CLI::App& app, const std::string& help) {

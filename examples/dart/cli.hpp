@@ -42,8 +42,9 @@ struct EnvArgs {
   CLI::Option* add_max_points(CLI::App& app, const std::string& help = "scene points kept (default: the task's)");
   /// --frame world|base|camera.
   CLI::Option* add_frame(CLI::App& app, const std::string& help = "world, base or camera");
-  /// --control joint_velocity|tip_velocity (or joint, tip).
-  CLI::Option* add_control(CLI::App& app, const std::string& help = "what an action commands: joint_velocity or tip_velocity");
+  /// --control joint_velocity|tip_velocity|joint_position (or joint, tip, position).
+  CLI::Option* add_control(CLI::App& app,
+                           const std::string& help = "what an action commands: joint_velocity, tip_velocity or joint_position");
   /// --geometry train|held_out (or held-out, heldout).
   CLI::Option* add_geometry(CLI::App& app, const std::string& help = "train or held_out");
 

@@ -85,7 +85,7 @@ int main(int argc, char** argv) try {
   env.add_camera(app, "a baseline's camera resolution");
   env.add_max_points(app, "a baseline's scene points (default: the task's)");
   env.add_frame(app, "a baseline's frame: world, base or camera");
-  env.add_control(app, "a baseline's control: joint_velocity or tip_velocity");
+  env.add_control(app, "a baseline's control: joint_velocity, tip_velocity or joint_position");
   if (const auto code = cli::parse(app, argc, argv)) return *code;
   const Geometry geometry = parse_geometry(env.geometry);
   const bool baseline = policy != "trained";

@@ -119,13 +119,16 @@ const char* frame_name(Frame f) {
 Control parse_control(std::string_view name) {
   if (name == "joint_velocity" || name == "joint") return Control::joint_velocity;
   if (name == "tip_velocity" || name == "tip") return Control::tip_velocity;
-  throw InvalidArgument(detail::cat("unknown control '", name, "' (known: joint_velocity, tip_velocity)"));
+  if (name == "joint_position" || name == "position") return Control::joint_position;
+  throw InvalidArgument(
+      detail::cat("unknown control '", name, "' (known: joint_velocity, tip_velocity, joint_position)"));
 }
 
 const char* control_name(Control c) {
   switch (c) {
     case Control::joint_velocity: return "joint_velocity";
     case Control::tip_velocity: return "tip_velocity";
+    case Control::joint_position: return "joint_position";
   }
   return "?";
 }
@@ -432,6 +435,26 @@ Action tip_action_of(const TipJacobian& j, const JointVector& dq) {
 }
 }  // namespace
 
+// ---- Control::joint_position -------------------------------------------------------------------------------------
+
+namespace {
+// The joint_position action that moves the joints as the joint-velocity action a would over one control step: the
+// target is where a would take them, pushed out by the servo's approach (it covers 1 - exp(-gain dt) of the
+// error in a step), inside the limits.
+Action position_action_of(const Arm& arm, const Action& a, double dt) {
+  const Eigen::VectorXd q = arm.skel->getPositions();
+  const double covered = 1.0 - std::exp(-kPositionGain * dt);
+  Action out{};
+  for (std::size_t k = 0; k < static_cast<std::size_t>(kJoints); ++k) {
+    const double lo = arm.lo[k], hi = arm.hi[k];
+    const double here = q[static_cast<Eigen::Index>(arm.dofs[k])];
+    const double target = std::clamp(here + static_cast<double>(a[k]) * kMaxSpeed * dt / covered, lo, hi);
+    out[k] = static_cast<float>(std::clamp(2.0 * (target - lo) / (hi - lo) - 1.0, -1.0, 1.0));
+  }
+  return out;
+}
+}  // namespace
+
 // ---- the environment ---------------------------------------------------------------------------------------------
 
 namespace {
@@ -603,7 +626,11 @@ struct DartEnv::Impl {
       const Eigen::VectorXd q = arm.skel->getPositions();
       Eigen::VectorXd c = Eigen::VectorXd::Zero(dofs);  // the joints not driven: held still
       for (int k = 0; k < kJoints; ++k) {  // stop at the joint limits instead of pushing into them
-        const auto d = static_cast<Eigen::Index>(arm.dofs[static_cast<std::size_t>(k)]);
+        const auto kk = static_cast<std::size_t>(k);
+        const auto d = static_cast<Eigen::Index>(arm.dofs[kk]);
+        if (opt.control == Control::joint_position)  // a servo toward the target, at this step's position
+          cmd[k] = std::clamp(kPositionGain * (position_target(act[kk], arm.lo[kk], arm.hi[kk]) - q[d]), -kMaxSpeed,
+                              kMaxSpeed);
         c[d] = cmd[k];
         if ((q[d] <= arm.lo[static_cast<std::size_t>(k)] && c[d] < 0) ||
             (q[d] >= arm.hi[static_cast<std::size_t>(k)] && c[d] > 0))
@@ -642,6 +669,7 @@ std::array<float, kJoints> DartEnv::scripted_action() {
   require(impl_->world != nullptr, "DartEnv::scripted_action: reset the environment first");
   const Action a = impl_->task->solve(impl_->stage());
   if (impl_->opt.control == Control::joint_velocity) return a;
+  if (impl_->opt.control == Control::joint_position) return position_action_of(impl_->arm, a, impl_->opt.control_dt);
   JointVector dq;
   for (int k = 0; k < kJoints; ++k) dq[k] = static_cast<double>(a[static_cast<std::size_t>(k)]) * kMaxSpeed;
   return tip_action_of(impl_->arm.tip_jacobian(), dq);

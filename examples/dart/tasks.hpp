@@ -55,19 +55,28 @@ enum class Frame { world, base, camera };
 /// "world", "base", "camera"; throws InvalidArgument naming the known frames.
 Frame parse_frame(std::string_view name);
 const char* frame_name(Frame f);
-/// What an action commands (both: kJoints values in [-1, 1]):
+/// What an action commands (each: kJoints values in [-1, 1]):
 ///   joint_velocity  each driven joint's velocity as a fraction of the maximum joint speed (the paper's kind);
 ///   tip_velocity    the fingertip's velocity in the world frame, the first three values times kMaxTipSpeed, and
 ///                   the fourth a motion that leaves the fingertip where it is (along the null space of the tip's
 ///                   Jacobian, as a fraction of the maximum joint speed): the joint velocities follow by the damped
 ///                   least-squares inverse of the Jacobian at every physics step, scaled down together so that
-///                   none exceeds the maximum.
-enum class Control { joint_velocity, tip_velocity };
-/// "joint_velocity" (or "joint"), "tip_velocity" (or "tip"); throws InvalidArgument naming the known kinds.
+///                   none exceeds the maximum;
+///   joint_position  each driven joint's position target, -1 and 1 its lower and upper limit: the velocity servo
+///                   is commanded kPositionGain times the error at every physics step, at most the maximum joint
+///                   speed, so that the joint settles on the target (within about a control step when it is
+///                   near) and stays there while the action is held.
+enum class Control { joint_velocity, tip_velocity, joint_position };
+/// "joint_velocity" (or "joint"), "tip_velocity" (or "tip"), "joint_position" (or "position"); throws
+/// InvalidArgument naming the known kinds.
 Control parse_control(std::string_view name);
 const char* control_name(Control c);
 /// The fingertip's speed at |action| = 1 under Control::tip_velocity (m/s, per axis).
 inline constexpr double kMaxTipSpeed = 0.5;
+/// The gain of Control::joint_position (1/s): the commanded joint velocity per radian of error.
+inline constexpr double kPositionGain = 20.0;
+/// The position target (rad) of a joint_position action value a in [-1, 1], for a joint with limits [lo, hi].
+inline double position_target(double a, double lo, double hi) { return lo + (a + 1.0) * 0.5 * (hi - lo); }
 
 inline constexpr int kJoints = 4;
 /// joint positions / pi, joint velocities / max speed, fingertip position in the base frame (m)
@@ -141,7 +150,8 @@ class DartEnv {
 
   Obs reset(std::uint64_t seed);
   /// Actions in [-1, 1], held for control_dt: joint velocities as a fraction of the maximum speed, or with
-  /// Control::tip_velocity the fingertip's velocity and a motion about it (see Control).
+  /// Control::tip_velocity the fingertip's velocity and a motion about it, or with Control::joint_position the
+  /// joints' position targets (see Control).
   rl::StepResult<Obs> step(std::span<const float> action);
 
   const EnvOptions& options() const;

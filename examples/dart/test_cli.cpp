@@ -67,6 +67,8 @@ TEST_CASE("cli: the environment's options build EnvOptions; a bad value names it
     CHECK(o.control == Control::tip_velocity);
     parse_args(app, {"--max-points", "64"});
     CHECK(env.options().max_points == 64);
+    parse_args(app, {"--control", "position"});
+    CHECK(env.options().control == Control::joint_position);
   }
   SUBCASE("bad values") {
     for (const auto& [option, value] : std::vector<std::pair<std::string, std::string>>{

@@ -1251,3 +1251,68 @@ TEST_CASE("tip_velocity control: the fingertip moves as asked, the fourth action
   CHECK(std::string(control_name(Control::joint_velocity)) == "joint_velocity");
   CHECK_THROWS_WITH_AS(parse_control("torque"), doctest::Contains("known: joint_velocity, tip_velocity"), pprl::InvalidArgument);
 }
+
+TEST_CASE("joint_position control: the joints settle on their targets and stay, -1 and 1 are the limits, the solvers succeed") {
+  EnvOptions o;
+  o.task = Task::reach;
+  o.control = Control::joint_position;
+  o.camera_width = o.camera_height = 12;
+  const Arm arm;  // the limits of the adapter's arm
+  auto action_for = [&](const std::array<double, kJoints>& q) {
+    std::array<float, kJoints> a{};
+    for (std::size_t k = 0; k < a.size(); ++k)
+      a[k] = static_cast<float>(2.0 * (q[k] - arm.lo[k]) / (arm.hi[k] - arm.lo[k]) - 1.0);
+    return a;
+  };
+  auto worst_error = [](const std::array<double, kJoints>& q, const std::array<double, kJoints>& want) {
+    double e = 0;
+    for (std::size_t k = 0; k < q.size(); ++k) e = std::max(e, std::abs(q[k] - want[k]));
+    return e;
+  };
+  for (std::uint64_t seed = 1; seed <= 3; ++seed) {
+    CAPTURE(seed);
+    DartEnv env(o);
+    env.reset(seed);
+    // each joint 0.1 rad from where it starts, inside the limits (the start poses are well inside them)
+    auto want = env.joint_positions();
+    const double offset[kJoints] = {0.1, -0.1, -0.1, 0.1};
+    for (std::size_t k = 0; k < want.size(); ++k) want[k] += offset[k];
+    const auto start_error = worst_error(env.joint_positions(), want);
+    CHECK(start_error == doctest::Approx(0.1).epsilon(0.01));
+    env.step(action_for(want));
+    CHECK(worst_error(env.joint_positions(), want) < 0.03);  // exp(-2) of the error left after one step, and lag
+    for (int i = 0; i < 3; ++i) env.step(action_for(want));
+    const auto settled = env.joint_positions();
+    CHECK(worst_error(settled, want) < 2e-3);
+    for (int i = 0; i < 3; ++i) env.step(action_for(want));  // held: the joints stay
+    CHECK(worst_error(env.joint_positions(), settled) < 1e-3);
+  }
+  {  // 1 for the turret is its upper limit, -1 its lower: reached at the speed limit (about 2 s for 3.14 rad)
+    DartEnv env(o);
+    env.reset(5);
+    auto q = env.joint_positions();
+    auto a = action_for(q);
+    a[0] = 1.0f;
+    for (int i = 0; i < 16; ++i) env.step(a);
+    CHECK(env.joint_positions()[0] == doctest::Approx(arm.hi[0]).epsilon(0.005));
+    a[0] = -1.0f;
+    env.step(a);  // one step of 0.1 s at 1.5 rad/s at most
+    CHECK(env.joint_positions()[0] > arm.hi[0] - 0.16);
+    CHECK(env.joint_positions()[0] < arm.hi[0] - 0.1);
+    for (int i = 0; i < 30; ++i) env.step(a);
+    CHECK(env.joint_positions()[0] == doctest::Approx(arm.lo[0]).epsilon(0.005));
+  }
+  // the solvers, their joint velocities turned into position targets, succeed in >= 90 % of held-out episodes
+  for (Task t : {Task::reach, Task::push}) {
+    EnvOptions s;
+    s.task = t;
+    s.control = Control::joint_position;
+    const auto run = run_solver(s, 20, 7200000, [](auto&) {});
+    MESSAGE(std::string(task_name(t)) << " with joint_position control: the solver succeeded in " << run.successes << " of 20");
+    CHECK(run.successes >= 18);
+  }
+  CHECK(parse_control("position") == Control::joint_position);
+  CHECK(parse_control("joint_position") == Control::joint_position);
+  CHECK(std::string(control_name(Control::joint_position)) == "joint_position");
+  CHECK_THROWS_WITH_AS(parse_control("torque"), doctest::Contains("joint_position"), pprl::InvalidArgument);
+}

@@ -5,7 +5,7 @@
 // confidence intervals over deterministic episodes.
 //
 //   train [--task reach|push|open_drawer|reach_wam|...] [--encoder pprl|aux|pointnet] [--steps N] [--seed S] [--out DIR]
-//         [--control joint_velocity|tip_velocity]
+//         [--control joint_velocity|tip_velocity|joint_position]
 //         [--resume] [--envs N] [--camera PIXELS] [--max-points N] [--frame world|base|camera] [--warmup N]
 //         [--eval-episodes N] [--eval-every N] [--checkpoint-every N] [--threads N] [--shards N] [--quiet]
 //         [--batch N] [--overlap] [--precision fp32|bf16] [--lr X] [--alpha-lr X] [--tau X] [--initial-alpha X]
