@@ -632,8 +632,7 @@ struct DartEnv::Impl {
           cmd[k] = std::clamp(kPositionGain * (position_target(act[kk], arm.lo[kk], arm.hi[kk]) - q[d]), -kMaxSpeed,
                               kMaxSpeed);
         c[d] = cmd[k];
-        if ((q[d] <= arm.lo[static_cast<std::size_t>(k)] && c[d] < 0) ||
-            (q[d] >= arm.hi[static_cast<std::size_t>(k)] && c[d] > 0))
+        if ((q[d] <= arm.lo[kk] && c[d] < 0) || (q[d] >= arm.hi[kk] && c[d] > 0))
           c[d] = 0;
       }
       arm.skel->setCommands(c);

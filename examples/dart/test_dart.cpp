@@ -1198,6 +1198,22 @@ TEST_CASE("push_behind: push's scenes, physics and success, the fingertip's rewa
   CHECK(successes >= 2);
 }
 
+namespace {
+// Reach's and Push's solvers, their joint velocities turned into the control's actions, succeed in >= 18 of 20
+// held-out episodes (seeds from first on).
+void check_solvers_under(Control control, std::uint64_t first) {
+  for (Task t : {Task::reach, Task::push}) {
+    EnvOptions s;
+    s.task = t;
+    s.control = control;
+    const auto run = run_solver(s, 20, first, [](auto&) {});
+    MESSAGE(std::string(task_name(t)) << " with " << std::string(control_name(control)) << " control: the solver succeeded in "
+                                      << run.successes << " of 20");
+    CHECK(run.successes >= 18);
+  }
+}
+}  // namespace
+
 TEST_CASE("tip_velocity control: the fingertip moves as asked, the fourth action leaves it in place, the solvers succeed") {
   EnvOptions o;
   o.task = Task::reach;
@@ -1239,14 +1255,7 @@ TEST_CASE("tip_velocity control: the fingertip moves as asked, the fourth action
   const auto [d, joints] = moved(1, {0.4f, 0, 0, 0}, 3);
   CHECK(std::abs(d[1]) > 0.03);
   // the solvers, their joint velocities turned into tip actions, still succeed in >= 90 % of held-out episodes
-  for (Task t : {Task::reach, Task::push}) {
-    EnvOptions s;
-    s.task = t;
-    s.control = Control::tip_velocity;
-    const auto run = run_solver(s, 20, 7100000, [](auto&) {});
-    MESSAGE(std::string(task_name(t)) << " with tip_velocity control: the solver succeeded in " << run.successes << " of 20");
-    CHECK(run.successes >= 18);
-  }
+  check_solvers_under(Control::tip_velocity, 7100000);
   CHECK(parse_control("tip") == Control::tip_velocity);
   CHECK(std::string(control_name(Control::joint_velocity)) == "joint_velocity");
   CHECK_THROWS_WITH_AS(parse_control("torque"), doctest::Contains("known: joint_velocity, tip_velocity"), pprl::InvalidArgument);
@@ -1303,14 +1312,7 @@ TEST_CASE("joint_position control: the joints settle on their targets and stay, 
     CHECK(env.joint_positions()[0] == doctest::Approx(arm.lo[0]).epsilon(0.005));
   }
   // the solvers, their joint velocities turned into position targets, succeed in >= 90 % of held-out episodes
-  for (Task t : {Task::reach, Task::push}) {
-    EnvOptions s;
-    s.task = t;
-    s.control = Control::joint_position;
-    const auto run = run_solver(s, 20, 7200000, [](auto&) {});
-    MESSAGE(std::string(task_name(t)) << " with joint_position control: the solver succeeded in " << run.successes << " of 20");
-    CHECK(run.successes >= 18);
-  }
+  check_solvers_under(Control::joint_position, 7200000);
   CHECK(parse_control("position") == Control::joint_position);
   CHECK(parse_control("joint_position") == Control::joint_position);
   CHECK(std::string(control_name(Control::joint_position)) == "joint_position");
